@@ -1,0 +1,83 @@
+import pytest
+import torch
+
+from engine import GaussianField, VoxelGrid
+from engine.geometry import covariance, precision, quaternion_to_rotation, random_rotations
+
+
+def test_occ3d_grid():
+    g = VoxelGrid.occ3d()
+    assert g.shape == (200, 200, 16) and g.voxel_size == pytest.approx(0.4)
+    assert g.upper == pytest.approx((40.0, 40.0, 5.4))
+    c = g.centers(torch.float64)
+    assert c.shape == (200, 200, 16, 3)
+    assert torch.allclose(c[0, 0, 0], torch.tensor([-39.8, -39.8, -0.8], dtype=torch.float64))
+    assert torch.allclose(c[3, 5, 7], torch.tensor([-40 + 3.5 * 0.4, -40 + 5.5 * 0.4, -1 + 7.5 * 0.4], dtype=torch.float64))
+
+
+def test_world_index_round_trip():
+    g = VoxelGrid((-1.0, 2.0, 0.0), 0.5, (4, 6, 3))
+    idx = torch.tensor([[0, 0, 0], [3, 5, 2], [1, 2, 1]])
+    assert torch.equal(g.world_to_index(g.index_to_world(idx, torch.float64)), idx)
+    assert g.contains_index(torch.tensor([[4, 0, 0], [-1, 0, 0], [3, 5, 2]])).tolist() == [False, False, True]
+    assert g.flat_index(torch.tensor([1, 2, 1])).item() == (1 * 6 + 2) * 3 + 1
+
+
+def test_from_range_matches_occ3d():
+    assert VoxelGrid.from_range([-40, -40, -1, 40, 40, 5.4], 0.4) == VoxelGrid.occ3d()
+
+
+@pytest.mark.parametrize("kw, msg", [(dict(origin=(0, 0)), "origin"), (dict(shape=(0, 1, 1)), "shape"), (dict(voxel_size=0), "voxel_size")])
+def test_bad_grid(kw, msg):
+    args = dict(origin=(0, 0, 0), voxel_size=1.0, shape=(2, 2, 2))
+    args.update(kw)
+    with pytest.raises(ValueError, match=msg):
+        VoxelGrid(**args)
+
+
+def test_covariance_is_r_s_st_rt():
+    g = torch.Generator().manual_seed(1)
+    q = random_rotations(5, g, torch.float64)
+    s = torch.rand(5, 3, generator=g, dtype=torch.float64) + 0.1
+    r = quaternion_to_rotation(q)
+    assert torch.allclose(r @ r.transpose(1, 2), torch.eye(3, dtype=torch.float64).expand(5, 3, 3), atol=1e-12)
+    cov = covariance(s, q)
+    assert torch.allclose(cov, r @ torch.diag_embed(s**2) @ r.transpose(1, 2))
+    assert torch.allclose(precision(s, q) @ cov, torch.eye(3, dtype=torch.float64).expand(5, 3, 3), atol=1e-10)
+    # quaternion normalisation happens inside
+    assert torch.allclose(covariance(s, 3.0 * q), cov)
+
+
+def _field_args(k=4, c=2, dtype=torch.float32):
+    return dict(
+        means=torch.zeros(k, 3, dtype=dtype), scales=torch.ones(k, 3, dtype=dtype),
+        rotations=torch.tensor([1.0, 0, 0, 0], dtype=dtype).repeat(k, 1),
+        opacities=torch.full((k,), 0.5, dtype=dtype), features=torch.ones(k, c, dtype=dtype),
+    )
+
+
+@pytest.mark.parametrize(
+    "name, value, exc, msg",
+    [
+        ("means", torch.zeros(4, 2), ValueError, "means must have shape"),
+        ("scales", torch.ones(3, 3), ValueError, "scales must have shape"),
+        ("scales", -torch.ones(4, 3), ValueError, "scales must be strictly positive"),
+        ("rotations", torch.zeros(4, 4), ValueError, "zero quaternion"),
+        ("opacities", torch.full((4,), 1.5), ValueError, "opacities must lie"),
+        ("opacities", torch.full((4,), float("nan")), ValueError, "opacities contains NaN"),
+        ("features", torch.ones(4, 2, dtype=torch.float64), TypeError, "features has dtype"),
+        ("features", torch.ones(4, 2, dtype=torch.int32), TypeError, "features must be float32"),
+        ("means", [[0, 0, 0]] * 4, TypeError, "means must be a torch.Tensor"),
+        ("features", torch.ones(4, 0), ValueError, "at least one channel"),
+    ],
+)
+def test_field_validation_names_argument(name, value, exc, msg):
+    args = _field_args()
+    args[name] = value
+    with pytest.raises(exc, match=msg):
+        GaussianField(**args)
+
+
+def test_empty_field_is_valid():
+    f = GaussianField(**_field_args(k=0))
+    assert len(f) == 0 and f.num_channels == 2
