@@ -12,6 +12,7 @@ same function; the engine knows nothing of networks, datasets or classes.
 """
 from ._runtime import BackendUnavailableError, current_arch, init
 from .field import GaussianField
+from .cameras import Cameras
 from .grid import VoxelGrid
 
-__all__ = ["init", "current_arch", "BackendUnavailableError", "VoxelGrid", "GaussianField"]
+__all__ = ["init", "current_arch", "BackendUnavailableError", "VoxelGrid", "GaussianField", "Cameras"]
