@@ -1,0 +1,410 @@
+"""Streaming metrics for 4D panoptic occupancy tracking: STQ, AQ, STQ_1, AQ_1, mIoU, IoU.
+
+Frames arrive in scene order, each with a scene id. Per frame the inputs are
+predicted semantics and instance ids, ground-truth semantics and instance ids
+(0 = no instance) and an optional valid mask, all of one grid shape (X, Y, Z).
+Only voxels that are valid *and* whose ground truth is not ``ignore_index`` are
+counted at all, for every term below and in both protocols.
+
+Segmentation quality (identical in both protocols)
+---------------------------------------------------
+One confusion matrix ``[gt, pred]`` over all frames of all scenes. Free space
+is an ordinary class of the matrix, so predicting a class on a gt-free voxel
+is a false positive of that class. ``IoU_c = TP / (TP + FP + FN)``.
+
+- ``mIoU`` (= ``SQ``): mean of IoU_c over the non-free classes that have at
+  least one ground-truth voxel (classes seen only in predictions are left out).
+- ``mIoU_things`` / ``mIoU_stuff``: the same mean restricted to the thing
+  classes / to the non-thing, non-free classes. A mean over no class is 0.
+- ``IoU``: binary occupancy IoU, occupied (any non-free class) against free,
+  read from the same matrix.
+
+Association quality (after STEP, Weber et al. 2021)
+---------------------------------------------------
+For ground-truth tracks g and predicted tracks p of one scene, with
+``TPA(p, g)`` the number of voxels they share over the scene and
+``IoU(p, g) = TPA / (|p| + |g| - TPA)`` their track-level IoU::
+
+    AQ = 1 / (number of gt tracks over all scenes)
+         * sum_g 1/|g| * sum_p TPA(p, g) * IoU(p, g)
+
+Tracks of different scenes never match (each scene is scored on its own and
+the sums are pooled). AQ is 0 where there are no gt tracks.
+``STQ = sqrt(SQ * AQ)``. ``AQ_1`` / ``STQ_1`` are the same with every frame
+treated as a scene of its own: identity switches between frames cost nothing,
+so they measure single-frame panoptic quality.
+
+What counts as a track is the protocol:
+
+``protocol="lags"`` (default; LaGS's public evaluation, used by the paper's tables)
+    - gt track: one gt instance id (!= 0) within a scene, over voxels whose gt
+      class is a thing class. Keyed by the id alone.
+    - predicted track: one predicted instance id (!= 0) within a scene,
+      whatever class was predicted at those voxels. Keyed by the id alone.
+    - thing voxels whose gt instance id is 0 (no instance known) are left out
+      of AQ for gt and prediction alike.
+
+``protocol="step"`` (the STEP paper's / deeplab2's choices)
+    - tracks are keyed by (class, id): the same id under two classes is two
+      tracks, for gt and for prediction.
+    - predicted tracks live only on voxels *predicted* as a thing class, and
+      predicted id 0 is a track of its own per class (a thing prediction with
+      no id still takes part, as one big track of that class).
+    - thing voxels with gt id 0 are "crowd": removed from gt and prediction.
+
+Differences in practice: a prediction that puts an instance id on a voxel
+predicted as a stuff class counts under "lags" but not under "step"; a thing
+prediction without an id is ignored by "lags" but forms a (usually poor) track
+under "step"; one predicted id used under two thing classes is one track under
+"lags" and two under "step" (likewise for gt). Thing voxels with gt id 0 are
+removed in both protocols. One deliberate departure from deeplab2's own code: it
+counts predicted thing voxels that fall on ignore-labelled gt in the predicted
+tracks' sizes; here ignore voxels are removed for both protocols, as above.
+
+Memory: the state holds the global confusion matrix, the pooled AQ sums of
+finished scenes, and the track tables of the one open scene; a scene's AQ is
+folded into the sums when the next scene starts (or provisionally in
+:meth:`PanopticTrackingMetrics.compute`). The set of finished scene ids is kept
+so that a scene id that comes back after another scene started is an error.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+PROTOCOLS = ("lags", "step")
+MAX_INSTANCE_ID = 2**32 - 1          # ids must fit 32 bits: keys are (class << 32) | id
+_NO_TRACK = -1                       # sentinel key of "no track at this voxel"
+
+
+def _to_numpy(x, name: str) -> np.ndarray:
+    """A numpy view of a numpy array or torch tensor (copied to the host if needed)."""
+    if isinstance(x, np.ndarray):
+        return x
+    try:
+        import torch
+    except ImportError:  # pragma: no cover - torch is a hard dependency of the project
+        torch = None
+    if torch is not None and isinstance(x, torch.Tensor):
+        return x.detach().cpu().numpy()
+    raise TypeError(f"{name}: expected a numpy array or torch tensor, got {type(x).__name__}")
+
+
+def _int_array(x, name: str) -> np.ndarray:
+    a = _to_numpy(x, name)
+    if a.dtype == np.bool_ or not np.issubdtype(a.dtype, np.integer):
+        raise TypeError(f"{name}: expected an integer array, got dtype {a.dtype}")
+    return a
+
+
+@dataclass
+class _SceneTracks:
+    """Track tables of one open scene: voxel counts per gt track, per predicted track, per pair."""
+
+    scene_id: object
+    frames: int = 0
+    gt: dict = field(default_factory=dict)      # gt key -> |g|
+    pred: dict = field(default_factory=dict)    # pred key -> |p|
+    pairs: dict = field(default_factory=dict)   # (gt key, pred key) -> TPA
+    confusion: np.ndarray | None = None         # (C, C) int64, this scene only
+    aq1_sum: float = 0.0                        # sum over frames of the per-frame AQ numerators
+    n_gt_1: int = 0                             # gt tracks counted frame by frame
+
+    def aq_sum(self) -> float:
+        """sum_g 1/|g| sum_p TPA^2 / (|p| + |g| - TPA) over this scene's tracks."""
+        total = 0.0
+        for (g, p), tpa in self.pairs.items():
+            gs = self.gt[g]
+            total += tpa * tpa / (gs * (gs + self.pred[p] - tpa))
+        return total
+
+
+def _add_counts(table: dict, keys, counts) -> None:
+    for k, c in zip(keys, counts):
+        table[k] = table.get(k, 0) + c
+
+
+class PanopticTrackingMetrics:
+    """Accumulates STQ / AQ / STQ_1 / AQ_1 / mIoU / IoU over a stream of frames.
+
+    Args:
+        num_classes: number of semantic classes C, free included; ids 0..C-1.
+        thing_classes: ids of the classes that carry instance ids.
+        free_class: id of free space.
+        ignore_index: gt label of voxels left out of everything (may be >= C).
+        protocol: "lags" (default) or "step"; see the module docstring.
+        class_names: optional names (length C) for the results and tables.
+        per_scene: also keep a small per-scene summary (AQ, AQ_1, mIoU, STQ,
+            track count, frames), returned by ``compute()["per_scene"]``, for
+            finding the scenes where tracking fails. O(C^2) ints per scene.
+    """
+
+    def __init__(self, num_classes: int, thing_classes, free_class: int, ignore_index: int = 255,
+                 protocol: str = "lags", class_names=None, per_scene: bool = False):
+        if int(num_classes) < 2:
+            raise ValueError(f"num_classes must be >= 2, got {num_classes}")
+        self.num_classes = C = int(num_classes)
+        if not 0 <= int(free_class) < C:
+            raise ValueError(f"free_class {free_class} is not a class id in 0..{C - 1}")
+        self.free_class = int(free_class)
+        self.thing_classes = sorted({int(c) for c in thing_classes})
+        bad = [c for c in self.thing_classes if not 0 <= c < C or c == self.free_class]
+        if bad:
+            raise ValueError(f"thing_classes {bad} are not non-free class ids in 0..{C - 1}")
+        if 0 <= int(ignore_index) < C:
+            raise ValueError(f"ignore_index {ignore_index} collides with a class id in 0..{C - 1}")
+        self.ignore_index = int(ignore_index)
+        if protocol not in PROTOCOLS:
+            raise ValueError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
+        self.protocol = protocol
+        if class_names is not None and len(class_names) != C:
+            raise ValueError(f"class_names has {len(class_names)} names for {C} classes")
+        self.class_names = list(class_names) if class_names is not None else [str(i) for i in range(C)]
+        self.keep_per_scene = bool(per_scene)
+        # Lookup over gt labels 0..255 (uint8 fast path) or any id: True on thing classes.
+        self._is_thing = np.zeros(max(C, 256), dtype=bool)
+        self._is_thing[self.thing_classes] = True
+        self._stuff = [c for c in range(C) if c not in self.thing_classes and c != self.free_class]
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget everything accumulated."""
+        C = self.num_classes
+        self._confusion = np.zeros((C, C), dtype=np.int64)   # finished scenes
+        self._aq_sum = 0.0          # pooled AQ numerators of finished scenes
+        self._n_gt = 0              # gt tracks of finished scenes
+        self._aq1_sum = 0.0
+        self._n_gt_1 = 0
+        self._frames = 0
+        self._finished: set = set()
+        self._scene: _SceneTracks | None = None
+        self._scene_summaries: list[dict] = []
+
+    # ------------------------------------------------------------------ input
+    def _check(self, pred_semantics, pred_instances, gt_semantics, gt_instances, valid):
+        arrays = {
+            "pred_semantics": _int_array(pred_semantics, "pred_semantics"),
+            "pred_instances": _int_array(pred_instances, "pred_instances"),
+            "gt_semantics": _int_array(gt_semantics, "gt_semantics"),
+            "gt_instances": _int_array(gt_instances, "gt_instances"),
+        }
+        if valid is not None:
+            v = _to_numpy(valid, "valid")
+            if v.dtype != np.bool_:
+                if not np.issubdtype(v.dtype, np.integer):
+                    raise TypeError(f"valid: expected a bool or 0/1 integer mask, got dtype {v.dtype}")
+                v = v != 0
+            arrays["valid"] = v
+        shape = arrays["gt_semantics"].shape
+        for name, a in arrays.items():
+            if a.shape != shape:
+                raise ValueError(f"{name} has shape {tuple(a.shape)}, gt_semantics has {tuple(shape)}")
+        C = self.num_classes
+        ps, gs = arrays["pred_semantics"], arrays["gt_semantics"]
+        if ps.size:
+            lo, hi = int(ps.min()), int(ps.max())
+            if lo < 0 or hi >= C:
+                raise ValueError(f"pred_semantics has ids in [{lo}, {hi}], outside the classes 0..{C - 1}")
+            lo, hi = int(gs.min()), int(gs.max())
+            if lo < 0 or (hi >= C and hi != self.ignore_index):
+                bad = np.unique(gs[(gs < 0) | ((gs >= C) & (gs != self.ignore_index))])[:5].tolist()
+                raise ValueError(f"gt_semantics has ids {bad} outside 0..{C - 1} and ignore_index "
+                                 f"{self.ignore_index}")
+            for name in ("pred_instances", "gt_instances"):
+                a = arrays[name]
+                if np.issubdtype(a.dtype, np.signedinteger) and int(a.min()) < 0:
+                    raise ValueError(f"{name} has negative ids (min {int(a.min())}); 0 means no instance")
+                if int(a.max()) > MAX_INSTANCE_ID:
+                    raise ValueError(f"{name} has ids up to {int(a.max())}, above {MAX_INSTANCE_ID}")
+        return ps, arrays["pred_instances"], gs, arrays["gt_instances"], arrays.get("valid")
+
+    # ----------------------------------------------------------------- update
+    def update(self, scene_id, pred_semantics, pred_instances, gt_semantics, gt_instances,
+               valid=None) -> None:
+        """Add one frame.
+
+        Args:
+            scene_id: hashable id of the frame's scene. Frames of a scene must be
+                consecutive: a scene id seen before another scene started is an error.
+            pred_semantics: (X, Y, Z) int class ids in 0..C-1.
+            pred_instances: (X, Y, Z) int >= 0, 0 = no instance.
+            gt_semantics: (X, Y, Z) int class ids in 0..C-1 or ``ignore_index``.
+            gt_instances: (X, Y, Z) int >= 0, 0 = no instance.
+            valid: optional (X, Y, Z) bool / 0-1 mask of the voxels to score.
+        Numpy arrays or torch tensors (any device).
+        """
+        ps, pi, gs, gi, valid = self._check(pred_semantics, pred_instances, gt_semantics,
+                                            gt_instances, valid)
+        scene = self._open_scene(scene_id)
+        C = self.num_classes
+
+        ps, pi, gs, gi = ps.reshape(-1), pi.reshape(-1), gs.reshape(-1), gi.reshape(-1)
+        keep = gs != self.ignore_index
+        if valid is not None:
+            keep &= valid.reshape(-1)
+        idx = np.flatnonzero(keep)
+        g = gs[idx].astype(np.int64)
+        p = ps[idx].astype(np.int64)
+        scene.confusion += np.bincount(g * C + p, minlength=C * C).reshape(C, C)
+
+        # Tracks: everything below runs on the counted voxels only.
+        g_thing = self._is_thing[g]
+        gid = gi[idx]
+        pid = pi[idx]
+        has_gid = gid != 0
+        gt_mask = g_thing & has_gid
+        crowd = g_thing & ~has_gid
+        if self.protocol == "lags":
+            pred_mask = (pid != 0) & ~crowd
+            gkey_all, pkey_all = gid, pid
+        else:
+            pred_mask = self._is_thing[p] & ~crowd
+            gkey_all = (g << 32) | gid.astype(np.int64)
+            pkey_all = (p << 32) | pid.astype(np.int64)
+        sel = np.flatnonzero(gt_mask | pred_mask)
+        scene.frames += 1
+        self._frames += 1
+        if sel.size == 0:
+            return
+        gkey = np.where(gt_mask[sel], gkey_all[sel].astype(np.int64), _NO_TRACK)
+        pkey = np.where(pred_mask[sel], pkey_all[sel].astype(np.int64), _NO_TRACK)
+        # Compact each side to small local indices, then one bincount gives the
+        # (gt x pred) overlap table of this frame; sentinel rows/cols hold the
+        # voxels that belong to a track on one side only.
+        gu, ginv = np.unique(gkey, return_inverse=True)
+        pu, pinv = np.unique(pkey, return_inverse=True)
+        table = np.bincount(ginv * pu.size + pinv, minlength=gu.size * pu.size).reshape(gu.size, pu.size)
+        gsize = table.sum(axis=1)
+        psize = table.sum(axis=0)
+        g_real = gu != _NO_TRACK
+        p_real = pu != _NO_TRACK
+        t = table[np.ix_(g_real, p_real)].astype(np.float64)
+        gs_r = gsize[g_real].astype(np.float64)
+        ps_r = psize[p_real].astype(np.float64)
+
+        # Per-frame AQ (AQ_1): this frame is its own scene.
+        if t.size:
+            union = gs_r[:, None] + ps_r[None, :] - t
+            scene.aq1_sum += float(((t * t / np.maximum(union, 1.0)).sum(axis=1) / gs_r).sum())
+        scene.n_gt_1 += int(g_real.sum())
+
+        gkeys = gu[g_real].tolist()
+        pkeys = pu[p_real].tolist()
+        _add_counts(scene.gt, gkeys, gsize[g_real].tolist())
+        _add_counts(scene.pred, pkeys, psize[p_real].tolist())
+        rows, cols = np.nonzero(table[np.ix_(g_real, p_real)])
+        _add_counts(scene.pairs, [(gkeys[r], pkeys[c]) for r, c in zip(rows.tolist(), cols.tolist())],
+                    table[np.ix_(g_real, p_real)][rows, cols].tolist())
+
+    def _open_scene(self, scene_id) -> _SceneTracks:
+        if self._scene is not None and self._scene.scene_id == scene_id:
+            return self._scene
+        if scene_id in self._finished:
+            raise ValueError(f"scene {scene_id!r} reappears after another scene started; "
+                             "frames of a scene must be consecutive")
+        if self._scene is not None:
+            self._close_scene()
+        C = self.num_classes
+        self._scene = _SceneTracks(scene_id, confusion=np.zeros((C, C), dtype=np.int64))
+        return self._scene
+
+    def _close_scene(self) -> None:
+        """Fold the open scene into the pooled sums and drop its track tables."""
+        s = self._scene
+        aq_sum = s.aq_sum()
+        if self.keep_per_scene:
+            self._scene_summaries.append(self._scene_summary(s, aq_sum))
+        self._confusion += s.confusion
+        self._aq_sum += aq_sum
+        self._n_gt += len(s.gt)
+        self._aq1_sum += s.aq1_sum
+        self._n_gt_1 += s.n_gt_1
+        self._finished.add(s.scene_id)
+        self._scene = None
+
+    def _scene_summary(self, s: _SceneTracks, aq_sum: float) -> dict:
+        seg = _segmentation_scores(s.confusion, self.free_class, self.thing_classes, self._stuff)
+        aq = aq_sum / len(s.gt) if s.gt else 0.0
+        aq1 = s.aq1_sum / s.n_gt_1 if s.n_gt_1 else 0.0
+        return {"scene": s.scene_id, "frames": s.frames, "num_gt_tracks": len(s.gt),
+                "num_pred_tracks": len(s.pred), "AQ": aq, "AQ_1": aq1, "mIoU": seg["mIoU"],
+                "STQ": math.sqrt(seg["mIoU"] * aq), "STQ_1": math.sqrt(seg["mIoU"] * aq1)}
+
+    # ---------------------------------------------------------------- compute
+    def compute(self) -> dict:
+        """The scores so far (values in [0, 1]); the open scene is included provisionally.
+
+        Keys: STQ, AQ, SQ, STQ_1, AQ_1, mIoU, mIoU_things, mIoU_stuff, IoU,
+        per_class_IoU (list by class id, None for classes without gt voxels),
+        class_names, protocol, and the counts num_frames, num_scenes,
+        num_gt_tracks, num_gt_tracks_1 (per-frame), num_voxels. With
+        ``per_scene=True`` also ``per_scene``: one summary dict per scene.
+        """
+        confusion = self._confusion.copy()
+        aq_sum, n_gt = self._aq_sum, self._n_gt
+        aq1_sum, n_gt_1 = self._aq1_sum, self._n_gt_1
+        scenes = len(self._finished)
+        summaries = list(self._scene_summaries)
+        s = self._scene
+        if s is not None:
+            open_sum = s.aq_sum()
+            confusion += s.confusion
+            aq_sum += open_sum
+            n_gt += len(s.gt)
+            aq1_sum += s.aq1_sum
+            n_gt_1 += s.n_gt_1
+            scenes += 1
+            if self.keep_per_scene:
+                summaries.append(self._scene_summary(s, open_sum))
+        seg = _segmentation_scores(confusion, self.free_class, self.thing_classes, self._stuff)
+        aq = aq_sum / n_gt if n_gt else 0.0
+        aq1 = aq1_sum / n_gt_1 if n_gt_1 else 0.0
+        out = {
+            "STQ": math.sqrt(seg["mIoU"] * aq),
+            "AQ": aq,
+            "SQ": seg["mIoU"],
+            "STQ_1": math.sqrt(seg["mIoU"] * aq1),
+            "AQ_1": aq1,
+            **seg,
+            "class_names": list(self.class_names),
+            "protocol": self.protocol,
+            "num_frames": self._frames,
+            "num_scenes": scenes,
+            "num_gt_tracks": n_gt,
+            "num_gt_tracks_1": n_gt_1,
+            "num_voxels": int(confusion.sum()),
+        }
+        if self.keep_per_scene:
+            out["per_scene"] = summaries
+        return out
+
+
+def _segmentation_scores(confusion: np.ndarray, free_class: int, thing_classes, stuff_classes) -> dict:
+    """mIoU (all / things / stuff), per-class IoU and binary occupancy IoU from a [gt, pred] matrix."""
+    tp = np.diag(confusion).astype(np.float64)
+    gt_count = confusion.sum(axis=1)
+    union = gt_count + confusion.sum(axis=0) - np.diag(confusion)
+    iou = np.divide(tp, union, out=np.zeros_like(tp), where=union > 0)
+    has_gt = gt_count > 0
+    per_class = [float(iou[c]) if has_gt[c] else None for c in range(confusion.shape[0])]
+
+    def mean(classes):
+        cs = [c for c in classes if has_gt[c]]
+        return float(np.mean(iou[cs])) if cs else 0.0
+
+    non_free = [c for c in range(confusion.shape[0]) if c != free_class]
+    occ = np.ones(confusion.shape[0], dtype=bool)
+    occ[free_class] = False
+    occ_tp = confusion[np.ix_(occ, occ)].sum()
+    occ_fp = confusion[free_class, occ].sum()
+    occ_fn = confusion[occ, free_class].sum()
+    denom = occ_tp + occ_fp + occ_fn
+    return {
+        "mIoU": mean(non_free),
+        "mIoU_things": mean(thing_classes),
+        "mIoU_stuff": mean(stuff_classes),
+        "IoU": float(occ_tp / denom) if denom else 0.0,
+        "per_class_IoU": per_class,
+    }
