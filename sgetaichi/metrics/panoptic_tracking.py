@@ -338,7 +338,7 @@ class PanopticTrackingMetrics:
 
         Keys: STQ, AQ, SQ, STQ_1, AQ_1, mIoU, mIoU_things, mIoU_stuff, IoU,
         per_class_IoU (list by class id, None for classes without gt voxels),
-        class_names, protocol, and the counts num_frames, num_scenes,
+        class_names, free_class, protocol, and the counts num_frames, num_scenes,
         num_gt_tracks, num_gt_tracks_1 (per-frame), num_voxels. With
         ``per_scene=True`` also ``per_scene``: one summary dict per scene.
         """
@@ -369,6 +369,7 @@ class PanopticTrackingMetrics:
             "AQ_1": aq1,
             **seg,
             "class_names": list(self.class_names),
+            "free_class": self.free_class,
             "protocol": self.protocol,
             "num_frames": self._frames,
             "num_scenes": scenes,

@@ -24,8 +24,10 @@ def format_table(results: dict, title: str | None = None) -> str:
     lines.append("")
     lines.append("per-class IoU")
     width = max(len(n) for n in names)
-    for name, v in zip(names, results["per_class_IoU"]):
-        lines.append(f"  {name:<{width}}  {_pct(v)}")
+    free = results.get("free_class")
+    for c, (name, v) in enumerate(zip(names, results["per_class_IoU"])):
+        note = "  (not in the means)" if c == free else ""
+        lines.append(f"  {name:<{width}}  {_pct(v)}{note}")
     lines.append("")
     lines.append(f"protocol {results.get('protocol')}, {results.get('num_scenes')} scenes, "
                  f"{results.get('num_frames')} frames, {results.get('num_gt_tracks')} gt tracks")
