@@ -67,8 +67,10 @@ def evaluate(fmt: str, root, pred_dir, split=None, protocol="lags", mask="camera
         except (ValueError, TypeError) as e:
             raise ValueError(f"sample {s.scene}/{s.token} ({path}): {e}") from e
     results = metrics.compute()
+    unscored = sorted(set(pred_scenes) - {s.scene for s in samples})
     results["config"] = {"format": fmt, "root": str(root), "split": split, "pred_dir": str(pred_dir),
-                         "protocol": protocol, "mask": mask, "class_table": table.name}
+                         "protocol": protocol, "mask": mask, "class_table": table.name,
+                         "unscored_prediction_scenes": unscored}
     return results
 
 
@@ -82,6 +84,10 @@ def main(argv=None) -> int:
         print()
         print(format_per_scene(results))
     print(f"\nscored {results['num_frames']} frames in {time.perf_counter() - t0:.1f} s")
+    unscored = results["config"]["unscored_prediction_scenes"]
+    if unscored:
+        print(f"note: {len(unscored)} prediction scene folder(s) are not in the selected ground truth and "
+              f"were not scored: {unscored[:5]}{' ...' if len(unscored) > 5 else ''}")
     if args.out:
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)

@@ -4,7 +4,8 @@ Frames arrive in scene order, each with a scene id. Per frame the inputs are
 predicted semantics and instance ids, ground-truth semantics and instance ids
 (0 = no instance) and an optional valid mask, all of one grid shape (X, Y, Z).
 Only voxels that are valid *and* whose ground truth is not ``ignore_index`` are
-counted at all, for every term below and in both protocols.
+counted at all, for every term below and in both protocols. Class and id
+ranges are checked on those counted voxels (values elsewhere are never read).
 
 Segmentation quality (identical in both protocols)
 ---------------------------------------------------
@@ -201,24 +202,25 @@ class PanopticTrackingMetrics:
         for name, a in arrays.items():
             if a.shape != shape:
                 raise ValueError(f"{name} has shape {tuple(a.shape)}, gt_semantics has {tuple(shape)}")
-        C = self.num_classes
         ps, gs = arrays["pred_semantics"], arrays["gt_semantics"]
-        if ps.size:
-            lo, hi = int(ps.min()), int(ps.max())
-            if lo < 0 or hi >= C:
-                raise ValueError(f"pred_semantics has ids in [{lo}, {hi}], outside the classes 0..{C - 1}")
-            lo, hi = int(gs.min()), int(gs.max())
-            if lo < 0 or (hi >= C and hi != self.ignore_index):
-                bad = np.unique(gs[(gs < 0) | ((gs >= C) & (gs != self.ignore_index))])[:5].tolist()
-                raise ValueError(f"gt_semantics has ids {bad} outside 0..{C - 1} and ignore_index "
-                                 f"{self.ignore_index}")
-            for name in ("pred_instances", "gt_instances"):
-                a = arrays[name]
-                if np.issubdtype(a.dtype, np.signedinteger) and int(a.min()) < 0:
-                    raise ValueError(f"{name} has negative ids (min {int(a.min())}); 0 means no instance")
-                if int(a.max()) > MAX_INSTANCE_ID:
-                    raise ValueError(f"{name} has ids up to {int(a.max())}, above {MAX_INSTANCE_ID}")
         return ps, arrays["pred_instances"], gs, arrays["gt_instances"], arrays.get("valid")
+
+    def _check_values(self, g, p, gid, pid) -> None:
+        """Range checks on the counted voxels (values elsewhere are never read)."""
+        if g.size == 0:
+            return
+        C = self.num_classes
+        for name, a in (("gt_semantics", g), ("pred_semantics", p)):
+            lo, hi = int(a.min()), int(a.max())
+            if lo < 0 or hi >= C:
+                bad = np.unique(a[(a < 0) | (a >= C)])[:5].tolist()
+                extra = f" and ignore_index {self.ignore_index}" if name == "gt_semantics" else ""
+                raise ValueError(f"{name} has ids {bad} outside the classes 0..{C - 1}{extra}")
+        for name, a in (("pred_instances", pid), ("gt_instances", gid)):
+            if np.issubdtype(a.dtype, np.signedinteger) and int(a.min()) < 0:
+                raise ValueError(f"{name} has negative ids (min {int(a.min())}); 0 means no instance")
+            if int(a.max()) > MAX_INSTANCE_ID:
+                raise ValueError(f"{name} has ids up to {int(a.max())}, above {MAX_INSTANCE_ID}")
 
     # ----------------------------------------------------------------- update
     def update(self, scene_id, pred_semantics, pred_instances, gt_semantics, gt_instances,
@@ -237,66 +239,67 @@ class PanopticTrackingMetrics:
         """
         ps, pi, gs, gi, valid = self._check(pred_semantics, pred_instances, gt_semantics,
                                             gt_instances, valid)
-        scene = self._open_scene(scene_id)
         C = self.num_classes
-
-        ps, pi, gs, gi = ps.reshape(-1), pi.reshape(-1), gs.reshape(-1), gi.reshape(-1)
+        gs, ps = gs.reshape(-1), ps.reshape(-1)
         keep = gs != self.ignore_index
         if valid is not None:
             keep &= valid.reshape(-1)
         idx = np.flatnonzero(keep)
-        g = gs[idx].astype(np.int64)
-        p = ps[idx].astype(np.int64)
-        scene.confusion += np.bincount(g * C + p, minlength=C * C).reshape(C, C)
+        g = gs[idx]
+        p = ps[idx]
+        gid = gi.reshape(-1)[idx]
+        pid = pi.reshape(-1)[idx]
+        self._check_values(g, p, gid, pid)
+        scene = self._open_scene(scene_id)
+
+        code = g.astype(np.intp) * C
+        code += p
+        scene.confusion += np.bincount(code, minlength=C * C).reshape(C, C)
 
         # Tracks: everything below runs on the counted voxels only.
         g_thing = self._is_thing[g]
-        gid = gi[idx]
-        pid = pi[idx]
         has_gid = gid != 0
         gt_mask = g_thing & has_gid
         crowd = g_thing & ~has_gid
-        if self.protocol == "lags":
-            pred_mask = (pid != 0) & ~crowd
-            gkey_all, pkey_all = gid, pid
-        else:
-            pred_mask = self._is_thing[p] & ~crowd
-            gkey_all = (g << 32) | gid.astype(np.int64)
-            pkey_all = (p << 32) | pid.astype(np.int64)
+        pred_mask = (pid != 0) if self.protocol == "lags" else self._is_thing[p]
+        pred_mask &= ~crowd
         sel = np.flatnonzero(gt_mask | pred_mask)
         scene.frames += 1
         self._frames += 1
         if sel.size == 0:
             return
-        gkey = np.where(gt_mask[sel], gkey_all[sel].astype(np.int64), _NO_TRACK)
-        pkey = np.where(pred_mask[sel], pkey_all[sel].astype(np.int64), _NO_TRACK)
+        gkey = gid[sel].astype(np.int64)
+        pkey = pid[sel].astype(np.int64)
+        if self.protocol == "step":           # keys (class << 32) | id
+            gkey |= g[sel].astype(np.int64) << 32
+            pkey |= p[sel].astype(np.int64) << 32
+        gkey[~gt_mask[sel]] = _NO_TRACK
+        pkey[~pred_mask[sel]] = _NO_TRACK
         # Compact each side to small local indices, then one bincount gives the
-        # (gt x pred) overlap table of this frame; sentinel rows/cols hold the
-        # voxels that belong to a track on one side only.
+        # (gt x pred) overlap table of this frame. The sentinel (sorted first)
+        # row / column holds voxels that are in a track on one side only.
         gu, ginv = np.unique(gkey, return_inverse=True)
         pu, pinv = np.unique(pkey, return_inverse=True)
         table = np.bincount(ginv * pu.size + pinv, minlength=gu.size * pu.size).reshape(gu.size, pu.size)
-        gsize = table.sum(axis=1)
-        psize = table.sum(axis=0)
-        g_real = gu != _NO_TRACK
-        p_real = pu != _NO_TRACK
-        t = table[np.ix_(g_real, p_real)].astype(np.float64)
-        gs_r = gsize[g_real].astype(np.float64)
-        ps_r = psize[p_real].astype(np.float64)
+        g0 = int(gu[0] == _NO_TRACK)
+        p0 = int(pu[0] == _NO_TRACK)
+        gsize = table.sum(axis=1)[g0:]
+        psize = table.sum(axis=0)[p0:]
+        tpa = table[g0:, p0:]
+        scene.n_gt_1 += gsize.size
+        if tpa.size:
+            # Per-frame AQ (AQ_1): this frame is its own scene.
+            t = tpa.astype(np.float64)
+            union = gsize[:, None] + psize[None, :] - tpa
+            scene.aq1_sum += float(((t * t / np.maximum(union, 1)).sum(axis=1) / gsize).sum())
 
-        # Per-frame AQ (AQ_1): this frame is its own scene.
-        if t.size:
-            union = gs_r[:, None] + ps_r[None, :] - t
-            scene.aq1_sum += float(((t * t / np.maximum(union, 1.0)).sum(axis=1) / gs_r).sum())
-        scene.n_gt_1 += int(g_real.sum())
-
-        gkeys = gu[g_real].tolist()
-        pkeys = pu[p_real].tolist()
-        _add_counts(scene.gt, gkeys, gsize[g_real].tolist())
-        _add_counts(scene.pred, pkeys, psize[p_real].tolist())
-        rows, cols = np.nonzero(table[np.ix_(g_real, p_real)])
+        gkeys = gu[g0:].tolist()
+        pkeys = pu[p0:].tolist()
+        _add_counts(scene.gt, gkeys, gsize.tolist())
+        _add_counts(scene.pred, pkeys, psize.tolist())
+        rows, cols = np.nonzero(tpa)
         _add_counts(scene.pairs, [(gkeys[r], pkeys[c]) for r, c in zip(rows.tolist(), cols.tolist())],
-                    table[np.ix_(g_real, p_real)][rows, cols].tolist())
+                    tpa[rows, cols].tolist())
 
     def _open_scene(self, scene_id) -> _SceneTracks:
         if self._scene is not None and self._scene.scene_id == scene_id:

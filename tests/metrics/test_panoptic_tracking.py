@@ -336,6 +336,10 @@ def test_bad_inputs_raise_clear_errors():
         m.update(0, np.full_like(ps, 5), pi, gs, gi)
     with pytest.raises(ValueError, match="gt_semantics"):
         m.update(0, ps, pi, np.full_like(gs, 9), gi)
+    mixed = gs.copy()
+    mixed[0], mixed[1] = 200, IGN            # the ignore label must not hide a bad id
+    with pytest.raises(ValueError, match=r"gt_semantics has ids \[200\]"):
+        m.update(0, ps, pi, mixed, gi)
     with pytest.raises(ValueError, match="negative"):
         m.update(0, ps, np.full_like(pi, -1), gs, gi)
     with pytest.raises(ValueError, match="gt_instances has ids up to"):

@@ -126,6 +126,7 @@ def test_nuscenes_layout_with_annotations(tmp_path, capsys):
     by = {s["scene"]: s for s in r["per_scene"]}
     assert by["scene-a"]["AQ"] == 1.0 and by["scene-b"]["AQ"] == pytest.approx(0.5)
     assert r["config"]["mask"] == "camera" and r["protocol"] == "lags"
+    assert r["config"]["unscored_prediction_scenes"] == []
     printed = capsys.readouterr().out
     assert "STQ" in printed and "86.60" in printed and "scene-b" in printed
     r = run_tool(tmp_path, ["--format", "occ3d_nuscenes", "--root", str(root), "--split", "val",
