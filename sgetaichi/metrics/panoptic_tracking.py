@@ -61,6 +61,9 @@ under "step"; one predicted id used under two thing classes is one track under
 removed in both protocols. One deliberate departure from deeplab2's own code: it
 counts predicted thing voxels that fall on ignore-labelled gt in the predicted
 tracks' sizes; here ignore voxels are removed for both protocols, as above.
+And deeplab2's segmentation term averages IoU over every class with a
+non-empty union (free space included); here SQ is the paper's mIoU in both
+protocols, so "step" changes only AQ (and with it STQ, AQ_1, STQ_1).
 
 Memory: the state holds the global confusion matrix, the pooled AQ sums of
 finished scenes, and the track tables of the one open scene; a scene's AQ is
@@ -164,8 +167,8 @@ class PanopticTrackingMetrics:
             raise ValueError(f"class_names has {len(class_names)} names for {C} classes")
         self.class_names = list(class_names) if class_names is not None else [str(i) for i in range(C)]
         self.keep_per_scene = bool(per_scene)
-        # Lookup over gt labels 0..255 (uint8 fast path) or any id: True on thing classes.
-        self._is_thing = np.zeros(max(C, 256), dtype=bool)
+        # class id -> is a thing class (ids are range-checked before the lookup)
+        self._is_thing = np.zeros(C, dtype=bool)
         self._is_thing[self.thing_classes] = True
         self._stuff = [c for c in range(C) if c not in self.thing_classes and c != self.free_class]
         self.reset()
