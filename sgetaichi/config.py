@@ -1,0 +1,272 @@
+"""Experiment configs: YAML files with ``_base_`` inheritance, command-line overrides, validation.
+
+A config has four sections:
+
+- ``model``: passed to ``sgetaichi.models.build_model``; its keys are those of
+  ``sgetaichi.models.DEFAULTS`` (nested).
+- ``data``: passed as keyword arguments to ``sgetaichi.data.build_dataset``; its
+  keys are that function's parameters. ``data.train`` and ``data.val`` hold
+  per-split overrides of the same keys (e.g. ``split: val``).
+- ``train`` / ``eval``: the loops' settings, :data:`TRAIN_DEFAULTS` and
+  :data:`EVAL_DEFAULTS` below.
+
+``_base_`` (a path or a list of paths, relative to the file that names them) is
+loaded first and the file's own keys are merged on top, dicts key by key, every
+other value (lists included) replaced whole. So an ablation is a small file::
+
+    _base_: lags_nusc_r50.yaml
+    train: {single: {epochs: 12}}
+
+Overrides ``a.b.c=value`` are applied last; the value is parsed as YAML
+(``1e-4`` is a float, ``[1, 2]`` a list, ``null`` None). Any key that the
+defaults do not know is an error that names its full path (``train.optimizer.lrr``).
+"""
+from __future__ import annotations
+
+import copy
+import inspect
+import re
+from pathlib import Path
+
+import yaml
+
+
+class _Loader(yaml.SafeLoader):
+    """SafeLoader that also reads ``1e-4`` as a float (YAML 1.1 wants ``1.0e-4``)."""
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+                  |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+                  |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
+                  |[-+]?\.(?:inf|Inf|INF)
+                  |\.(?:nan|NaN|NAN))$""", re.X),
+    list("-+0123456789."))
+
+
+def _yaml(text: str):
+    return yaml.load(text, Loader=_Loader)
+
+SECTIONS = ("model", "data", "train", "eval")
+BASE_KEY = "_base_"
+SPLIT_KEYS = ("train", "val")   # per-split override blocks inside ``data``
+
+#: Settings of the training loop (see sgetaichi.training.trainer).
+TRAIN_DEFAULTS: dict = {
+    "seed": 0,
+    "batch_size": 1,            # per rank
+    "num_workers": 0,
+    "optimizer": {"lr": 2e-4, "backbone_lr": 2e-5, "weight_decay": 0.01, "betas": [0.9, 0.999]},
+    "schedule": {
+        "warmup_iters": 500,        # linear warm-up from warmup_ratio * lr to lr
+        "warmup_ratio": 1.0e-3,
+        "min_lr_ratio": 1.0e-3,     # cosine decays to min_lr_ratio * lr at the stage's last iteration
+    },
+    "grad_clip": 35.0,          # max global L2 norm; null disables
+    "amp": "auto",              # "auto" (bf16 autocast on CUDA, none on CPU), "bf16", "none"
+    "ema": {"enabled": False, "decay": 0.9998, "warmup": True},
+    "find_unused_parameters": True,   # DDP: some queries/heads go unused on some frames
+    # Stage "single": per-frame pre-training with 3D augmentation.
+    "single": {
+        "enabled": True,
+        "epochs": 24,
+        "max_iters": None,      # if set, replaces epochs * iterations per epoch
+        "augment": {"flip_prob": 0.5, "max_rotation_deg": 5.0},
+    },
+    # Stage "multi": clips of consecutive frames; state carried, gradients detached between frames.
+    "multi": {
+        "enabled": True,
+        "epochs": 6,
+        "max_iters": None,
+        "clip_len": 3,
+        "lr_scale": 1.0,        # multiplies optimizer.lr and backbone_lr for this stage
+    },
+    "log_interval": 10,
+    "checkpoint_interval": 500,   # iterations; each stage's end is always saved
+    "keep_checkpoints": 3,
+    "tensorboard": True,
+    "progress": True,
+    "eval_at_end": False,         # run the evaluation after the last stage (rank-sharded)
+}
+
+#: Settings of the evaluation loop (see sgetaichi.training.evaluate).
+EVAL_DEFAULTS: dict = {
+    "protocol": "lags",         # metrics protocol, see sgetaichi.metrics
+    "mask": "camera",           # voxels scored: "camera" (mask_camera), "lidar", "none"
+    "use_ema": True,            # evaluate the EMA weights when the checkpoint has them
+    "max_scenes": None,         # evaluate only the first N validation scenes
+    "per_scene": False,
+    "progress": True,
+}
+
+
+class ConfigError(ValueError):
+    """A config file or override is malformed or names an unknown key."""
+
+
+# --------------------------------------------------------------------- loading
+def _read_yaml(path: Path) -> dict:
+    if not path.is_file():
+        raise ConfigError(f"config file not found: {path}")
+    try:
+        data = _yaml(path.read_text())
+    except yaml.YAMLError as e:
+        raise ConfigError(f"config file {path} is not valid YAML: {e}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path} must hold a mapping at the top, got {type(data).__name__}")
+    return data
+
+
+def merge(base: dict, override: dict) -> dict:
+    """A new dict: ``override`` merged into ``base`` (dicts recursively, other values replaced)."""
+    out = copy.deepcopy(base)
+    for k, v in override.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def load_file(path, _chain: tuple = ()) -> dict:
+    """The raw config of ``path`` with its ``_base_`` files merged underneath (not validated)."""
+    path = Path(path).resolve()
+    if path in _chain:
+        cycle = " -> ".join(str(p) for p in (*_chain, path))
+        raise ConfigError(f"_base_ cycle: {cycle}")
+    data = _read_yaml(path)
+    bases = data.pop(BASE_KEY, [])
+    if isinstance(bases, str):
+        bases = [bases]
+    if not isinstance(bases, list) or not all(isinstance(b, str) for b in bases):
+        raise ConfigError(f"{path}: {BASE_KEY} must be a path or a list of paths, got {bases!r}")
+    merged: dict = {}
+    for b in bases:
+        merged = merge(merged, load_file(path.parent / b, (*_chain, path)))
+    return merge(merged, data)
+
+
+def parse_override(text: str) -> tuple[list[str], object]:
+    """``"train.optimizer.lr=1e-4"`` -> (["train", "optimizer", "lr"], 1e-4)."""
+    key, sep, value = text.partition("=")
+    key = key.strip()
+    if not sep or not key or any(not part for part in key.split(".")):
+        raise ConfigError(f"override {text!r} is not of the form section.key=value")
+    try:
+        parsed = _yaml(value) if value.strip() else None
+    except yaml.YAMLError as e:
+        raise ConfigError(f"override {text!r}: value is not valid YAML: {e}") from None
+    return key.split("."), parsed
+
+
+def apply_overrides(cfg: dict, overrides) -> dict:
+    """A new config with each ``key=value`` of ``overrides`` set (intermediate dicts created)."""
+    out = copy.deepcopy(cfg)
+    for text in overrides:
+        path, value = parse_override(text)
+        node = out
+        for i, part in enumerate(path[:-1]):
+            nxt = node.get(part)
+            if nxt is None:
+                nxt = node[part] = {}
+            elif not isinstance(nxt, dict):
+                raise ConfigError(f"override {text!r}: {'.'.join(path[:i + 1])} is not a section")
+            node = nxt
+        node[path[-1]] = value
+    return out
+
+
+# ------------------------------------------------------------------ validation
+def data_schema(build_dataset) -> dict:
+    """Defaults of ``build_dataset``'s keyword parameters (a required one defaults to None)."""
+    schema = {}
+    for name, p in inspect.signature(build_dataset).parameters.items():
+        if p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD):
+            continue
+        schema[name] = None if p.default is inspect.Parameter.empty else p.default
+    return schema
+
+
+def _fill(defaults: dict, given: dict, path: str) -> dict:
+    """``given`` checked against ``defaults`` and merged over them; unknown keys raise."""
+    if not isinstance(given, dict):
+        raise ConfigError(f"{path} must be a mapping, got {given!r}")
+    out = copy.deepcopy(defaults)
+    for k, v in given.items():
+        full = f"{path}.{k}" if path else str(k)
+        if k not in defaults:
+            known = ", ".join(sorted(map(str, defaults))) or "(none)"
+            raise ConfigError(f"unknown config key {full!r}; known keys at {path or 'top level'}: {known}")
+        d = defaults[k]
+        if isinstance(d, dict) and d:
+            out[k] = _fill(d, v if v is not None else {}, full)
+        else:
+            if isinstance(d, (int, float)) and not isinstance(d, bool) and isinstance(v, str):
+                raise ConfigError(f"config key {full!r} must be a number (default {d!r}), got the string {v!r}")
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def validate(cfg: dict, model_defaults: dict, build_dataset) -> dict:
+    """The complete config: every section filled with its defaults; unknown keys raise ConfigError."""
+    unknown = [k for k in cfg if k not in SECTIONS]
+    if unknown:
+        raise ConfigError(f"unknown config key {unknown[0]!r}; sections are {', '.join(SECTIONS)}")
+    dschema = data_schema(build_dataset)
+    clash = [k for k in SPLIT_KEYS if k in dschema]
+    if clash:  # pragma: no cover - depends on the data package
+        raise ConfigError(f"build_dataset has parameters {clash} that clash with data.train / data.val")
+    data_in = dict(cfg.get("data") or {})
+    splits = {s: data_in.pop(s, None) or {} for s in SPLIT_KEYS}
+    data = _fill(dschema, data_in, "data")
+    sig = inspect.signature(build_dataset).parameters
+    for name, p in sig.items():
+        if p.default is inspect.Parameter.empty and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD) \
+                and name != "split" and data.get(name) is None:
+            raise ConfigError(f"data.{name} is required (a parameter of build_dataset without default)")
+    for s in SPLIT_KEYS:
+        data[s] = _fill({k: None for k in dschema}, splits[s], f"data.{s}")
+        data[s] = {k: v for k, v in data[s].items() if k in splits[s]}  # only what was given
+    return {
+        "model": _fill(model_defaults, cfg.get("model") or {}, "model"),
+        "data": data,
+        "train": _fill(TRAIN_DEFAULTS, cfg.get("train") or {}, "train"),
+        "eval": _fill(EVAL_DEFAULTS, cfg.get("eval") or {}, "eval"),
+    }
+
+
+def data_kwargs(cfg: dict, split: str) -> dict:
+    """Keyword arguments for ``build_dataset`` for one split ("train" or "val")."""
+    if split not in SPLIT_KEYS:
+        raise ValueError(f"split must be one of {SPLIT_KEYS}, got {split!r}")
+    data = cfg["data"]
+    kwargs = {k: v for k, v in data.items() if k not in SPLIT_KEYS}
+    if kwargs.get("split") is None:
+        kwargs["split"] = split
+    kwargs.update(data[split])
+    return kwargs
+
+
+def load_config(path, overrides=(), model_defaults: dict | None = None, build_dataset=None) -> dict:
+    """Load ``path`` (with its bases), apply ``overrides``, validate and fill defaults.
+
+    ``model_defaults`` / ``build_dataset`` default to ``sgetaichi.models.DEFAULTS``
+    and ``sgetaichi.data.build_dataset`` (tests pass doubles).
+    """
+    if model_defaults is None:
+        from sgetaichi.models import DEFAULTS as model_defaults
+    if build_dataset is None:
+        from sgetaichi.data import build_dataset
+    raw = apply_overrides(load_file(path), overrides)
+    try:
+        return validate(raw, model_defaults, build_dataset)
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e}") from None
+
+
+def dump(cfg: dict) -> str:
+    """YAML text of a (validated) config."""
+    return yaml.safe_dump(cfg, sort_keys=False, default_flow_style=None)

@@ -1,0 +1,328 @@
+"""The two-stage trainer of the LaGS recipe.
+
+Stage ``"single"``: per-frame pre-training; each sample is one frame, the model
+starts from an empty state, and the scene is flipped / rotated in 3D
+(:mod:`.augment`). Stage ``"multi"``: each sample is a clip of ``clip_len``
+consecutive frames; the state runs through the clip, gradients are cut between
+frames (``model.detach_state``), each frame's loss is back-propagated at once
+(memory of one frame) and the clip makes one optimiser step.
+
+Each stage has its own AdamW and one-cycle cosine schedule (warm-up then decay
+to ``min_lr_ratio``), like LaGS' separate pre-training and tracking runs. The
+model keeps its weights from one stage to the next.
+
+Exact resume: a checkpoint holds the model, EMA, optimiser, scheduler, every
+rank's RNG states and the data position (stage, iteration, epoch, the epoch's
+sample order). Sample order and augmentation draws are functions of (seed,
+epoch, index) and the DataLoader has its own generator, so nothing else feeds
+on the global RNG streams between checkpoints except the model itself.
+"""
+from __future__ import annotations
+
+import contextlib
+import math
+import random
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from sgetaichi import config as config_mod
+from . import checkpoint as ckpt_mod
+from . import distributed as dist_mod
+from .augment import SceneAugment
+from .batch import batch_size, clip_length, frame_of, to_device
+from .components import Components, class_table_for
+from .ema import ModelEMA
+from .logging import TrainLogger
+from .sampler import ResumableSampler
+from .schedule import build_optimizer, build_scheduler
+
+STAGES = ("single", "multi")
+
+
+def seed_everything(seed: int) -> None:
+    """Seed python, numpy and torch (all devices) global streams."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def autocast_context(device: torch.device, amp: str):
+    """bf16 autocast on CUDA for ``amp="auto"`` / ``"bf16"``; ``"bf16"`` also on CPU; else nothing."""
+    if amp not in ("auto", "bf16", "none"):
+        raise ValueError(f"train.amp must be 'auto', 'bf16' or 'none', got {amp!r}")
+    if amp == "none" or (amp == "auto" and device.type != "cuda"):
+        return contextlib.nullcontext()
+    return torch.autocast(device.type, dtype=torch.bfloat16)
+
+
+def grid_geometry(dataset) -> tuple[tuple[float, float, float], float]:
+    """(origin (3,) metres, voxel size metres) of the dataset's voxel grid."""
+    grid = getattr(dataset, "grid", None)
+    if grid is not None and hasattr(grid, "origin"):
+        return tuple(grid.origin), float(grid.voxel_size)
+    if isinstance(grid, dict) and "range" in grid:
+        return tuple(grid["range"][:3]), float(grid["voxel_size"])
+    rng, vs = getattr(dataset, "grid_range", None), getattr(dataset, "voxel_size", None)
+    if rng is not None and vs is not None:
+        return tuple(rng[:3]), float(vs)
+    raise ValueError(f"{type(dataset).__name__} exposes no voxel grid (grid / grid_range + voxel_size); "
+                     "the 3D augmentation needs it")
+
+
+class Trainer:
+    """Builds everything from a validated config and runs both stages.
+
+    Args:
+        cfg: a config from :func:`sgetaichi.config.load_config`.
+        work_dir: checkpoints, logs and the resolved config go here.
+        components: model / dataset / collate builders (default: the real packages).
+        ctx: the distributed context (default: single process on CPU).
+        resume: True to continue from the latest checkpoint in ``work_dir``, or a path.
+    """
+
+    def __init__(self, cfg: dict, work_dir, components: Components | None = None,
+                 ctx: dist_mod.DistContext | None = None, resume=False):
+        self.cfg = cfg
+        self.tcfg = cfg["train"]
+        self.work_dir = Path(work_dir)
+        self.comp = components or Components.default()
+        self.ctx = ctx or dist_mod.DistContext()
+        self.device = self.ctx.device
+        self.seed = int(self.tcfg["seed"])
+        self.stages = [s for s in STAGES if self.tcfg[s]["enabled"]]
+        if not self.stages:
+            raise ValueError("train.single.enabled and train.multi.enabled are both false: nothing to train")
+
+        ckpt = None
+        if resume:
+            path = ckpt_mod.latest_checkpoint(self.work_dir) if resume is True else Path(resume)
+            if path is None:
+                raise ckpt_mod.CheckpointError(
+                    f"--resume: no checkpoint in {ckpt_mod.checkpoint_dir(self.work_dir)}")
+            ckpt = ckpt_mod.load_checkpoint(path)
+            self.resumed_from = path
+            if ckpt.get("config") not in (None, cfg) and self.ctx.is_main:
+                print(f"[sgetaichi] warning: the config differs from the one saved in {path}; using the new one")
+        self._ckpt = ckpt
+
+        # Same initial weights on every rank (DDP also broadcasts rank 0's).
+        seed_everything(self.seed)
+        first_set = self._build_dataset(self.stages[0])
+        self.class_table = class_table_for(first_set, cfg["data"])
+        self._first_set = (self.stages[0], first_set)
+        self.model = self.comp.build_model(cfg["model"], self.class_table).to(self.device)
+        self.ema = (ModelEMA(self.model, self.tcfg["ema"]["decay"], self.tcfg["ema"]["warmup"])
+                    if self.tcfg["ema"]["enabled"] else None)
+        self.ddp = dist_mod.wrap_ddp(self.model, self.ctx, self.tcfg["find_unused_parameters"])
+
+        self.position = {"stage_index": 0, "iteration": 0, "global_step": 0, "done": False}
+        if ckpt is not None:
+            self.model.load_state_dict(ckpt["model"])
+            if self.ema is not None and ckpt.get("ema") is not None:
+                self.ema.load_state_dict(ckpt["ema"])
+            self.position = dict(ckpt["position"])
+            states = ckpt["rng"]
+            ckpt_mod.set_rng_state(states[self.ctx.rank % len(states)])
+        else:
+            seed_everything(self.seed + 1000 * self.ctx.rank)
+        self.logger = None
+        self.optimizer = None
+        self.scheduler = None
+
+    # ------------------------------------------------------------- building
+    def _build_dataset(self, stage: str):
+        kwargs = config_mod.data_kwargs(self.cfg, "train")
+        if "clip_len" in config_mod.data_schema(self.comp.build_dataset):
+            kwargs["clip_len"] = self.tcfg["multi"]["clip_len"] if stage == "multi" else None
+        return self.comp.build_dataset(**kwargs)
+
+    def _stage_data(self, stage: str):
+        if self._first_set is not None and self._first_set[0] == stage:
+            ds = self._first_set[1]
+            self._first_set = None
+        else:
+            ds = self._build_dataset(stage)
+        aug = self.tcfg["single"]["augment"]
+        if stage == "single" and (aug["flip_prob"] > 0 or aug["max_rotation_deg"] > 0):
+            origin, vs = grid_geometry(ds)
+            ds = SceneAugment(ds, aug["flip_prob"], aug["max_rotation_deg"], origin, vs,
+                              self.class_table.free_class, seed=self.seed)
+        sampler = ResumableSampler(len(ds), self.seed, self.ctx.rank, self.ctx.world_size)
+        bs = int(self.tcfg["batch_size"])
+        per_epoch = len(sampler.shard()) // bs
+        if per_epoch == 0:
+            raise ValueError(f"stage {stage}: {len(ds)} samples over {self.ctx.world_size} ranks "
+                             f"make no full batch of {bs}")
+        loader = DataLoader(ds, batch_size=bs, sampler=sampler, collate_fn=self.comp.collate,
+                            num_workers=int(self.tcfg["num_workers"]), drop_last=True,
+                            generator=torch.Generator().manual_seed(self.seed),
+                            pin_memory=self.device.type == "cuda")
+        scfg = self.tcfg[stage]
+        total = int(scfg["max_iters"]) if scfg["max_iters"] else int(scfg["epochs"]) * per_epoch
+        return ds, sampler, loader, per_epoch, total
+
+    def stage_lengths(self) -> dict:
+        """Iterations of each enabled stage (builds the datasets)."""
+        return {s: self._stage_data(s)[4] for s in self.stages}
+
+    # ------------------------------------------------------------ checkpoint
+    def _save(self, stage: str, it: int, epoch: int, order, global_step: int, done: bool) -> None:
+        """Checkpoint after ``it`` iterations of ``stage``; ``order`` is the running epoch's sample order."""
+        rng = dist_mod.all_gather_objects(ckpt_mod.rng_state(), self.ctx)
+        if self.ctx.is_main:
+            position = {"stage": stage, "stage_index": self.stages.index(stage), "iteration": it,
+                        "epoch": epoch, "sampler_order": list(order) if order is not None else None, "global_step": global_step,
+                        "done": done}
+            state = {"format": ckpt_mod.FORMAT, "version": ckpt_mod.VERSION,
+                     "model": self.model.state_dict(),
+                     "ema": self.ema.state_dict() if self.ema is not None else None,
+                     "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+                     "rng": rng, "position": position, "config": self.cfg}
+            ckpt_mod.atomic_save(state, ckpt_mod.checkpoint_dir(self.work_dir) / ckpt_mod.checkpoint_name(global_step))
+            ckpt_mod.prune_checkpoints(self.work_dir, int(self.tcfg["keep_checkpoints"]))
+        dist_mod.barrier(self.ctx)
+
+    def save_final(self) -> Path | None:
+        """Weights-only checkpoint ``work_dir/model_final.pth`` (model, EMA, config): small, shippable."""
+        if not self.ctx.is_main:
+            return None
+        state = {"format": ckpt_mod.FORMAT, "version": ckpt_mod.VERSION, "model": self.model.state_dict(),
+                 "ema": self.ema.state_dict() if self.ema is not None else None, "config": self.cfg,
+                 "position": dict(self.position)}
+        return ckpt_mod.atomic_save(state, self.work_dir / "model_final.pth")
+
+    # ------------------------------------------------------------------ step
+    def _step(self, batch: dict, stage: str, where: str) -> dict:
+        frames = [batch] if stage == "single" else None
+        T = 1
+        if frames is None:
+            T = clip_length(batch)
+            frames = [frame_of(batch, t, T) for t in range(T)]
+        sums: dict = {}
+        state = None
+        for t, frame in enumerate(frames):
+            sync = contextlib.nullcontext()
+            if self.ctx.enabled and t < T - 1:
+                sync = self.ddp.no_sync()
+            with sync:
+                with autocast_context(self.device, self.tcfg["amp"]):
+                    outputs, state = self.ddp(frame, state)
+                    losses, state = self.model.losses(outputs, frame, state)
+                loss = losses["loss"]
+                if not torch.isfinite(loss.detach()).all():
+                    raise FloatingPointError(
+                        f"non-finite loss at {where}, frame {t}: "
+                        + ", ".join(f"{k}={float(v):.4g}" for k, v in losses.items()))
+                (loss / T).backward()
+            state = self.model.detach_state(state)
+            for k, v in losses.items():
+                sums[k] = sums.get(k, 0.0) + float(v.detach()) / T
+        params = [p for g in self.optimizer.param_groups for p in g["params"]]
+        if self.tcfg["grad_clip"]:
+            sums["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(params, float(self.tcfg["grad_clip"])))
+        self.optimizer.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        self.scheduler.step()
+        if self.ema is not None:
+            self.ema.update(self.model)
+        return sums
+
+    # ------------------------------------------------------------------- run
+    def run(self, stop_after: int | None = None) -> list[dict]:
+        """Train the remaining stages; returns the per-step (rank-local) loss dicts of this call.
+
+        ``stop_after`` ends the call after that many optimiser steps, as if the job
+        were killed right after its last checkpoint (checkpointing is not forced).
+        """
+        history: list[dict] = []
+        if self.position.get("done"):
+            return history
+        resume_step = self.position["global_step"] if self._ckpt is not None else None
+        if self.ctx.is_main:
+            self.work_dir.mkdir(parents=True, exist_ok=True)
+            (self.work_dir / "config.yaml").write_text(config_mod.dump(self.cfg))
+        self.logger = TrainLogger(self.work_dir, self.ctx.is_main, resume_step,
+                                  self.tcfg["tensorboard"], self.tcfg["progress"])
+        try:
+            history = self._run(stop_after)
+        finally:
+            self.logger.close()
+        return history
+
+    def _run(self, stop_after):
+        history: list[dict] = []
+        offset = 0
+        bs = int(self.tcfg["batch_size"])
+        for si, stage in enumerate(self.stages):
+            ds, sampler, loader, per_epoch, total = self._stage_data(stage)
+            if si < self.position["stage_index"]:
+                offset += total
+                continue
+            lr_scale = float(self.tcfg["multi"]["lr_scale"]) if stage == "multi" else 1.0
+            self.optimizer = build_optimizer(self.model, self.tcfg["optimizer"], lr_scale)
+            self.scheduler = build_scheduler(self.optimizer, total, self.tcfg["schedule"])
+            start, order = 0, None
+            ck, self._ckpt = self._ckpt, None
+            if ck is not None and si == self.position["stage_index"]:
+                start = int(self.position["iteration"])
+                if start >= total:  # the checkpoint closed this stage: the next starts fresh
+                    offset += total
+                    continue
+                self.optimizer.load_state_dict(ck["optimizer"])
+                self.scheduler.load_state_dict(ck["scheduler"])
+                order = self.position.get("sampler_order")
+            self.logger.start_stage(stage, total, start)
+            it = start
+            while it < total:
+                epoch, pos = divmod(it, per_epoch)
+                sampler.set_epoch(epoch, start=pos * bs, order=order)
+                order = None
+                if hasattr(ds, "set_epoch"):
+                    ds.set_epoch(epoch)
+                t_last = time.perf_counter()
+                for batch in loader:
+                    batch = to_device(batch, self.device)
+                    lr = self.optimizer.param_groups[-1]["lr"]   # the rate this step uses
+                    losses = self._step(batch, stage, f"stage {stage} iteration {it} (epoch {epoch})")
+                    frames = batch_size(batch) * (clip_length(batch) if stage == "multi" else 1)
+                    now = time.perf_counter()
+                    sps = frames * self.ctx.world_size / max(now - t_last, 1e-9)
+                    t_last = now
+                    history.append(losses)
+                    it += 1
+                    gstep = offset + it
+                    self.position = {"stage_index": si, "iteration": it, "global_step": gstep, "done": False}
+                    self.logger.step(losses["loss"], lr, sps)
+                    if it % int(self.tcfg["log_interval"]) == 0 or it == total:
+                        self.logger.log(gstep, stage, epoch, it, lr, sps, dist_mod.mean_scalars(losses, self.ctx))
+                    last = it == total
+                    if last or it % int(self.tcfg["checkpoint_interval"]) == 0:
+                        mid_epoch = it % per_epoch != 0
+                        self._save(stage, it, it // per_epoch, sampler.order if mid_epoch else None, gstep,
+                                   last and si == len(self.stages) - 1)
+                    if stop_after is not None and len(history) >= stop_after:
+                        return history
+                    if last:
+                        break
+            offset += total
+        self.position["done"] = True
+        self.logger.close_bar()
+        self.save_final()
+        if self.tcfg["eval_at_end"]:
+            from .evaluate import evaluate_config
+
+            results = evaluate_config(self.cfg, self.eval_model(), self.comp, self.ctx, self.class_table)
+            if self.ctx.is_main:
+                import json
+
+                (self.work_dir / "results.json").write_text(json.dumps(results, indent=2, default=str))
+                self.logger.log_eval(self.position["global_step"], results)
+        return history
+
+    def eval_model(self) -> torch.nn.Module:
+        """The weights to evaluate: the EMA copy when there is one."""
+        return self.ema.module if self.ema is not None else self.model

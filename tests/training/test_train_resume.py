@@ -1,0 +1,55 @@
+"""train -> checkpoint -> resume continues exactly like an uninterrupted run."""
+import csv
+
+import pytest
+import torch
+
+from sgetaichi.training import Trainer
+from sgetaichi.training import checkpoint as ck
+
+import training_double as d
+
+CFG = dict(batch_size=2, single={"epochs": 2}, multi={"epochs": 1, "clip_len": 2}, checkpoint_interval=4,
+           keep_checkpoints=0, ema={"enabled": True, "decay": 0.9})
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    cfg = d.base_config(**CFG)
+    t = Trainer(cfg, tmp_path_factory.mktemp("full"), d.COMPONENTS)
+    history = t.run()
+    return cfg, [h["loss"] for h in history], t
+
+
+@pytest.mark.parametrize("killed_after, resumed_from", [(9, 8), (13, 12)])
+def test_resume_gives_the_same_next_losses(uninterrupted, tmp_path, killed_after, resumed_from):
+    cfg, full, ref = uninterrupted
+    assert len(full) == 12 + 4          # 2 epochs x 6 batches of single frames, 9 clips // 2
+    assert len(set(full)) == len(full)  # the losses move: equality below is not trivial
+    first = Trainer(cfg, tmp_path, d.COMPONENTS).run(stop_after=killed_after)
+    assert [h["loss"] for h in first] == full[:killed_after]
+    assert ck.latest_checkpoint(tmp_path).name == ck.checkpoint_name(resumed_from)
+    # Scramble the global RNG streams: resume must restore them, not rely on them.
+    torch.manual_seed(12345)
+    resumed = Trainer(cfg, tmp_path, d.COMPONENTS, resume=True)
+    rest = [h["loss"] for h in resumed.run()]
+    assert rest == full[resumed_from:]
+    for (name, a), b in zip(ref.model.state_dict().items(), resumed.model.state_dict().values()):
+        assert torch.equal(a, b), name
+    for a, b in zip(ref.ema.module.state_dict().values(), resumed.ema.module.state_dict().values()):
+        assert torch.equal(a, b)
+    with open(tmp_path / "log.csv") as f:
+        steps = [int(r["global_step"]) for r in csv.DictReader(f)]
+    assert steps == list(range(1, len(full) + 1))   # no duplicated rows after the resume
+
+
+def test_resume_without_checkpoint_is_a_clear_error(tmp_path):
+    with pytest.raises(ck.CheckpointError, match="no checkpoint in"):
+        Trainer(d.base_config(), tmp_path, d.COMPONENTS, resume=True)
+
+
+def test_finished_run_resumes_to_nothing(uninterrupted, tmp_path):
+    cfg, full, _ = uninterrupted
+    Trainer(cfg, tmp_path, d.COMPONENTS).run()
+    assert Trainer(cfg, tmp_path, d.COMPONENTS, resume=True).run() == []
+    assert (tmp_path / "model_final.pth").is_file()
