@@ -14,5 +14,7 @@ from ._runtime import BackendUnavailableError, current_arch, init
 from .field import GaussianField
 from .cameras import Cameras
 from .grid import VoxelGrid
+from . import state
+from .state import GaussianState
 
-__all__ = ["init", "current_arch", "BackendUnavailableError", "VoxelGrid", "GaussianField", "Cameras"]
+__all__ = ["init", "current_arch", "BackendUnavailableError", "VoxelGrid", "GaussianField", "Cameras", "state", "GaussianState"]

@@ -1,0 +1,473 @@
+"""engine.state: propagation, FoV, confidence, survivor selection, new-slot sampling, GaussianState."""
+import itertools
+import math
+
+import pytest
+import torch
+from scipy.stats import chi2
+
+import engine
+from engine import Cameras, GaussianState, VoxelGrid
+from engine.state import (NO_CLASS, StateConfig, confidence_step, dynamic_decay, eligible, in_fov, observation,
+                          propagate, ranks, sample_new, select_survivors, update_confidence)
+from tests.conftest import requires_cuda
+
+F64 = torch.float64
+
+
+def rig(n, dtype=F64, device="cpu", width=80, height=32):
+    """n cameras at the ego origin looking outwards around the z axis (OpenCV axes)."""
+    intr = torch.tensor([[40.0, 0, 40], [0, 40, 16], [0, 0, 1]], dtype=dtype).repeat(n, 1, 1)
+    w2c = []
+    for c in range(n):
+        a = 2 * math.pi * c / n
+        t = torch.eye(4, dtype=dtype)
+        t[:3, :3] = torch.tensor([[math.sin(a), -math.cos(a), 0], [0, 0, -1], [math.cos(a), math.sin(a), 0]], dtype=dtype)
+        w2c.append(t)
+    return Cameras(intr.to(device), torch.stack(w2c).to(device), width, height)
+
+
+def yaw_motion(yaw, tx, ty):
+    t = torch.eye(4, dtype=F64)
+    t[:2, :2] = torch.tensor([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]], dtype=F64)
+    t[0, 3], t[1, 3] = tx, ty
+    return t
+
+
+def gen_on(device, seed):
+    return torch.Generator(device=device).manual_seed(seed)
+
+
+# ---------------------------------------------------------------- propagate / in_fov
+
+def test_propagate_is_rigid_transform_and_differentiable():
+    g = torch.Generator().manual_seed(0)
+    p = torch.randn(7, 3, dtype=F64, generator=g)
+    t = yaw_motion(0.3, 1.5, -2.0)
+    t[2, 3] = 0.25
+    new, disp = propagate(p, t)
+    want = (t @ torch.cat([p, torch.ones(7, 1, dtype=F64)], 1).T).T[:, :3]
+    assert torch.allclose(new, want, atol=1e-14) and torch.allclose(disp, want - p, atol=1e-14)
+    # distances are preserved by a rigid motion
+    assert torch.allclose(torch.cdist(new, new), torch.cdist(p, p), atol=1e-12)
+    pr = p.clone().requires_grad_()
+    assert torch.autograd.gradcheck(lambda x: propagate(x, t), (pr,))
+
+
+def test_in_fov_hand_made_boundaries():
+    # camera 0 at the origin looking along +z of the world; camera 1 looking along -z
+    intr = torch.tensor([[10.0, 0, 5], [0, 10, 5], [0, 0, 1]], dtype=F64).repeat(2, 1, 1)
+    flip = torch.diag(torch.tensor([1.0, -1, -1, 1], dtype=F64))
+    cams = Cameras(intr, torch.stack([torch.eye(4, dtype=F64), flip]), 10, 10)
+    pts = torch.tensor([
+        [0.0, 0, 1],      # centre of camera 0
+        [-0.5, 0, 1],     # u = 0 exactly: inside (0 <= u)
+        [0.5, 0, 1],      # u = W exactly: outside (u < W)
+        [0, -0.5, 1],     # v = 0: inside
+        [0, 0.5, 1],      # v = H: outside
+        [0, 0, -1],       # behind camera 0, centre of camera 1
+        [0.6, 0, -1],     # behind camera 0, off camera 1's image (u = 11)
+        [0, 0, 0],        # z = 0 in both: outside
+    ], dtype=F64)
+    want = [True, True, False, True, False, True, False, False]
+    for backend in ("taichi", "torch"):
+        assert in_fov(pts, cams, backend=backend).tolist() == want
+    none = Cameras(torch.zeros(0, 3, 3, dtype=F64), torch.zeros(0, 4, 4, dtype=F64), 10, 10)
+    assert not in_fov(pts, none).any() and not in_fov(pts, none, backend="torch").any()
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_in_fov_taichi_equals_torch(device, dtype):
+    g = gen_on(device, 1)
+    pts = (torch.rand(3000, 3, dtype=dtype, generator=g, device=device) - 0.5) * torch.tensor([60.0, 60, 8], dtype=dtype, device=device)
+    cams = rig(5, dtype, device)
+    a, b = in_fov(pts, cams), in_fov(pts, cams, backend="torch")
+    assert 0 < int(b.sum()) < 3000
+    assert torch.equal(a, b)
+
+
+# ---------------------------------------------------------------- confidence
+
+def test_observation_formula():
+    opac = torch.tensor([0.5, 0.5, 1.0], dtype=F64)
+    means = torch.tensor([[3.0, 4, 0], [3.0, 4, 0], [0, 0, 0]], dtype=F64)
+    o = observation(opac, means, torch.tensor([True, False, True]), lam_dist=20.0)
+    assert torch.allclose(o, torch.tensor([0.5 / 1.25, 0.0, 1.0], dtype=F64), atol=1e-15)
+
+
+@pytest.mark.parametrize("lam, o", [(0.8, 0.3), (0.5, 1.0), (1.0, 0.05), (0.2, 0.0)])
+def test_confidence_recursion_closed_form(lam, o):
+    rho = torch.zeros(3, dtype=F64)
+    obs = torch.full((3,), o, dtype=F64)
+    for t in range(1, 31):
+        rho = update_confidence(rho, obs, lam)
+        assert torch.allclose(rho, torch.full((3,), 1 - (1 - lam * o) ** t, dtype=F64), atol=1e-13, rtol=0)
+
+
+def test_dynamic_decay_only_dynamic_classes():
+    rho = torch.tensor([0.5, 0.5, 0.5, 0.5], dtype=F64)
+    out = dynamic_decay(rho, torch.tensor([0, 2, 4, NO_CLASS]), [2, 4], lam_dyn=0.9)
+    assert out.tolist() == pytest.approx([0.5, 0.45, 0.45, 0.5])
+    assert torch.equal(dynamic_decay(rho, torch.tensor([0, 2, 4, 1]), [], 0.9), rho)
+
+
+def test_eligible_thresholds_and_region_box():
+    rho = torch.tensor([0.02, 0.001, 0.001, 0.5, 0.5, 0.5], dtype=F64)
+    opac = torch.tensor([0.0, 0.5, 0.001, 0.5, 0.5, 0.5], dtype=F64)
+    pos = torch.tensor([[0, 0, 0], [0, 0, 0], [0, 0, 0], [-1, -1, -1], [1, 0, 0], [0.999, 0.999, 0.999]], dtype=F64)
+    region = [-1, -1, -1, 1, 1, 1]  # lo <= p < hi
+    assert eligible(rho, opac, pos, region, 0.01, 0.01).tolist() == [True, True, False, True, False, True]
+    assert eligible(rho, opac, pos, None, 0.01, 0.01).tolist() == [True, True, False, True, True, True]
+    assert eligible(rho, opac, pos, torch.tensor([[-1.0, -1, -1], [1, 1, 1]]), 0.6, 0.6).tolist() == [False] * 6
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_confidence_step_taichi_equals_torch(device, dtype):
+    g = gen_on(device, 2)
+    k = 2000
+    means = (torch.rand(k, 3, dtype=dtype, generator=g, device=device) - 0.5) * torch.tensor([90.0, 90, 8], dtype=dtype, device=device)
+    rho = torch.rand(k, dtype=dtype, generator=g, device=device) * 0.05
+    opac = torch.rand(k, dtype=dtype, generator=g, device=device) * 0.05
+    classes = torch.randint(-1, 17, (k,), generator=g, device=device)
+    kw = dict(cameras=rig(6, dtype, device), dynamic_classes=[2, 3, 4, 10], region=VoxelGrid.occ3d(),
+              lam=0.7, lam_dist=15.0, lam_dyn=0.85, tau_rho=0.02, tau_alpha=0.03)
+    a = confidence_step(rho, opac, means, classes, **kw)
+    b = confidence_step(rho, opac, means, classes, backend="torch", **kw)
+    tol = 1e-12 if dtype == torch.float64 else 1e-6
+    assert torch.allclose(a[0], b[0], atol=tol, rtol=0) and torch.allclose(a[1], b[1], atol=tol, rtol=0)
+    assert torch.equal(a[2], b[2]) and torch.equal(a[3], b[3])
+    assert 0 < int(a[3].sum()) < k and 0 < int(a[2].sum()) < k
+
+
+# ---------------------------------------------------------------- selection
+
+def test_ranks_are_stable():
+    assert ranks(torch.tensor([0.3, 0.1, 0.3, 0.2])).tolist() == [3, 1, 4, 2]
+    assert ranks(torch.tensor([1.0, 1.0, 1.0])).tolist() == [1, 2, 3]
+
+
+@pytest.mark.parametrize("backend", ["taichi", "torch"])
+def test_topk_keeps_largest_hybrid_ranks_ties_by_index(backend, gen):
+    rho = torch.tensor([0.1, 0.2, 0.3, 0.4, 0.0], dtype=F64)
+    opac = torch.tensor([0.4, 0.3, 0.2, 0.1, 0.0], dtype=F64)  # slot 4 is not eligible
+    pos = torch.zeros(5, 3, dtype=F64)
+    # ranks among the 4 eligible: rho 1 2 3 4, alpha 4 3 2 1 -> hybrid 4 3 3 4
+    keep = select_survivors(rho, opac, pos, None, 3, "topk", gen, backend=backend)
+    assert keep.tolist() == [0, 1, 3]
+    assert select_survivors(rho, opac, pos, None, 2, "topk", gen, backend=backend).tolist() == [0, 3]
+    # at most budget eligible: all of them, in ascending order, whatever the policy
+    for policy in ("multinomial", "topk", "opacity"):
+        assert select_survivors(rho, opac, pos, None, 4, policy, gen, backend=backend).tolist() == [0, 1, 2, 3]
+        assert select_survivors(rho, opac, pos, None, 0, policy, gen, backend=backend).tolist() == []
+    # region and thresholds apply before the budget
+    pos[0] = torch.tensor([5.0, 0, 0])
+    assert select_survivors(rho, opac, pos, [-1, -1, -1, 1, 1, 1], 9, "topk", gen, backend=backend).tolist() == [1, 2, 3]
+    assert select_survivors(rho, opac, pos, None, 9, "topk", gen, tau_rho=0.35, tau_alpha=0.35,
+                            backend=backend).tolist() == [0, 3]
+
+
+def _exact_subset_probs(weights, n):
+    """Law of the set drawn by sequential sampling without replacement, probability ∝ weights."""
+    probs = {}
+    for seq in itertools.permutations(range(len(weights)), n):
+        p, rest = 1.0, float(sum(weights))
+        for i in seq:
+            if rest <= 0:
+                p = 0.0
+                break
+            p *= weights[i] / rest
+            rest -= weights[i]
+        key = tuple(sorted(seq))
+        probs[key] = probs.get(key, 0.0) + p
+    return probs
+
+
+def _chi2_stat(counts, probs, draws):
+    return sum((counts.get(s, 0) - draws * p) ** 2 / (draws * p) for s, p in probs.items() if p > 0)
+
+
+def _subset_counts(draw_fn, draws):
+    counts = {}
+    for _ in range(draws):
+        key = tuple(sorted(draw_fn()))
+        counts[key] = counts.get(key, 0) + 1
+    return counts
+
+
+@pytest.mark.parametrize("policy, backend", [("multinomial", "taichi"), ("opacity", "torch"), ("score", "taichi")])
+def test_survivor_frequencies_match_sequential_sampling(policy, backend):
+    # six slots, slot 2 ineligible; ranks among the five eligible (slots 0 1 3 4 5):
+    rho = torch.tensor([0.1, 0.2, 0.0, 0.5, 0.4, 0.3], dtype=F64)      # ranks 1 2 5 4 3
+    opac = torch.tensor([0.5, 0.1, 0.0, 0.2, 0.3, 0.4], dtype=F64)     # ranks 5 1 2 3 4
+    score = torch.tensor([3.0, 1.0, 9.0, 2.0, 5.0, 4.0], dtype=F64)    # ranks 3 1 2 5 4
+    slots = [0, 1, 3, 4, 5]
+    weights = {"multinomial": [5, 2, 5, 4, 4], "opacity": [5, 1, 2, 3, 4], "score": [3, 1, 2, 5, 4]}[policy]
+    probs = {tuple(slots[i] for i in s): p for s, p in _exact_subset_probs(weights, 2).items()}
+    assert sum(probs.values()) == pytest.approx(1.0)
+    g, draws = torch.Generator().manual_seed(11), 3000
+    counts = _subset_counts(lambda: select_survivors(rho, opac, torch.zeros(6, 3, dtype=F64), None, 2, policy, g,
+                                                     score=score, backend=backend).tolist(), draws)
+    assert all(2 not in s for s in counts)
+    limit = chi2.ppf(1 - 1e-4, len(probs) - 1)
+    assert _chi2_stat(counts, probs, draws) < limit
+    # the test has power: the same counts are far from uniform selection
+    uniform = {s: 1 / len(probs) for s in probs}
+    assert _chi2_stat(counts, uniform, draws) > limit
+
+
+def test_select_same_seed_same_result_and_backends_agree(device):
+    g = gen_on(device, 3)
+    k = 3000
+    rho, opac = torch.rand(k, dtype=F64, generator=g, device=device), torch.rand(k, dtype=F64, generator=g, device=device)
+    pos = torch.randn(k, 3, dtype=F64, generator=g, device=device) * 30
+    out = {}
+    for backend in ("taichi", "torch"):
+        for policy in ("multinomial", "opacity", "score", "topk"):
+            for seed in (5, 5, 6):
+                out[backend, policy, seed] = select_survivors(rho, opac, pos, [-70, -70, -70, 70, 70, 70], 1000, policy,
+                                                              gen_on(device, seed), score=rho * opac, backend=backend)
+    for policy in ("multinomial", "opacity", "score", "topk"):
+        a = out["taichi", policy, 5]
+        assert a.shape == (1000,) and torch.equal(a, torch.unique(a))
+        assert torch.equal(a, out["torch", policy, 5])
+        assert torch.equal(out["taichi", policy, 6], out["torch", policy, 6])
+        assert torch.equal(a, out["taichi", policy, 6]) == (policy == "topk")
+
+
+# ---------------------------------------------------------------- sample_new
+
+def _sample_counts(priority, n, density=None, beta=0.0, backend="taichi", draws=3000, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return _subset_counts(lambda: sample_new(priority, n, g, density, beta, backend).tolist(), draws)
+
+
+@pytest.mark.parametrize("backend", ["taichi", "torch"])
+def test_sample_new_frequencies_match_sequential_sampling(backend):
+    prio = torch.tensor([[[0.0, 1.0, 2.0], [3.0, 4.0, 0.5]]], dtype=F64)  # (1, 2, 3)
+    probs = _exact_subset_probs(prio.flatten().tolist(), 2)
+    counts = _sample_counts(prio, 2, backend=backend)
+    assert all(0 not in s for s in counts)  # zero weight never drawn while positives remain
+    limit = chi2.ppf(1 - 1e-4, sum(p > 0 for p in probs.values()) - 1)
+    assert _chi2_stat(counts, probs, 3000) < limit
+    assert _chi2_stat(counts, _exact_subset_probs([1.0] * 6, 2), 3000) > limit
+    # with a density volume the weight is priority * exp(-beta * density)
+    dens = torch.tensor([[[0.0, 2.0, 0.0], [1.0, 3.0, 0.0]]], dtype=F64)
+    w = (prio * torch.exp(-0.7 * dens)).flatten().tolist()
+    counts = _sample_counts(prio, 2, dens, 0.7, backend=backend, seed=1)
+    assert _chi2_stat(counts, _exact_subset_probs(w, 2), 3000) < limit
+
+
+def test_sample_new_concentrated_weights_rebuild_path():
+    # two heavy voxels take almost all the draws, so the sampler must rebuild its CDF to find the light ones
+    w = [1000.0, 1.0, 1000.0, 1.0, 2.0, 1.0]
+    prio = torch.tensor(w, dtype=F64).reshape(1, 1, 6)
+    probs = _exact_subset_probs(w, 4)
+    counts = _sample_counts(prio, 4, draws=2000, seed=3)
+    tv = 0.5 * sum(abs(counts.get(s, 0) / 2000 - p) for s, p in probs.items())
+    assert tv < 0.04
+    wrong = _exact_subset_probs([1.0] * 6, 4)
+    assert 0.5 * sum(abs(counts.get(s, 0) / 2000 - p) for s, p in wrong.items()) > 0.2
+
+
+@pytest.mark.parametrize("backend", ["taichi", "torch"])
+def test_sample_new_fewer_positive_than_n_is_uniform_rest(backend):
+    prio = torch.zeros(1, 2, 3, dtype=F64)
+    prio[0, 1, 1] = 0.3  # flat index 4 is the only positive voxel
+    counts = _sample_counts(prio, 3, backend=backend, draws=2000)
+    assert all(4 in s for s in counts)
+    rest = {tuple(sorted(c + (4,))): 1 / 10 for c in itertools.combinations([0, 1, 2, 3, 5], 2)}
+    assert _chi2_stat(counts, rest, 2000) < chi2.ppf(1 - 1e-4, 9)
+    # all-zero priority: a uniform draw; n = grid size: a permutation
+    out = sample_new(torch.zeros(2, 2, 2, dtype=F64), 8, torch.Generator().manual_seed(0), backend=backend)
+    assert sorted(out.tolist()) == list(range(8))
+    assert sample_new(prio, 0, torch.Generator(), backend=backend).shape == (0,)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_sample_new_taichi_equals_torch_and_reproducible(device, dtype):
+    g = gen_on(device, 4)
+    prio = torch.rand(20, 20, 8, dtype=dtype, generator=g, device=device) ** 4
+    prio[prio < 0.05] = 0  # about 40 % zeros
+    dens = torch.rand(20, 20, 8, dtype=dtype, generator=g, device=device)
+    for kw in (dict(), dict(density=dens, beta=1.5)):
+        a = sample_new(prio, 700, gen_on(device, 9), **kw)
+        assert torch.equal(a, sample_new(prio, 700, gen_on(device, 9), backend="torch", **kw))
+        assert torch.equal(a, sample_new(prio, 700, gen_on(device, 9), **kw))
+        assert not torch.equal(a, sample_new(prio, 700, gen_on(device, 10), **kw))
+        assert a.unique().numel() == 700 and int(a.min()) >= 0 and int(a.max()) < prio.numel()
+    # more than the positive voxels: every positive one is in, nothing repeats
+    npos = int((prio > 0).sum())
+    b = sample_new(prio, npos + 50, gen_on(device, 9))
+    assert torch.equal(b, sample_new(prio, npos + 50, gen_on(device, 9), backend="torch"))
+    assert b.unique().numel() == npos + 50 and bool((prio.flatten()[b[:npos]] > 0).all())
+
+
+# ---------------------------------------------------------------- GaussianState
+
+GRID = VoxelGrid((-4.0, -4.0, -1.0), 0.5, (16, 16, 4))
+
+
+def _run_refreshes(steps, backend, seed, cfg, device="cpu", check=True):
+    g = gen_on(device, seed)
+    cams = rig(3, torch.float32, device)
+    prio = torch.rand(GRID.shape, generator=g, device=device)
+    state, info = GaussianState.fresh(prio, GRID, g, cfg, backend=backend)
+    k = cfg.num_slots
+    assert info.new_voxels.shape == (k,) and info.keep_idx.numel() == 0
+    for step in range(steps):
+        prio = torch.rand(GRID.shape, generator=g, device=device) * (torch.rand(GRID.shape, generator=g, device=device) > 0.3)
+        state = state.with_decoded(state.ref_positions + 0.3 * torch.randn(k, 3, generator=g, device=device),
+                                   torch.rand(k, generator=g, device=device) ** 2,
+                                   torch.randint(-1, 17, (k,), generator=g, device=device))
+        motion = yaw_motion(0.2 * (float(torch.rand(1, generator=g, device=device)) - 0.5),
+                            float(torch.rand(1, generator=g, device=device)), 0.1)
+        new, info = state.refresh(motion, cams, prio, g, dynamic_classes=[2, 3, 4], backend=backend)
+        if check:
+            _check_refresh(state, new, info, motion, cams, cfg)
+        state = new
+    return state
+
+
+def _check_refresh(old, new, info, motion, cams, cfg):
+    k, keep, vox = cfg.num_slots, info.keep_idx, info.new_voxels
+    s, m = keep.shape[0], vox.shape[0]
+    assert len(new) == k and s + m == k and m >= cfg.num_new
+    for name in GaussianState._SLOTS:
+        t = getattr(new, name)
+        assert t.shape[0] == k
+        assert not t.is_floating_point() or bool(torch.isfinite(t).all()), name
+    assert torch.equal(keep, torch.unique(keep)) and vox.unique().numel() == m
+    # survivors keep id, confidence (updated and decayed this frame) and grow one frame older
+    means, _ = propagate(old.means, motion)
+    rho, _, fov, elig = confidence_step(old.rho, old.opacities, means, old.classes, cams, [2, 3, 4], GRID,
+                                        cfg.lam, cfg.lam_dist, cfg.lam_dyn, cfg.tau_rho, cfg.tau_alpha, backend="torch")
+    assert bool(elig[keep].all()) and torch.equal(fov, info.fov)
+    assert torch.equal(new.slot_id[:s], old.slot_id[keep]) and torch.equal(new.age[:s], old.age[keep] + 1)
+    assert torch.allclose(new.rho[:s], rho[keep], atol=1e-6, rtol=0)
+    assert torch.allclose(new.ref_positions[:s], propagate(old.ref_positions, motion)[0][keep], atol=1e-5)
+    assert torch.allclose(info.displacement, propagate(old.ref_positions, motion)[1], atol=1e-5)
+    # new slots: rho 0, age 0, fresh ids, at the centres of their voxels
+    assert bool((new.rho[s:] == 0).all()) and bool((new.age[s:] == 0).all())
+    assert bool((new.classes[s:] == NO_CLASS).all()) and bool((new.opacities[s:] == 0).all())
+    assert torch.equal(new.slot_id[s:], torch.arange(old.next_id, old.next_id + m, device=keep.device))
+    x, y, z = GRID.shape
+    idx = torch.stack([vox // (y * z), (vox // z) % y, vox % z], -1)
+    assert torch.allclose(new.ref_positions[s:], GRID.index_to_world(idx), atol=1e-6)
+    assert torch.equal(new.means[s:], new.ref_positions[s:])
+    assert new.slot_id.unique().numel() == k and new.next_id == old.next_id + m
+
+
+def test_refresh_invariants_over_many_steps(device):
+    cfg = StateConfig(num_slots=48, num_new=12, tau_rho=0.05, tau_alpha=0.05)
+    state = _run_refreshes(200, "taichi", 21, cfg, device)
+    assert int(state.age.max()) > 3  # some slots do survive many frames
+
+
+def test_refresh_backends_agree_and_seed_reproduces(device):
+    cfg = StateConfig(num_slots=40, num_new=10, policy="topk")
+    for cfg in (StateConfig(num_slots=40, num_new=10), StateConfig(num_slots=40, num_new=10, policy="topk")):
+        a = _run_refreshes(12, "taichi", 5, cfg, device, check=False)
+        b = _run_refreshes(12, "torch", 5, cfg, device, check=False)
+        c = _run_refreshes(12, "taichi", 5, cfg, device, check=False)
+        for name in GaussianState._SLOTS:
+            assert torch.allclose(getattr(a, name).double(), getattr(b, name).double(), atol=1e-5), name
+            assert torch.equal(getattr(a, name), getattr(c, name)), name
+    d = _run_refreshes(12, "taichi", 6, cfg, device, check=False)
+    assert not torch.equal(a.slot_id, d.slot_id)
+
+
+def test_refresh_gather_indexes_model_features():
+    cfg = StateConfig(num_slots=20, num_new=5)
+    g = torch.Generator().manual_seed(0)
+    prio = torch.rand(GRID.shape, generator=g)
+    state, info = GaussianState.fresh(prio, GRID, g, cfg)
+    feats = torch.randn(20, 4, requires_grad=True)
+    state = state.with_decoded(state.ref_positions, torch.full((20,), 0.5), torch.zeros(20, dtype=torch.int64))
+    new, info = state.refresh(torch.eye(4, dtype=F64), rig(3, torch.float32), prio, g)
+    fresh = torch.zeros(info.new_voxels.shape[0], 4)
+    out = info.gather(feats, fresh)
+    assert out.shape == (20, 4) and torch.equal(out[: info.keep_idx.numel()], feats[info.keep_idx])
+    out.sum().backward()
+    assert feats.grad[info.keep_idx].eq(1).all() and int(feats.grad.sum()) == 4 * info.keep_idx.numel()
+    with pytest.raises(ValueError, match="new"):
+        info.gather(feats, torch.zeros(info.new_voxels.shape[0] + 1, 4))
+
+
+# ---------------------------------------------------------------- bad input
+
+def _bad_cases():
+    p, r = torch.zeros(4, 3, dtype=F64), torch.full((4,), 0.5, dtype=F64)
+    g = torch.Generator()
+    nan_motion = torch.eye(4, dtype=F64)
+    nan_motion[0, 3] = float("nan")
+    cams = rig(2)
+    prio = torch.ones(2, 2, 2, dtype=F64)
+    neg = prio.clone()
+    neg[0, 0, 0] = -1
+    nanp = prio.clone()
+    nanp[1, 1, 1] = float("nan")
+    state, _ = GaussianState.fresh(torch.ones(GRID.shape), GRID, torch.Generator(), StateConfig(8, 2))
+    return [
+        (lambda: propagate(torch.zeros(4, 2), torch.eye(4)), "positions"),
+        (lambda: propagate(p, nan_motion), "ego_motion"),
+        (lambda: propagate(p, torch.ones(4, 4, dtype=F64)), "ego_motion"),
+        (lambda: in_fov(p, "cams"), "cameras"),
+        (lambda: in_fov(p, cams, backend="cuda"), "backend"),
+        (lambda: update_confidence(r, r, lam=1.5), "lam"),
+        (lambda: observation(r, p, torch.ones(4, dtype=torch.bool), lam_dist=0), "lam_dist"),
+        (lambda: dynamic_decay(r, torch.zeros(4), [1]), "classes"),
+        (lambda: confidence_step(r * 3, r, p, torch.zeros(4, dtype=torch.int64), cams), "rho"),
+        (lambda: select_survivors(r, r, p, None, 2, "best", g), "policy"),
+        (lambda: select_survivors(r, r, p, None, 2, "score", g), "score"),
+        (lambda: select_survivors(r, r, p, None, -1, "topk", g), "budget"),
+        (lambda: select_survivors(r, r, p, None, 2, "topk", 3), "generator"),
+        (lambda: select_survivors(r, r, p, [0, 0, 0, 1, -1, 1], 2, "topk", g), "region"),
+        (lambda: select_survivors(r, r[:3], p, None, 2, "topk", g), "opacities"),
+        (lambda: sample_new(prio, 9, g), "n"),
+        (lambda: sample_new(neg, 2, g), "priority"),
+        (lambda: sample_new(nanp, 2, g, backend="torch"), "priority"),
+        (lambda: sample_new(nanp, 2, g), "priority"),
+        (lambda: sample_new(prio, 2, g, density=torch.ones(2, 2, dtype=F64)), "density"),
+        (lambda: sample_new(prio, 2, g, beta=float("inf")), "beta"),
+        (lambda: sample_new(prio[0], 2, g), "priority"),
+        (lambda: StateConfig(num_slots=4, num_new=5), "num_new"),
+        (lambda: StateConfig(policy="random"), "policy"),
+        (lambda: state.refresh(torch.eye(4), cams.to(torch.float32), torch.ones(3, 3, 3), g), "priority"),
+        (lambda: state.with_decoded(state.means, state.opacities + 2, state.classes), "opacities"),
+    ]
+
+
+@pytest.mark.parametrize("case", range(len(_bad_cases())))
+def test_bad_input_names_the_argument(case):
+    fn, name = _bad_cases()[case]
+    with pytest.raises((ValueError, TypeError, engine.BackendUnavailableError), match=name):
+        fn()
+
+
+# ---------------------------------------------------------------- CUDA
+
+@requires_cuda
+def test_cuda_torch_backend_matches_cpu():
+    g = torch.Generator().manual_seed(0)
+    k = 500
+    means = (torch.rand(k, 3, dtype=F64, generator=g) - 0.5) * 60
+    rho, opac = torch.rand(k, dtype=F64, generator=g), torch.rand(k, dtype=F64, generator=g)
+    classes = torch.randint(-1, 17, (k,), generator=g)
+    cpu = confidence_step(rho, opac, means, classes, rig(4), [2, 3], backend="torch")
+    gpu = confidence_step(rho.cuda(), opac.cuda(), means.cuda(), classes.cuda(), rig(4, device="cuda"), [2, 3], backend="torch")
+    for a, b in zip(cpu, gpu):
+        assert torch.allclose(a.double(), b.cpu().double(), atol=1e-12)
+    motion = yaw_motion(0.1, 1.0, 2.0)
+    assert torch.allclose(propagate(means, motion)[0], propagate(means.cuda(), motion)[0].cpu(), atol=1e-12)
+
+
+@requires_cuda
+def test_cuda_sampling_reproducible_on_device():
+    prio = torch.rand(16, 16, 4, device="cuda", dtype=F64)
+    a = sample_new(prio, 100, gen_on("cuda", 1), backend="torch")
+    assert torch.equal(a, sample_new(prio, 100, gen_on("cuda", 1), backend="torch")) and a.unique().numel() == 100
+    r = torch.rand(300, device="cuda", dtype=F64)
+    s = select_survivors(r, r.flip(0), torch.zeros(300, 3, device="cuda", dtype=F64), None, 100, "multinomial",
+                         gen_on("cuda", 2), backend="torch")
+    assert torch.equal(s, select_survivors(r, r.flip(0), torch.zeros(300, 3, device="cuda", dtype=F64), None, 100,
+                                           "multinomial", gen_on("cuda", 2), backend="torch"))
