@@ -66,6 +66,7 @@ class FrameDataset(Dataset):
             raise ValueError(f"image_size must be (H, W), got {image_size!r}")
         self.lidar_depth, self.min_depth, self.max_depth = lidar_depth, float(min_depth), max_depth
         self.table = reader.table
+        self.grid = dict(reader.grid)    # {"range": [x0, y0, z0, x1, y1, z1] m, "voxel_size": m, "shape": [X, Y, Z]}
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -143,7 +144,7 @@ class ClipDataset(Dataset):
             self.starts.extend(idx[s] for s in range(0, len(idx) - clip_len + 1, stride))
         if not self.starts:
             raise DatasetError(f"no scene has {clip_len} frames (scenes: {len(frames.scenes())}); lower clip_len")
-        self.table = frames.table
+        self.table, self.grid = frames.table, frames.grid
 
     def __len__(self) -> int:
         return len(self.starts)

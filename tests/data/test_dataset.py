@@ -35,6 +35,7 @@ def frames(nus_root):
 
 def test_frame_item_contract(frames, scenes):
     assert len(frames) == 7
+    assert frames.grid["shape"] == [20, 20, 8] and frames.grid["voxel_size"] == 0.8
     it = frames[3]
     assert tuple(it) == FRAME_KEYS
     assert it["images"].shape == (6, 3, 24, 40) and it["images"].dtype == torch.float32
@@ -131,7 +132,7 @@ def test_lidar_depth_in_item_projects_voxel_centres(frames, scenes):
 
 def test_clips_and_collate(frames):
     clips = ClipDataset(frames, clip_len=3)
-    assert len(clips) == 3 and clips.skipped_scenes == ["scene-0004"]
+    assert len(clips) == 3 and clips.skipped_scenes == ["scene-0004"] and clips.grid == frames.grid
     c = clips[1]
     assert c["images"].shape == (3, 6, 3, 24, 40) and c["semantics"].shape == (3, 20, 20, 8)
     assert c["frame_index"].tolist() == [1, 2, 3] and c["scene"] == "scene-0001"
