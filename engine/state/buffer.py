@@ -219,7 +219,7 @@ class GaussianState:
             means, _ = propagate(self.means, ego_motion)
             rho, _, fov, elig = confidence_step(
                 self.rho, self.opacities, means, self.classes, cameras, dynamic_classes,
-                self.grid if region == "grid" else region, cfg.lam, cfg.lam_dist, cfg.lam_dyn,
+                _region(region, self.grid), cfg.lam, cfg.lam_dist, cfg.lam_dyn,
                 cfg.tau_rho, cfg.tau_alpha, backend)
             if cfg.policy == "score":
                 if score is None:
@@ -256,6 +256,14 @@ class GaussianState:
             srcs = [t.contiguous() for t in (ref, means, opac, classes.to(torch.int64), rho, age, ids)]
             _assemble_kernel(ti_real(dtype))(keep, voxels, *srcs, g, grid.shape[1], grid.shape[2], next_id, *out)
         return cls(grid, config, *out, next_id + m)
+
+
+def _region(region, grid):
+    if isinstance(region, str):
+        if region != "grid":
+            raise ValueError(f"region must be 'grid', None, six numbers or a (2, 3) tensor, got {region!r}")
+        return grid
+    return region
 
 
 def _check_volume(priority, grid):

@@ -3,15 +3,17 @@
 Weights are w = priority (or priority * exp(-beta * density)). The draw is exact
 sequential sampling without replacement, done by rejection: i.i.d. draws from the
 categorical distribution of w (inverse CDF on a float64 prefix sum), keeping each
-voxel the first time it comes up. The first new voxel of a run of draws is
-distributed as w restricted to the voxels not yet taken, which is the sequential
-scheme's law, so the result is exact; when a run of draws is used up with fewer new
-voxels than half its length, the prefix sum is rebuilt without the voxels taken.
-This needs O(n) random numbers instead of one per voxel (640 000 on the Occ3D grid).
-Once every voxel of positive weight is taken, the rest are drawn uniformly among
-the others the same way.
+voxel the first time it comes up. Given the voxels taken so far, the next new voxel
+is distributed as w restricted to the others, which is the sequential scheme's law,
+so the result is exact. Draws come in runs of 2 * (n still needed) + 16; when a run
+ends short (more than half of it repeats), the prefix sum is rebuilt without the
+voxels taken, so heavy voxels cannot stall the draw. This needs O(n) random numbers
+instead of one per voxel (640 000 on the Occ3D grid, where torch's CPU generator
+alone would take about 5 ms). Once every voxel of positive weight is taken, the rest
+are drawn uniformly among the others the same way.
 
-Taichi: one serial kernel fuses the weights, the checks and the prefix sum; one kernel
+Taichi: one serial kernel fuses the weights, the input checks and the prefix sum (on
+CUDA, where one thread would crawl, the prefix sum is torch.cumsum instead); one kernel
 binary-searches the draws in parallel and then keeps the first occurrences serially.
 The torch reference uses cumsum / searchsorted / unique and consumes the same random
 numbers, so the two backends agree draw for draw.
@@ -149,12 +151,12 @@ def sample_new(priority: torch.Tensor, n: int, generator: torch.Generator, densi
     dens = density.reshape(-1).contiguous() if density is not None else prio
     taken = torch.zeros(size, dtype=torch.bool, device=device)
     out = torch.empty(n, dtype=torch.int64, device=device)
-    if backend == "taichi":
-        scan_k, draw_k = _kernels(ti_real(priority.dtype))
-        taken_u8 = taken.view(torch.uint8)
+    scan_k, draw_k = _kernels(ti_real(priority.dtype)) if backend == "taichi" else (None, None)
+    taken_u8 = taken.view(torch.uint8)
+    state = torch.empty(2, dtype=torch.int64, device=device)
+    if backend == "taichi" and device.type != "cuda":
         cdf = torch.empty(size, dtype=torch.float64, device=device)
         stats = torch.empty(4, dtype=torch.float64, device=device)
-        state = torch.empty(2, dtype=torch.int64, device=device)
 
         def rescan(uniform):
             scan_k(prio, dens, beta, int(density is not None), int(uniform), taken_u8, cdf, stats)
