@@ -1,30 +1,33 @@
-"""Taichi splatting: binned gather forward and hand-written backward (CPU and CUDA).
+"""Taichi splatting: binned gather with a hand-written backward (CPU and CUDA).
 
 Design (why it is shaped like this):
 
-- The grid is cut into blocks of voxels. Each Gaussian is entered into the bin
-  of every block its reach cube touches (count, sort by block, prefix sum: done
-  with torch on (K,)- and (entries,)-sized tensors).
-- Forward: one thread per block. It clears its block of the output, walks the
-  Gaussians of its bin, and for each one only the voxels of the cube-block
-  intersection, accumulating into the block's output rows, which stay in cache;
-  then it normalises and leaves. Every output byte goes to memory once and no
-  atomics are needed.
-- Backward: the same walk. Gradients that belong to voxels (the per-voxel
-  products and sums) live in per-voxel scratch owned by the block's thread;
-  gradients that belong to Gaussians are summed over the block's voxels in
-  registers and written once per (block, Gaussian) entry into per-entry rows,
-  reduced per Gaussian afterwards by ``index_add_``. No atomics either.
-- Taichi's reverse-mode autodiff is wrong for this loop shape (see
-  TAICHI_NOTES.md), so the backward is derived by hand:
-  with e_i = exp(-q_i / 2), q_i = d^T P_i d, d = x - mu_i, p_i = w_i e_i,
-  probabilistic: alpha = 1 - prod(1 - e_i), M = sum p_i f_i / sum p_i, F = alpha M
-    dL/dp_i = alpha / S (G.f_i - G.M)
-    dL/dalpha = g_alpha + G.M,  dalpha/de_i = prod_{j != i} (1 - e_j)
-  sum: F = sum p_i f_i, O = sum p_i,  dL/dp_i = G.f_i + g_O
-  and for both: de_i/dmu_i = e_i P_i d, de_i/dP_i = -e_i d d^T / 2.
-  The product over j != i is formed from the product of the non-zero factors and
-  a count of zero factors, so e_i = 1 (a voxel centre on a mean) is exact.
+- The flat voxel index range is cut into blocks of ``BV`` consecutive voxels
+  (so each block's output rows are one contiguous slab of memory). Each
+  Gaussian is entered into the bin of every block its reach cube touches
+  (torch work on (K,)- and (entries,)-sized tensors).
+- Per block, the splat is a small dense product: with A[v, t] the weight of the
+  block's t-th Gaussian at voxel v (0 outside its cube),
+  ``features[block] = A @ f[bin]``. Taichi computes A (the irregular part: cube
+  tests, Mahalanobis distances, per-voxel products and sums, and the
+  normalisation alpha / S folded into A); the product runs as one batched GEMM
+  per wave of blocks and writes every output row exactly once, in place, with
+  no atomics. Measured here: Taichi's own channel loops stay scalar (about 3
+  GFMA/s on this CPU) and ``+=`` on global memory compiles to an atomic CAS,
+  while the GEMM runs at tens of GFMA/s.
+- Backward (Taichi autodiff is wrong for this loop shape, see TAICHI_NOTES.md;
+  derived by hand): dA = G[block] @ f[bin]^T and df[bin] = A^T @ G[block] are
+  two more GEMMs; Taichi turns dA into per-pair gradients (one thread per
+  voxel, which owns its row) and sums them per (block, Gaussian) entry in
+  registers (one thread per entry). With e_i = exp(-q_i / 2),
+  q_i = d^T P_i d, d = x - mu_i, p_i = w_i e_i, S = sum p_i:
+    probabilistic: A_i = alpha p_i / S, alpha = 1 - prod(1 - e_i)
+      dL/dp_i = alpha / S (dA_i - gm),  gm = sum_t dA_t p_t / S = G.(F / alpha)
+      dL/de_i = w_i dL/dp_i + (g_alpha + gm) prod_{j != i} (1 - e_j)
+    sum: A_i = p_i, occupancy S: dL/dp_i = dA_i + g_occ
+    both: de_i/dmu_i = e_i P_i d,  de_i/dP_i = -e_i d d^T / 2.
+  The product over j != i is formed from the product of the non-zero factors
+  and a count of zero factors, so e_i = 1 (a voxel centre on a mean) is exact.
   Gradients to scales, rotations and opacities follow by torch autograd through
   the (K,)-sized precision and weight (see ``_prepare``).
 """
@@ -38,212 +41,194 @@ import torch
 from .._runtime import ensure_init
 from ._prepare import precision_and_weight, reach_cubes, sym6
 
-_TI_REAL = {torch.float32: ti.f32, torch.float64: ti.f64}
 # Values of sum_i p_i at or below this give zero features (issue 2's rule).
 S_MIN = 1e-9
+# Voxels per block: a 512 x C slab; blocks of one wave share one batched GEMM.
+BLOCK_VOXELS = 512
+# Elements of the per-wave (blocks, BV, entries) coefficient buffer (32 MB of float32).
+WAVE_ELEMENTS = 1 << 23
 
 
-def block_shape(arch: str, channels: int, dtype: torch.dtype):
-    """Voxel block (bx, by, bz): a cache-sized working set per CPU thread, small blocks for many GPU threads."""
-    if arch == "cuda":
-        return (4, 4, 4)
-    row = channels * (8 if dtype == torch.float64 else 4)
-    # Keep the block's output rows (and in the backward its gradient rows) near 256 KB.
-    voxels = max(64, min(1024, (256 * 1024) // max(row, 1)))
-    if voxels >= 512:
-        return (8, 8, 8)
-    if voxels >= 256:
-        return (8, 8, 4)
-    if voxels >= 128:
-        return (8, 4, 4)
-    return (4, 4, 4)
+def bin_gaussians(lo: torch.Tensor, hi: torch.Tensor, grid_shape, bv: int):
+    """Enter each Gaussian into the bins of the flat voxel blocks its cube touches.
 
-
-def bin_gaussians(lo: torch.Tensor, hi: torch.Tensor, grid_shape, block):
-    """Enter each Gaussian into the bins of the blocks its cube touches.
+    A block is the flat index range [b * bv, (b + 1) * bv). Per x slice of a cube
+    the touched flat range runs from (x, ylo, zlo) to (x, yhi, zhi).
 
     Args:
         lo, hi: (K, 3) inclusive voxel ranges (int64).
     Returns:
-        entry_gauss: (E,) int32 Gaussian of each entry, grouped by block.
-        bin_start: (NB + 1,) int32 offsets of each block's entries.
-        nblocks: (nbx, nby, nbz).
+        entry: (E,) int32 Gaussian of each entry, grouped by block, ascending within one.
+        start: (NB + 1,) int64 offsets of each block's entries.
     """
     dev = lo.device
-    blk = torch.tensor(block, dtype=torch.int64, device=dev)
-    nb = tuple(-(-int(n) // int(b)) for n, b in zip(grid_shape, block))
-    blo, bhi = lo // blk, hi // blk
-    ext = bhi - blo + 1
-    counts = ext.prod(dim=1)
-    total = int(counts.sum()) if len(lo) else 0
-    gid = torch.repeat_interleave(torch.arange(len(lo), device=dev), counts)
-    start = torch.cumsum(counts, 0) - counts
-    local = torch.arange(total, device=dev) - start[gid]
-    ey, ez = ext[gid, 1], ext[gid, 2]
-    b = blo[gid] + torch.stack([local // (ey * ez), (local // ez) % ey, local % ez], dim=1)
-    bid = (b[:, 0] * nb[1] + b[:, 1]) * nb[2] + b[:, 2]
-    order = torch.argsort(bid, stable=True)
-    entry_gauss = gid[order].to(torch.int32).contiguous()
-    nblk = nb[0] * nb[1] * nb[2]
-    bin_start = torch.zeros(nblk + 1, dtype=torch.int64, device=dev)
-    bin_start[1:] = torch.cumsum(torch.bincount(bid, minlength=nblk), 0)
-    return entry_gauss, bin_start.to(torch.int32).contiguous(), nb
+    x_n, y_n, z_n = (int(s) for s in grid_shape)
+    k = len(lo)
+    nblk = -(-(x_n * y_n * z_n) // bv)
+    nx = hi[:, 0] - lo[:, 0] + 1
+    g1 = torch.repeat_interleave(torch.arange(k, device=dev), nx)
+    first = torch.cumsum(nx, 0) - nx
+    xs = lo[g1, 0] + torch.arange(len(g1), device=dev) - first[g1]
+    b_lo = ((xs * y_n + lo[g1, 1]) * z_n + lo[g1, 2]) // bv
+    b_hi = ((xs * y_n + hi[g1, 1]) * z_n + hi[g1, 2]) // bv
+    cnt = b_hi - b_lo + 1
+    g2 = torch.repeat_interleave(g1, cnt)
+    first2 = torch.cumsum(cnt, 0) - cnt
+    rep = torch.repeat_interleave(torch.arange(len(g1), device=dev), cnt)
+    blocks = b_lo[rep] + torch.arange(len(g2), device=dev) - first2[rep]
+    # A block spanning two x slices sees a Gaussian twice: keep one entry.
+    key = torch.unique(blocks * max(k, 1) + g2)
+    entry = (key % max(k, 1)).to(torch.int32).contiguous()
+    blk = key // max(k, 1)
+    start = torch.zeros(nblk + 1, dtype=torch.int64, device=dev)
+    start[1:] = torch.cumsum(torch.bincount(blk, minlength=nblk), 0)
+    return entry, start
 
 
 @functools.cache
 def _kernels(real_name: str, mode: str):
-    """Compile-once forward and backward kernels for one dtype and mode."""
+    """Compile-once kernels for one dtype and mode (config baked in with ti.static)."""
     real = {"f32": ti.f32, "f64": ti.f64}[real_name]
     prob = mode == "probabilistic"
-    arr_r1 = ti.types.ndarray(dtype=real, ndim=1)
-    arr_r2 = ti.types.ndarray(dtype=real, ndim=2)
-    arr_i1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
-    arr_i2 = ti.types.ndarray(dtype=ti.i32, ndim=2)
-    grid_t = ti.types.ndarray(dtype=real, ndim=1)  # origin x, y, z, voxel size
-    dims_t = ti.types.ndarray(dtype=ti.i32, ndim=1)  # X Y Z bx by bz nbx nby nbz
+    r1 = ti.types.ndarray(dtype=real, ndim=1)
+    r2 = ti.types.ndarray(dtype=real, ndim=2)
+    r3 = ti.types.ndarray(dtype=real, ndim=3)
+    i1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
+    i2 = ti.types.ndarray(dtype=ti.i32, ndim=2)
+    l1 = ti.types.ndarray(dtype=ti.i64, ndim=1)
 
     @ti.func
-    def _block_range(b, dims: ti.template()):
-        nby, nbz = dims[7], dims[8]
-        b0 = b // (nby * nbz)
-        b1 = (b // nbz) % nby
-        b2 = b % nbz
-        x0, y0, z0 = b0 * dims[3], b1 * dims[4], b2 * dims[5]
-        return (x0, ti.min(x0 + dims[3], dims[0]), y0, ti.min(y0 + dims[4], dims[1]),
-                z0, ti.min(z0 + dims[5], dims[2]))
+    def _voxel(v, dims: ti.template()):
+        yz = dims[1] * dims[2]
+        return v // yz, (v // dims[2]) % dims[1], v % dims[2]
 
     @ti.func
-    def _mahalanobis(means: ti.template(), prec: ti.template(), i, g: ti.template(), vx, vy, vz):
+    def _inside(lo: ti.template(), hi: ti.template(), i, vx, vy, vz):
+        return (lo[i, 0] <= vx and vx <= hi[i, 0] and lo[i, 1] <= vy and vy <= hi[i, 1]
+                and lo[i, 2] <= vz and vz <= hi[i, 2])
+
+    @ti.func
+    def _offset(means: ti.template(), prec: ti.template(), g: ti.template(), i, vx, vy, vz):
         half = ti.cast(0.5, real)
         d0 = g[0] + (ti.cast(vx, real) + half) * g[3] - means[i, 0]
         d1 = g[1] + (ti.cast(vy, real) + half) * g[3] - means[i, 1]
         d2 = g[2] + (ti.cast(vz, real) + half) * g[3] - means[i, 2]
         q = (prec[i, 0] * d0 * d0 + prec[i, 1] * d1 * d1 + prec[i, 2] * d2 * d2
              + 2.0 * (prec[i, 3] * d0 * d1 + prec[i, 4] * d0 * d2 + prec[i, 5] * d1 * d2))
-        return d0, d1, d2, q
+        return d0, d1, d2, ti.exp(-0.5 * q)
 
     @ti.kernel
-    def forward(means: arr_r2, prec: arr_r2, weight: arr_r1, feats: arr_r2, lo: arr_i2, hi: arr_i2,
-                entry: arr_i1, start: arr_i1, g: grid_t, dims: dims_t,
-                out: arr_r2, occ: arr_r1, ssum: arr_r1):
-        nc = feats.shape[1]
-        for b in range(start.shape[0] - 1):
-            x0, x1, y0, y1, z0, z1 = _block_range(b, dims)
-            for vx, vy, vz in ti.ndrange((x0, x1), (y0, y1), (z0, z1)):
-                v = (vx * dims[1] + vy) * dims[2] + vz
-                occ[v] = ti.cast(1.0 if ti.static(prob) else 0.0, real)
-                ssum[v] = ti.cast(0.0, real)
-                for c in range(nc):
-                    out[v, c] = ti.cast(0.0, real)
-            for j in range(start[b], start[b + 1]):
-                i = entry[j]
-                w = weight[i]
-                ix0, ix1 = ti.max(lo[i, 0], x0), ti.min(hi[i, 0] + 1, x1)
-                iy0, iy1 = ti.max(lo[i, 1], y0), ti.min(hi[i, 1] + 1, y1)
-                iz0, iz1 = ti.max(lo[i, 2], z0), ti.min(hi[i, 2] + 1, z1)
-                for vx, vy, vz in ti.ndrange((ix0, ix1), (iy0, iy1), (iz0, iz1)):
-                    _, _, _, q = _mahalanobis(means, prec, i, g, vx, vy, vz)
-                    e = ti.exp(-0.5 * q)
-                    p = w * e
-                    v = (vx * dims[1] + vy) * dims[2] + vz
-                    if ti.static(prob):
-                        occ[v] *= 1.0 - e
+    def coefficients(means: r2, prec: r2, weight: r1, lo: i2, hi: i2, entry: i1, start: l1,
+                     g: r1, dims: l1, b0: ti.i64, a: r3, occ: r1, tnz: r1, nzero: i1, ssum: r1):
+        """A[bw, lv, t] for the wave's blocks; per-voxel occupancy and the backward's products."""
+        nvox = dims[0] * dims[1] * dims[2]
+        for bw, lv in ti.ndrange(a.shape[0], a.shape[1]):
+            b = b0 + bw
+            v = b * a.shape[1] + lv
+            s0 = start[b]
+            n = ti.cast(start[b + 1] - s0, ti.i32)
+            t_nz = ti.cast(1.0, real)
+            nz = 0
+            s = ti.cast(0.0, real)
+            vx, vy, vz = _voxel(v, dims)
+            for t in range(a.shape[2]):
+                val = ti.cast(0.0, real)
+                if t < n and v < nvox:
+                    i = entry[s0 + t]
+                    if _inside(lo, hi, i, vx, vy, vz):
+                        _, _, _, e = _offset(means, prec, g, i, vx, vy, vz)
+                        val = weight[i] * e
+                        s += val
+                        if ti.static(prob):
+                            one_m = 1.0 - e
+                            if one_m != 0.0:
+                                t_nz *= one_m
+                            else:
+                                nz += 1
+                a[bw, lv, t] = val
+            if v < nvox:
+                if ti.static(prob):
+                    alpha = ti.cast(0.0, real)
+                    if nz == 0:
+                        alpha = 1.0 - t_nz
                     else:
-                        occ[v] += p
-                    ssum[v] += p
-                    for c in range(nc):
-                        out[v, c] += p * feats[i, c]
-            if ti.static(prob):
-                for vx, vy, vz in ti.ndrange((x0, x1), (y0, y1), (z0, z1)):
-                    v = (vx * dims[1] + vy) * dims[2] + vz
-                    alpha = 1.0 - occ[v]
+                        alpha = ti.cast(1.0, real)
+                    k = ti.cast(0.0, real)
+                    if s > g[4]:
+                        k = alpha / s
+                    for t in range(n):
+                        a[bw, lv, t] = a[bw, lv, t] * k
+                    occ[v] = alpha
+                    tnz[v] = t_nz
+                    nzero[v] = nz
+                else:
+                    occ[v] = s
+                ssum[v] = s
+
+    @ti.kernel
+    def pair_grads(means: r2, prec: r2, weight: r1, lo: i2, hi: i2, entry: i1, start: l1,
+                   g: r1, dims: l1, b0: ti.i64, da: r3, extra: r3, occ: r1, gocc: r1,
+                   tnz: r1, nzero: i1, ssum: r1):
+        """dA (= G . f_i per pair) -> dL/dp_i in ``da`` and the rest of dL/de_i in ``extra``."""
+        nvox = dims[0] * dims[1] * dims[2]
+        for bw, lv in ti.ndrange(da.shape[0], da.shape[1]):
+            b = b0 + bw
+            v = b * da.shape[1] + lv
+            s0 = start[b]
+            n = ti.cast(start[b + 1] - s0, ti.i32)
+            if v < nvox:
+                vx, vy, vz = _voxel(v, dims)
+                if ti.static(prob):
                     s = ssum[v]
                     k = ti.cast(0.0, real)
-                    if s > S_MIN:
-                        k = alpha / s
-                    for c in range(nc):
-                        out[v, c] *= k
-                    occ[v] = alpha
+                    gm = ti.cast(0.0, real)
+                    if s > g[4]:
+                        k = occ[v] / s
+                        for t in range(n):
+                            i = entry[s0 + t]
+                            if _inside(lo, hi, i, vx, vy, vz):
+                                _, _, _, e = _offset(means, prec, g, i, vx, vy, vz)
+                                gm += da[bw, lv, t] * weight[i] * e
+                        gm /= s
+                    galpha = gocc[v] + gm
+                    nz = nzero[v]
+                    t_nz = tnz[v]
+                    for t in range(n):
+                        i = entry[s0 + t]
+                        gp = ti.cast(0.0, real)
+                        ge = ti.cast(0.0, real)
+                        if _inside(lo, hi, i, vx, vy, vz):
+                            _, _, _, e = _offset(means, prec, g, i, vx, vy, vz)
+                            gp = k * (da[bw, lv, t] - gm)
+                            one_m = 1.0 - e
+                            dalpha = ti.cast(0.0, real)
+                            if one_m != 0.0:
+                                if nz == 0:
+                                    dalpha = t_nz / one_m
+                            elif nz == 1:
+                                dalpha = t_nz
+                            ge = galpha * dalpha
+                        da[bw, lv, t] = gp
+                        extra[bw, lv, t] = ge
+                else:
+                    go = gocc[v]
+                    for t in range(n):
+                        da[bw, lv, t] = da[bw, lv, t] + go
+                        extra[bw, lv, t] = ti.cast(0.0, real)
 
     @ti.kernel
-    def backward(means: arr_r2, prec: arr_r2, weight: arr_r1, feats: arr_r2, lo: arr_i2, hi: arr_i2,
-                 entry: arr_i1, start: arr_i1, g: grid_t, dims: dims_t,
-                 fout: arr_r2, occ: arr_r1, gout: arr_r2, gocc: arr_r1,
-                 tnz: arr_r1, nzero: arr_i1, ssum: arr_r1, coef: arr_r1, gm: arr_r1,
-                 gfeat: arr_r2, gpar: arr_r2):
-        nc = feats.shape[1]
-        for b in range(start.shape[0] - 1):
-            x0, x1, y0, y1, z0, z1 = _block_range(b, dims)
-            if ti.static(prob):
-                # Pass 1: per-voxel product of non-zero (1 - e), count of zero factors, sum of p.
-                for vx, vy, vz in ti.ndrange((x0, x1), (y0, y1), (z0, z1)):
-                    v = (vx * dims[1] + vy) * dims[2] + vz
-                    tnz[v] = ti.cast(1.0, real)
-                    nzero[v] = 0
-                    coef[v] = ti.cast(0.0, real)
-                    ssum[v] = ti.cast(0.0, real)
-                for j in range(start[b], start[b + 1]):
-                    i = entry[j]
-                    w = weight[i]
-                    ix0, ix1 = ti.max(lo[i, 0], x0), ti.min(hi[i, 0] + 1, x1)
-                    iy0, iy1 = ti.max(lo[i, 1], y0), ti.min(hi[i, 1] + 1, y1)
-                    iz0, iz1 = ti.max(lo[i, 2], z0), ti.min(hi[i, 2] + 1, z1)
-                    for vx, vy, vz in ti.ndrange((ix0, ix1), (iy0, iy1), (iz0, iz1)):
-                        _, _, _, q = _mahalanobis(means, prec, i, g, vx, vy, vz)
-                        e = ti.exp(-0.5 * q)
-                        v = (vx * dims[1] + vy) * dims[2] + vz
-                        one_m = 1.0 - e
-                        if one_m != 0.0:
-                            tnz[v] *= one_m
-                        else:
-                            nzero[v] += 1
-                        ssum[v] += w * e
-                # G.M per voxel with M = F / alpha; where alpha is 0 but S is not
-                # (1 - e rounds to 1), F holds no trace of M and it is rebuilt.
-                redo = 0
-                for vx, vy, vz in ti.ndrange((x0, x1), (y0, y1), (z0, z1)):
-                    v = (vx * dims[1] + vy) * dims[2] + vz
-                    s = ssum[v]
-                    alpha = occ[v]
-                    gm[v] = ti.cast(0.0, real)
-                    if s > S_MIN:
-                        coef[v] = alpha / s
-                        if alpha != 0.0:
-                            acc = ti.cast(0.0, real)
-                            for c in range(nc):
-                                acc += gout[v, c] * fout[v, c]
-                            gm[v] = acc / alpha
-                        else:
-                            redo = 1
-                if redo:
-                    for j in range(start[b], start[b + 1]):
-                        i = entry[j]
-                        w = weight[i]
-                        ix0, ix1 = ti.max(lo[i, 0], x0), ti.min(hi[i, 0] + 1, x1)
-                        iy0, iy1 = ti.max(lo[i, 1], y0), ti.min(hi[i, 1] + 1, y1)
-                        iz0, iz1 = ti.max(lo[i, 2], z0), ti.min(hi[i, 2] + 1, z1)
-                        for vx, vy, vz in ti.ndrange((ix0, ix1), (iy0, iy1), (iz0, iz1)):
-                            v = (vx * dims[1] + vy) * dims[2] + vz
-                            if occ[v] == 0.0 and ssum[v] > S_MIN:
-                                _, _, _, q = _mahalanobis(means, prec, i, g, vx, vy, vz)
-                                p = w * ti.exp(-0.5 * q)
-                                acc = ti.cast(0.0, real)
-                                for c in range(nc):
-                                    acc += gout[v, c] * feats[i, c]
-                                gm[v] += p * acc
-                    for vx, vy, vz in ti.ndrange((x0, x1), (y0, y1), (z0, z1)):
-                        v = (vx * dims[1] + vy) * dims[2] + vz
-                        if occ[v] == 0.0 and ssum[v] > S_MIN:
-                            gm[v] /= ssum[v]
-            # Pass 2: per entry, gradients summed over the block's voxels.
-            for j in range(start[b], start[b + 1]):
-                i = entry[j]
+    def entry_grads(means: r2, prec: r2, weight: r1, lo: i2, hi: i2, entry: i1, start: l1,
+                    g: r1, dims: l1, b0: ti.i64, da: r3, extra: r3, gpar: r2):
+        """Per (block, Gaussian) entry: sum over the block's voxels of d/dmu, d/dP, d/dw."""
+        nvox = dims[0] * dims[1] * dims[2]
+        bv = da.shape[1]
+        for bw, t in ti.ndrange(da.shape[0], da.shape[2]):
+            b = b0 + bw
+            s0 = start[b]
+            n = ti.cast(start[b + 1] - s0, ti.i32)
+            if t < n:
+                i = entry[s0 + t]
                 w = weight[i]
-                ix0, ix1 = ti.max(lo[i, 0], x0), ti.min(hi[i, 0] + 1, x1)
-                iy0, iy1 = ti.max(lo[i, 1], y0), ti.min(hi[i, 1] + 1, y1)
-                iz0, iz1 = ti.max(lo[i, 2], z0), ti.min(hi[i, 2] + 1, z1)
-                for c in range(nc):
-                    gfeat[j, c] = ti.cast(0.0, real)
                 a0 = ti.cast(0.0, real)
                 a1 = ti.cast(0.0, real)
                 a2 = ti.cast(0.0, real)
@@ -254,46 +239,25 @@ def _kernels(real_name: str, mode: str):
                 p4 = ti.cast(0.0, real)
                 p5 = ti.cast(0.0, real)
                 aw = ti.cast(0.0, real)
-                for vx, vy, vz in ti.ndrange((ix0, ix1), (iy0, iy1), (iz0, iz1)):
-                    d0, d1, d2, q = _mahalanobis(means, prec, i, g, vx, vy, vz)
-                    e = ti.exp(-0.5 * q)
-                    v = (vx * dims[1] + vy) * dims[2] + vz
-                    k = ti.cast(1.0, real)
-                    if ti.static(prob):
-                        k = coef[v]
-                    kwe = k * w * e
-                    dot = ti.cast(0.0, real)
-                    for c in range(nc):
-                        gv = gout[v, c]
-                        dot += gv * feats[i, c]
-                        gfeat[j, c] += kwe * gv
-                    ge = ti.cast(0.0, real)
-                    if ti.static(prob):
-                        gp = k * (dot - gm[v])
-                        one_m = 1.0 - e
-                        da = ti.cast(0.0, real)
-                        if one_m != 0.0:
-                            if nzero[v] == 0:
-                                da = tnz[v] / one_m
-                        elif nzero[v] == 1:
-                            da = tnz[v]
+                for lv in range(bv):
+                    v = b * bv + lv
+                    vx, vy, vz = _voxel(v, dims)
+                    if v < nvox and _inside(lo, hi, i, vx, vy, vz):
+                        d0, d1, d2, e = _offset(means, prec, g, i, vx, vy, vz)
+                        gp = da[bw, lv, t]
                         aw += gp * e
-                        ge = gp * w + (gocc[v] + gm[v]) * da
-                    else:
-                        gp = dot + gocc[v]
-                        aw += gp * e
-                        ge = gp * w
-                    gee = ge * e
-                    a0 += gee * (prec[i, 0] * d0 + prec[i, 3] * d1 + prec[i, 4] * d2)
-                    a1 += gee * (prec[i, 3] * d0 + prec[i, 1] * d1 + prec[i, 5] * d2)
-                    a2 += gee * (prec[i, 4] * d0 + prec[i, 5] * d1 + prec[i, 2] * d2)
-                    h = -0.5 * gee
-                    p0 += h * d0 * d0
-                    p1 += h * d1 * d1
-                    p2 += h * d2 * d2
-                    p3 += 2.0 * h * d0 * d1
-                    p4 += 2.0 * h * d0 * d2
-                    p5 += 2.0 * h * d1 * d2
+                        gee = (gp * w + extra[bw, lv, t]) * e
+                        a0 += gee * (prec[i, 0] * d0 + prec[i, 3] * d1 + prec[i, 4] * d2)
+                        a1 += gee * (prec[i, 3] * d0 + prec[i, 1] * d1 + prec[i, 5] * d2)
+                        a2 += gee * (prec[i, 4] * d0 + prec[i, 5] * d1 + prec[i, 2] * d2)
+                        h = -0.5 * gee
+                        p0 += h * d0 * d0
+                        p1 += h * d1 * d1
+                        p2 += h * d2 * d2
+                        p3 += 2.0 * h * d0 * d1
+                        p4 += 2.0 * h * d0 * d2
+                        p5 += 2.0 * h * d1 * d2
+                j = s0 + t
                 gpar[j, 0] = a0
                 gpar[j, 1] = a1
                 gpar[j, 2] = a2
@@ -305,53 +269,92 @@ def _kernels(real_name: str, mode: str):
                 gpar[j, 8] = p5
                 gpar[j, 9] = aw
 
-    return forward, backward
+    return coefficients, pair_grads, entry_grads
 
 
-def _grid_args(grid, dtype, device, block, nb):
-    g = torch.tensor([*grid.origin, grid.voxel_size], dtype=dtype, device=device)
-    dims = torch.tensor([*grid.shape, *block, *nb], dtype=torch.int32, device=device)
-    return g, dims
+def _waves(start: torch.Tensor, bv: int):
+    """Consecutive block ranges [b0, b1) whose padded coefficient buffer fits WAVE_ELEMENTS."""
+    counts = (start[1:] - start[:-1]).tolist()
+    waves, b0, widest = [], 0, 0
+    for b, c in enumerate(counts):
+        c = max(c, 1)
+        if b > b0 and (b - b0 + 1) * bv * max(widest, c) > WAVE_ELEMENTS:
+            waves.append((b0, b, widest))
+            b0, widest = b, 0
+        widest = max(widest, c)
+    if counts:
+        waves.append((b0, len(counts), widest))
+    return waves
+
+
+def _padded_entries(entry, start, b0, b1, width, pad):
+    """(b1 - b0, width) Gaussian ids of each block's entries, ``pad`` past the end."""
+    idx = start[b0:b1, None] + torch.arange(width, device=start.device)
+    valid = idx < start[b0 + 1:b1 + 1, None]
+    ent = entry.long()[idx.clamp(max=max(len(entry) - 1, 0))] if len(entry) else torch.zeros_like(idx)
+    return torch.where(valid, ent, torch.full_like(ent, pad))
 
 
 class _SplatFunction(torch.autograd.Function):
-    """(means, prec6, weight, feats) -> (features (V, C), occupancy (V,)) over precomputed bins."""
+    """(means, prec6, weight, feats) -> (features (NB * BV, C), occupancy (NB * BV,)) over bins."""
 
     @staticmethod
     def forward(ctx, means, prec6, weight, feats, lo, hi, entry, start, g, dims, mode):
-        fwd, _ = _kernels("f64" if means.dtype == torch.float64 else "f32", mode)
-        nvox = int(dims[0]) * int(dims[1]) * int(dims[2])
-        out = torch.empty(nvox, feats.shape[1], dtype=feats.dtype, device=feats.device)
-        occ = torch.empty(nvox, dtype=feats.dtype, device=feats.device)
-        ssum = torch.empty(nvox, dtype=feats.dtype, device=feats.device)
-        # Detached views: Taichi keys compiled kernels on requires_grad too.
-        fwd(means.detach(), prec6.detach(), weight.detach(), feats.detach(), lo, hi, entry, start, g, dims,
-            out, occ, ssum)
+        real = "f64" if means.dtype == torch.float64 else "f32"
+        coefficients, _, _ = _kernels(real, mode)
+        bv = int(dims[3])
+        nblk = len(start) - 1
+        opts = dict(dtype=feats.dtype, device=feats.device)
+        c = feats.shape[1]
+        out = torch.empty(nblk * bv, c, **opts)
+        occ = torch.zeros(nblk * bv, **opts)
+        tnz, ssum = torch.empty(nblk * bv, **opts), torch.empty(nblk * bv, **opts)
+        nzero = torch.empty(nblk * bv, dtype=torch.int32, device=feats.device)
+        # Detached: Taichi keys compiled kernels on requires_grad too.
+        args = (means.detach(), prec6.detach(), weight.detach(), lo, hi, entry, start, g, dims)
+        fpad = torch.cat([feats.detach(), feats.new_zeros(1, c)])
+        out_b = out.view(nblk, bv, c)
+        for b0, b1, width in _waves(start, bv):
+            a = torch.empty(b1 - b0, bv, width, **opts)
+            coefficients(*args, b0, a, occ, tnz, nzero, ssum)
+            fb = fpad[_padded_entries(entry, start, b0, b1, width, len(feats))]
+            torch.bmm(a, fb, out=out_b[b0:b1])
         ctx.mode = mode
-        ctx.save_for_backward(means, prec6, weight, feats, lo, hi, entry, start, g, dims, out, occ)
+        ctx.save_for_backward(means, prec6, weight, feats, lo, hi, entry, start, g, dims, occ)
         return out, occ
 
     @staticmethod
     def backward(ctx, gout, gocc):
-        means, prec6, weight, feats, lo, hi, entry, start, g, dims, out, occ = ctx.saved_tensors
-        _, bwd = _kernels("f64" if means.dtype == torch.float64 else "f32", ctx.mode)
-        gout = torch.zeros_like(out) if gout is None else gout.contiguous()
-        gocc = torch.zeros_like(occ) if gocc is None else gocc.contiguous()
-        nvox, n_ent = occ.shape[0], entry.shape[0]
-        real = dict(dtype=feats.dtype, device=feats.device)
-        tnz, ssum, coef, gm = (torch.empty(nvox, **real) for _ in range(4))
-        nzero = torch.empty(nvox, dtype=torch.int32, device=feats.device)
-        gfeat_e = torch.empty(n_ent, feats.shape[1], **real)
-        gpar_e = torch.empty(n_ent, 10, **real)
-        bwd(means.detach(), prec6.detach(), weight.detach(), feats.detach(), lo, hi, entry, start, g, dims,
-            out.detach(), occ.detach(), gout.detach(), gocc.detach(),
-            tnz, nzero, ssum, coef, gm, gfeat_e, gpar_e)
-        k = means.shape[0]
-        idx = entry.long()
-        gfeat = torch.zeros(k, feats.shape[1], **real).index_add_(0, idx, gfeat_e)
-        del gfeat_e
-        gpar = torch.zeros(k, 10, **real).index_add_(0, idx, gpar_e)
-        return (gpar[:, 0:3], gpar[:, 3:9], gpar[:, 9], gfeat) + (None,) * 7
+        means, prec6, weight, feats, lo, hi, entry, start, g, dims, occ = ctx.saved_tensors
+        real = "f64" if means.dtype == torch.float64 else "f32"
+        coefficients, pair_grads, entry_grads = _kernels(real, ctx.mode)
+        bv = int(dims[3])
+        nblk = len(start) - 1
+        k, c = feats.shape
+        opts = dict(dtype=feats.dtype, device=feats.device)
+        gout = torch.zeros(nblk * bv, c, **opts) if gout is None else gout.contiguous()
+        gocc = torch.zeros(nblk * bv, **opts) if gocc is None else gocc.contiguous()
+        occ2 = torch.empty_like(occ)
+        tnz, ssum = torch.empty_like(occ), torch.empty_like(occ)
+        nzero = torch.empty(nblk * bv, dtype=torch.int32, device=feats.device)
+        args = (means.detach(), prec6.detach(), weight.detach(), lo, hi, entry, start, g, dims)
+        fpad = torch.cat([feats.detach(), feats.new_zeros(1, c)])
+        gfeat = torch.zeros(k + 1, c, **opts)
+        gpar = torch.empty(len(entry), 10, **opts)
+        g_b = gout.view(nblk, bv, c)
+        for b0, b1, width in _waves(start, bv):
+            a = torch.empty(b1 - b0, bv, width, **opts)
+            coefficients(*args, b0, a, occ2, tnz, nzero, ssum)
+            ids = _padded_entries(entry, start, b0, b1, width, k)
+            fb = fpad[ids]
+            gblk = g_b[b0:b1]
+            gfeat.index_add_(0, ids.reshape(-1), torch.bmm(a.transpose(1, 2), gblk).reshape(-1, c))
+            da = torch.bmm(gblk, fb.transpose(1, 2))
+            extra = torch.empty_like(da)
+            pair_grads(*args, b0, da, extra, occ2, gocc, tnz, nzero, ssum)
+            entry_grads(*args, b0, da, extra, gpar)
+        gp = torch.zeros(k, 10, **opts).index_add_(0, entry.long(), gpar)
+        return (gp[:, 0:3], gp[:, 3:9], gp[:, 9], gfeat[:k]) + (None,) * 7
 
 
 def splat_taichi(field, grid, mode: str, scale_multiplier: float, min_radius: int):
@@ -360,17 +363,20 @@ def splat_taichi(field, grid, mode: str, scale_multiplier: float, min_radius: in
     Returns:
         features (X, Y, Z, C) and occupancy (X, Y, Z), in the field's dtype.
     """
-    arch = ensure_init()
+    ensure_init()
     dtype, dev, c = field.dtype, field.device, field.num_channels
     keep = torch.nonzero(field.opacities != 0).squeeze(1)  # opacity exactly 0: skipped
     means, scales = field.means[keep], field.scales[keep]
     prec, weight = precision_and_weight(scales, field.rotations[keep], field.opacities[keep], mode)
     lo, hi = reach_cubes(means, scales, grid, scale_multiplier, min_radius)
-    block = block_shape(arch, c, dtype)
-    entry, start, nb = bin_gaussians(lo, hi, grid.shape, block)
-    g, dims = _grid_args(grid, dtype, dev, block, nb)
+    bv = BLOCK_VOXELS
+    entry, start = bin_gaussians(lo, hi, grid.shape, bv)
+    # origin x y z, voxel size, and the 1e-9 threshold passed in the field's dtype.
+    g = torch.tensor([*grid.origin, grid.voxel_size, S_MIN], dtype=dtype, device=dev)
+    dims = torch.tensor([*grid.shape, bv], dtype=torch.int64, device=dev)
     out, occ = _SplatFunction.apply(
         means.contiguous(), sym6(prec).contiguous(), weight.contiguous(), field.features[keep].contiguous(),
         lo.to(torch.int32).contiguous(), hi.to(torch.int32).contiguous(), entry, start, g, dims, mode)
     x, y, z = grid.shape
-    return out.reshape(x, y, z, c), occ.reshape(x, y, z)
+    nvox = grid.num_voxels
+    return out[:nvox].reshape(x, y, z, c), occ[:nvox].reshape(x, y, z)
