@@ -11,7 +11,7 @@ Public API:
 from .generate import build_scene, generate, generate_scene, render_frame, scene_name
 from .kinds import KIND, KIND_NAMES, class_lut, thing_kinds
 from .presets import PRESETS, Preset, get_preset
-from .raycast import GROUND, NOTHING, cast_rays, lidar_sweep, render_camera
+from .raycast import GROUND, NOTHING, camera_depth_at, cast_rays, lidar_sweep, render_camera
 from .rig import camera_rig, lidar_to_ego
 from .voxelize import observe, voxelize
 from .world import FrameWorld, SceneWorld, Track, WorldObject, frame_world
@@ -19,6 +19,6 @@ from .world import FrameWorld, SceneWorld, Track, WorldObject, frame_world
 __all__ = [
     "PRESETS", "Preset", "get_preset", "generate_scene", "generate", "build_scene", "render_frame", "scene_name",
     "KIND", "KIND_NAMES", "class_lut", "thing_kinds", "GROUND", "NOTHING", "cast_rays", "lidar_sweep",
-    "render_camera", "camera_rig", "lidar_to_ego", "observe", "voxelize", "FrameWorld", "SceneWorld", "Track",
+    "render_camera", "camera_depth_at", "camera_rig", "lidar_to_ego", "observe", "voxelize", "FrameWorld", "SceneWorld", "Track",
     "WorldObject", "frame_world",
 ]

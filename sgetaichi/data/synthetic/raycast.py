@@ -236,10 +236,14 @@ def cast_rays(fw: FrameWorld, origins, dirs, t_far: float = 200.0, prims: np.nda
         GROUND or NOTHING, normal (R, 3) float32, ground_kind (R,) int32 (-1 off the ground).
     """
     _runtime.ensure_init()
-    origins = np.ascontiguousarray(np.broadcast_to(origins, np.shape(dirs)), dtype=np.float32)
     dirs = np.ascontiguousarray(dirs, dtype=np.float32)
     if dirs.ndim != 2 or dirs.shape[1] != 3:
         raise ValueError(f"cast_rays: dirs must be (R, 3), got {dirs.shape}")
+    if np.shape(origins) not in ((3,), dirs.shape):
+        raise ValueError(f"cast_rays: origins must be (3,) or {dirs.shape}, got {np.shape(origins)}")
+    if not (np.isfinite(dirs).all() and np.isfinite(origins).all()):
+        raise ValueError("cast_rays: origins and dirs must be finite")
+    origins = np.ascontiguousarray(np.broadcast_to(origins, dirs.shape), dtype=np.float32)
     sel = np.arange(len(fw.prim_f)) if prims is None else np.asarray(prims, dtype=np.int64)
     pf = np.ascontiguousarray(fw.prim_f[sel]) if len(sel) else np.zeros((1, 13), np.float32)
     pi = np.ascontiguousarray(fw.prim_i[sel]) if len(sel) else np.zeros((1, 3), np.int32)
@@ -434,6 +438,18 @@ def render_camera(fw: FrameWorld, calib, t_far: float = 250.0, seed: int = 0) ->
     img = np.clip(rgb * 255 + rng.normal(0, 2.0, rgb.shape), 0, 255).astype(np.uint8).reshape(H, W, 3)
     depth = (hit["t"] * zfac.reshape(-1)).reshape(H, W).astype(np.float32)
     return {"rgb": img, "depth": depth, "id": hit["id"].reshape(H, W), "ground_kind": hit["ground_kind"].reshape(H, W)}
+
+
+def camera_depth_at(fw: FrameWorld, calib, uv, t_far: float = 250.0) -> np.ndarray:
+    """(P,) float32 ray-cast depth (metres along the optical axis, inf for sky) at sub-pixel image
+    points ``uv`` (P, 2) of one camera (pixel (u, v) covers [u, u+1) x [v, v+1))."""
+    uv = np.asarray(uv, np.float64).reshape(-1, 2)
+    K = np.asarray(calib.intrinsics, np.float64)
+    cam = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(uv))], -1)
+    cam /= np.linalg.norm(cam, axis=-1, keepdims=True)
+    M = np.asarray(calib.cam_to_ego, np.float64)
+    hit = cast_rays(fw, M[:3, 3], cam @ M[:3, :3].T, t_far)
+    return (hit["t"] * cam[:, 2]).astype(np.float32)
 
 
 def lidar_rays(beams: int, azimuths: int, elev_range=(-30.0, 10.0)) -> np.ndarray:

@@ -248,6 +248,10 @@ def observe(occupied: np.ndarray, origins, dirs, tmax, grid_range, voxel_size: f
     _runtime.ensure_init()
     occ = np.ascontiguousarray(occupied, dtype=np.uint8)
     dirs = np.ascontiguousarray(dirs, np.float32)
+    if dirs.ndim != 2 or dirs.shape[1] != 3:
+        raise ValueError(f"observe: dirs must be (R, 3), got {dirs.shape}")
+    if occ.ndim != 3:
+        raise ValueError(f"observe: occupied must be (X, Y, Z), got {occ.shape}")
     orig = np.ascontiguousarray(np.broadcast_to(origins, dirs.shape), np.float32)
     tm = np.ascontiguousarray(np.broadcast_to(np.asarray(tmax, np.float32), (len(dirs),)))
     out = np.zeros(occ.shape, np.uint8) if mask is None else mask

@@ -65,9 +65,13 @@ class Track:
         return np.stack([x, y, self._head[k]], axis=-1)
 
     def velocity(self, t, dt: float = 0.05) -> np.ndarray:
-        """(..., 2) m/s, central difference."""
-        a, b = self.pose(np.asarray(t) - dt), self.pose(np.asarray(t) + dt)
-        return (b[..., :2] - a[..., :2]) / (2 * dt)
+        """(..., 2) m/s, central difference (one-sided at the ends of the timed part)."""
+        t = np.asarray(t, dtype=np.float64)
+        ta = np.where(t >= self.t_knots[0], np.maximum(t - dt, self.t_knots[0]), t - dt)
+        tb = np.where(t <= self.t_knots[-1], np.minimum(t + dt, self.t_knots[-1]), t + dt)
+        tb = np.where(tb - ta < 1e-9, ta + dt, tb)
+        a, b = self.pose(ta), self.pose(tb)
+        return (b[..., :2] - a[..., :2]) / (tb - ta)[..., None]
 
 
 @dataclass
