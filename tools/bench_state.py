@@ -59,8 +59,11 @@ def main():
     ap.add_argument("--repeat", type=int, default=20)
     ap.add_argument("--arch", default="cpu", choices=["cpu", "cuda"])
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
     ap.add_argument("--out", default=None, help="write the results as JSON here")
     args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
 
     arch = engine.init(args.arch)
     device = torch.device("cuda" if arch == "cuda" else "cpu")

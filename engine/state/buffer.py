@@ -195,7 +195,7 @@ class GaussianState:
         Args:
             ego_motion: (4, 4) previous-to-current ego transform.
             cameras: :class:`engine.Cameras` of the current frame, world = current ego frame; the FoV
-                test uses the propagated centres.
+                and region tests use the propagated decoded centres (``means``).
             priority: (X, Y, Z) = ``grid.shape`` non-negative sampling weights for new slots.
             generator: torch.Generator on the state's device (all randomness).
             dynamic_classes: class ids whose slots decay (the engine knows no classes).

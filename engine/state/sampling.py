@@ -37,13 +37,16 @@ def _kernels(real):
     ibits, expo = (ti.i64, 0x7FF0000000000000) if real == ti.f64 else (ti.i32, 0x7F800000)
 
     @ti.kernel
-    def scan(prio: arr, dens: arr, beta: ti.f64, use_dens: ti.i32, uniform: ti.i32, taken: u8,
-             cdf: f64, stats: f64):
-        # stats: total weight, last index of positive weight, number positive, number of bad priorities
+    def scan(prio: arr, dens: arr, beta: ti.f64, use_dens: ti.i32, uniform: ti.i32, first: ti.i32,
+             taken: u8, cdf: f64, stats: f64):
+        # stats: total weight, last index of positive weight, number positive, number of bad priorities.
+        # first: also clear ``taken`` (saves a pass over the volume).
         for _ in range(1):  # one thread: a prefix sum
             acc, last = ti.cast(0.0, ti.f64), ti.cast(-1.0, ti.f64)
             count, bad = ti.cast(0.0, ti.f64), ti.cast(0.0, ti.f64)
             for i in range(prio.shape[0]):
+                if first:
+                    taken[i] = ti.u8(0)
                 # exponent bits all set = inf or NaN; tested on the bits since fast-math folds isnan
                 if (ti.bit_cast(prio[i], ibits) & ibits(expo)) == ibits(expo) or prio[i] < 0:
                     bad += 1
@@ -149,17 +152,21 @@ def sample_new(priority: torch.Tensor, n: int, generator: torch.Generator, densi
     check_backend(backend, (priority, "priority"))
     prio = priority.reshape(-1).contiguous()
     dens = density.reshape(-1).contiguous() if density is not None else prio
-    taken = torch.zeros(size, dtype=torch.bool, device=device)
+    fused_scan = backend == "taichi" and device.type != "cuda"
+    taken = (torch.empty if fused_scan else torch.zeros)(size, dtype=torch.bool, device=device)
     out = torch.empty(n, dtype=torch.int64, device=device)
     scan_k, draw_k = _kernels(ti_real(priority.dtype)) if backend == "taichi" else (None, None)
     taken_u8 = taken.view(torch.uint8)
     state = torch.empty(2, dtype=torch.int64, device=device)
-    if backend == "taichi" and device.type != "cuda":
+    if fused_scan:
         cdf = torch.empty(size, dtype=torch.float64, device=device)
         stats = torch.empty(4, dtype=torch.float64, device=device)
 
+        calls = [0]
+
         def rescan(uniform):
-            scan_k(prio, dens, beta, int(density is not None), int(uniform), taken_u8, cdf, stats)
+            scan_k(prio, dens, beta, int(density is not None), int(uniform), int(calls[0] == 0), taken_u8, cdf, stats)
+            calls[0] += 1
             total, last, count, bad = stats.tolist()
             return total, int(last), int(count), int(bad)
     else:
