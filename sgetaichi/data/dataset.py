@@ -24,7 +24,10 @@ sample_token       str
 
 A clip item stacks T consecutive frames of one scene: tensors become
 (T, ...), ``is_first`` / ``frame_index`` / ``scene_index`` (T,) tensors and
-``sample_token`` a list of T strings; ``scene`` stays one string.
+``sample_token`` a list of T strings; ``scene`` stays one string. A clip
+that does not start at its scene's first frame has ``is_first[0]`` False and
+its ``ego_motion[0]`` is the motion from the frame before the clip (a
+streaming model trained on clips resets its state at every clip start).
 :func:`collate` stacks items to (B, ...) and keeps strings as lists.
 """
 from __future__ import annotations

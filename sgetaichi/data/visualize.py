@@ -9,15 +9,18 @@ import cv2
 import numpy as np
 
 
-def depth_overlay(image: np.ndarray, depth: np.ndarray, max_depth: float = 40.0, radius: int = 1) -> np.ndarray:
+def depth_overlay(image: np.ndarray, depth: np.ndarray, max_depth: float = 40.0, radius: int = 0) -> np.ndarray:
     """(H, W, 3) uint8 RGB + (H, W) depth (0 = none) -> image with the LiDAR returns coloured by depth
-    (turbo colour map: near red, far blue)."""
+    (turbo colour map: near red, far blue), one pixel per return (or discs of ``radius``)."""
     out = image.copy()
     v, u = np.nonzero(depth > 0)
     if len(u) == 0:
         return out
     d = np.clip(depth[v, u] / max_depth, 0, 1)
     cols = cv2.applyColorMap((255 * (1 - d)).astype(np.uint8)[:, None], cv2.COLORMAP_TURBO)[:, 0, ::-1]
+    if radius <= 0:
+        out[v, u] = cols
+        return out
     for x, y, c in zip(u, v, cols):
         cv2.circle(out, (int(x), int(y)), radius, tuple(int(a) for a in c), -1)
     return out
@@ -98,7 +101,7 @@ def sample_picture(item: dict, table, title: str = "", bev_px: int | None = None
     b1 = bev_semantics(sem, table.colors, table.free_class, item["mask_camera"].numpy())
     b2 = bev_instances(inst, sem, table.free_class)
     b1, b2 = (cv2.resize(b, (size, size), interpolation=cv2.INTER_NEAREST) for b in (b1, b2))
-    b1 = _label(_ego_marker(b1), "semantics (dark: not in mask_camera)")
+    b1 = _label(_ego_marker(b1), "semantics (dark: unobserved)")
     b2 = _label(_ego_marker(b2), f"instances ({len(np.unique(inst)) - 1})")
     bevs = np.concatenate([b1, b2], 1)
     if bevs.shape[0] != cams.shape[0]:

@@ -115,6 +115,8 @@ def test_lidar_depth_agrees_with_ray_cast_depth(nus):
         errs.append(np.abs(d[hit] - ref[hit]) / ref[hit])
     err = np.concatenate(errs)
     assert len(err) > 500
+    print(f"LiDAR depth vs ray-cast camera depth: {np.mean(err < 0.05):.3f} of {len(err)} returns within 5 %, "
+          f"median relative error {np.median(err):.4f}")
     # LiDAR points and camera rays hit the same surfaces: most returns agree to 5 %
     # (misses are depth edges, where a pixel's centre ray and a LiDAR ray through its footprint part ways)
     assert np.mean(err < 0.05) > 0.85, np.mean(err < 0.05)
