@@ -427,6 +427,8 @@ def _bad_cases():
         (lambda: sample_new(neg, 2, g), "priority"),
         (lambda: sample_new(nanp, 2, g, backend="torch"), "priority"),
         (lambda: sample_new(nanp, 2, g), "priority"),
+        (lambda: sample_new(nanp.float(), 2, g), "priority"),
+        (lambda: sample_new(neg.float().abs() / 0.0, 2, g), "priority"),  # +inf, float32 bit test
         (lambda: sample_new(prio, 2, g, density=torch.ones(2, 2, dtype=F64)), "density"),
         (lambda: sample_new(prio, 2, g, beta=float("inf")), "beta"),
         (lambda: sample_new(prio[0], 2, g), "priority"),
