@@ -1,0 +1,114 @@
+"""Attention building blocks: multi-head attention, serialised window attention, FFN, deformable sampling."""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+class MultiHeadAttention(nn.Module):
+    """``forward(q (B, Lq, D), k (B, Lk, D), v (B, Lk, D), mask=None) -> (B, Lq, D)``.
+
+    ``mask`` is a bool (B, Lk) key-padding mask (True = ignore). Leading batch
+    dims may be more than one (windows are batched this way).
+    """
+
+    def __init__(self, dim: int, heads: int):
+        super().__init__()
+        if dim % heads:
+            raise ValueError(f"attention dim {dim} is not divisible by {heads} heads")
+        self.heads = heads
+        self.q = nn.Linear(dim, dim)
+        self.k = nn.Linear(dim, dim)
+        self.v = nn.Linear(dim, dim)
+        self.o = nn.Linear(dim, dim)
+
+    def _split(self, x):
+        return x.reshape(*x.shape[:-1], self.heads, -1).transpose(-2, -3)
+
+    def forward(self, q, k, v, mask=None):
+        qh, kh, vh = self._split(self.q(q)), self._split(self.k(k)), self._split(self.v(v))
+        attn_mask = None
+        if mask is not None:
+            attn_mask = ~mask[..., None, None, :]
+        out = F.scaled_dot_product_attention(qh, kh, vh, attn_mask=attn_mask)
+        return self.o(out.transpose(-2, -3).flatten(-2))
+
+
+class FFN(nn.Module):
+    def __init__(self, dim: int, ratio: float = 4.0):
+        super().__init__()
+        hidden = int(dim * ratio)
+        self.net = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
+
+    def forward(self, x):
+        return self.net(x)
+
+
+class PreNorm(nn.Module):
+    """Residual ``x + f(norm(x), ...)``."""
+
+    def __init__(self, dim: int, fn: nn.Module):
+        super().__init__()
+        self.norm = nn.LayerNorm(dim)
+        self.fn = fn
+
+    def forward(self, x, *args, **kwargs):
+        return x + self.fn(self.norm(x), *args, **kwargs)
+
+
+def window_attention(attn: MultiHeadAttention, x: torch.Tensor, order: torch.Tensor, window: int,
+                     pos: torch.Tensor | None = None) -> torch.Tensor:
+    """Self-attention within consecutive windows of a serialised order.
+
+    Args:
+        x: (B, K, D) tokens; order: (B, K) serialised permutation (from ``serialize``).
+        window: tokens per window; the last window is padded (and the padding masked).
+        pos: optional (B, K, D) position encoding added to queries and keys.
+    Returns:
+        (B, K, D) in the original token order.
+    """
+    b, k, d = x.shape
+    idx = order[..., None].expand(b, k, d)
+    xs = x.gather(1, idx)
+    qk = xs if pos is None else xs + pos.gather(1, idx)
+    w = min(window, k)
+    n_win = -(-k // w)
+    pad = n_win * w - k
+    mask = torch.zeros(b, n_win * w, dtype=torch.bool, device=x.device)
+    if pad:
+        xs = F.pad(xs, (0, 0, 0, pad))
+        qk = F.pad(qk, (0, 0, 0, pad))
+        mask[:, k:] = True
+    xs, qk = xs.reshape(b, n_win, w, d), qk.reshape(b, n_win, w, d)
+    out = attn(qk, qk, xs, mask=mask.reshape(b, n_win, w)).reshape(b, n_win * w, d)[:, :k]
+    return torch.empty_like(out).scatter_(1, idx, out)
+
+
+class DeformableSampler(nn.Module):
+    """Learned sampling points around each query and softmax weights over them.
+
+    ``points(query (B, K, D), centre (B, K, 3) metres) -> (B, K, P, 3)`` metres;
+    ``combine(samples (B, K, P, C), query) -> (B, K, D)``.
+    """
+
+    def __init__(self, dim: int, num_points: int, radius_m: float, value_dim: int | None = None):
+        super().__init__()
+        self.num_points, self.radius = num_points, radius_m
+        self.offsets = nn.Linear(dim, num_points * 3)
+        self.weights = nn.Linear(dim, num_points)
+        self.proj = nn.Linear(value_dim or dim, dim)
+        nn.init.zeros_(self.offsets.weight)
+        with torch.no_grad():  # start from points spread on a sphere
+            g = torch.Generator().manual_seed(0)
+            init = torch.randn(num_points, 3, generator=g)
+            init = init / init.norm(dim=-1, keepdim=True) * 0.5
+            self.offsets.bias.copy_(init.flatten())
+
+    def points(self, query, centre):
+        off = torch.tanh(self.offsets(query)).reshape(*query.shape[:-1], self.num_points, 3) * self.radius
+        return centre[..., None, :] + off
+
+    def combine(self, samples, query):
+        w = self.weights(query).softmax(dim=-1)
+        return self.proj((samples * w[..., None]).sum(dim=-2))

@@ -1,0 +1,64 @@
+"""Every model config key with its default: the paper-scale (LaGS, Occ3D-nuScenes) values.
+
+Configs are data: a config file overrides some of these keys; the config loader
+rejects keys that are not here. ``presets.CPU_TINY`` holds the overrides for the
+CPU scale.
+"""
+from __future__ import annotations
+
+import copy
+
+DEFAULTS = {
+    # voxel grid in the ego frame: [x0, y0, z0, x1, y1, z1] metres and voxel size
+    "grid": {"pc_range": [-40.0, -40.0, -1.0, 40.0, 40.0, 5.4], "voxel_size": 0.4},
+    # images arrive RGB in [0, 1]; normalised with these (ImageNet) statistics
+    "image": {"mean": [0.485, 0.456, 0.406], "std": [0.229, 0.224, 0.225]},
+    # "vovnet99" | "resnet50" | "resnet_tiny"; pretrained: a local checkpoint path or None;
+    # widths: stage widths of resnet_tiny only
+    "backbone": {"type": "vovnet99", "pretrained": None, "widths": [16, 32, 64, 128], "frozen_bn": False},
+    "neck": {"channels": 256, "stride": 16},
+    "lifting": {"depth_bins": 92, "depth_min": 1.0, "depth_max": 45.0, "context_channels": 256, "mid_channels": 256},
+    "pyramid": {"blocks": [1, 2, 4], "channels": [32, 64, 96], "strides": [1, 2, 2], "out_channels": 256},
+    "encoder": {
+        "type": "per_frame",
+        "dim": 256,
+        "seed": 0,            # training draws: seeded from this and the call count
+        "eval_seed": 12345,   # evaluation draws: fixed
+        "sampling_backend": "taichi",  # engine.state.sample_new backend: "taichi" | "torch"
+        "coarse": {"num_queries": 512, "scale_range": [1.0, 3.0]},
+        "fine": {"num_queries": 8192, "scale_range": [0.1, 1.5]},
+        "point_transformer": {"layers": 4, "dim": 256, "heads": 8, "window": 1024, "curve": "hilbert",
+                              "curve_depth": 8, "deform_points": 8, "deform_radius_m": 2.0, "ffn_ratio": 4.0},
+    },
+    "splat": {"mode": "probabilistic", "scale_multiplier": 3.0, "min_radius": 1, "backend": "taichi",
+              "embed_dim": 256},
+    "fusion": {"channels": 256, "mid_channels": 64},
+    "decoder": {"layers": 4, "dim": 256, "heads": 8, "instance_queries": 500, "semantic_queries": 100,
+                "deform_points": 8, "deform_radius_m": 2.0, "ffn_ratio": 4.0},
+    "panoptic": {"score_threshold": 0.3, "mask_threshold": 0.5},
+    "tracker": {"max_missed": 3},
+    "loss": {
+        "class_weight": 2.0, "mask_weight": 5.0, "dice_weight": 5.0, "no_object_weight": 0.1,
+        "matcher": {"class": 2.0, "mask": 5.0, "dice": 5.0},
+        "num_points": 12544, "occupied_point_fraction": 0.5,
+        "gaussian_semantic_weight": 10.0, "free_weight": 0.25,
+        "depth_weight": 1.0,
+        "use_camera_mask": True,  # count only voxels the dataset's mask_camera marks visible
+        "seed": 0,
+    },
+}
+
+
+def merge(defaults: dict, overrides: dict, path: str = "model") -> dict:
+    """A deep copy of ``defaults`` with ``overrides`` applied; unknown keys raise ``KeyError``."""
+    out = copy.deepcopy(defaults)
+    for k, v in (overrides or {}).items():
+        if k not in out:
+            raise KeyError(f"unknown config key {path}.{k}; known: {sorted(out)}")
+        if isinstance(out[k], dict):
+            if not isinstance(v, dict):
+                raise TypeError(f"config key {path}.{k} must be a mapping, got {type(v).__name__}")
+            out[k] = merge(out[k], v, f"{path}.{k}")
+        else:
+            out[k] = copy.deepcopy(v)
+    return out

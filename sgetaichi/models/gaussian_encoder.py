@@ -1,0 +1,104 @@
+"""Gaussian encoders: the swappable stage that turns this frame's 3D features into Gaussians.
+
+The interface every encoder implements (the streaming SGE encoder plugs in here):
+
+    ``encoder(frame_inputs: FrameInputs, state=None) -> (gaussians, query_feats, new_state)``
+
+``gaussians`` is a :class:`Gaussians` (B, K, ...), ``query_feats`` the (B, K, D)
+refined query features in the same order, ``new_state`` whatever the encoder
+carries to the next frame (None for the per-frame encoder).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from .gaussian_head import Gaussians, GaussianHead
+from .point_transformer import ImageContext, PointTransformer
+from .query_sampling import feature_priority, gather_voxels, sample_voxels, thin_priority
+
+
+@dataclass
+class FrameInputs:
+    """One frame's inputs to a Gaussian encoder.
+
+    levels: 3D pyramid stage outputs, finest first, each (B, C_l, X_l, Y_l, Z_l);
+    volume: (B, C, X, Y, Z) full-resolution UNet volume; image: the ImageContext;
+    is_first: (B,) bool; ego_motion: (B, 4, 4) float64 previous ego -> ego.
+    """
+
+    levels: list
+    volume: torch.Tensor
+    image: ImageContext
+    is_first: torch.Tensor
+    ego_motion: torch.Tensor
+
+
+class GaussianEncoder(nn.Module):
+    """Base class: ``forward(frame_inputs, state=None) -> (Gaussians, query_feats (B, K, D), new_state)``."""
+
+    def forward(self, frame_inputs: FrameInputs, state=None):  # pragma: no cover - interface
+        raise NotImplementedError
+
+
+class QueryStream(nn.Module):
+    """Samples one stream's queries from a volume: priority, thinning, sampling, feature MLP."""
+
+    def __init__(self, in_ch: int, dim: int, num_queries: int, backend: str = "taichi"):
+        super().__init__()
+        self.num_queries, self.backend = num_queries, backend
+        self.mlp = nn.Sequential(nn.Linear(in_ch, dim), nn.ReLU(inplace=True), nn.Linear(dim, dim))
+
+    def forward(self, volume: torch.Tensor, generator: torch.Generator):
+        """(B, C, X, Y, Z) -> (feats (B, K, D), coords01 (B, K, 3))."""
+        prio = thin_priority(feature_priority(volume))
+        shape = torch.tensor(volume.shape[-3:], dtype=volume.dtype, device=volume.device)
+        feats, coords = [], []
+        for b in range(volume.shape[0]):
+            idx = sample_voxels(prio[b], self.num_queries, generator, self.backend)
+            feats.append(gather_voxels(volume[b], idx))
+            coords.append((idx.to(volume.dtype) + 0.5) / shape)
+        return self.mlp(torch.stack(feats)), torch.stack(coords)
+
+
+class PerFrameGaussianEncoder(GaussianEncoder):
+    """LaGS-style encoder: fresh coarse and fine queries every frame, refined by the point transformer."""
+
+    def __init__(self, cfg: dict, coarse_ch: int, fine_ch: int, num_classes: int, embed_dim: int, grid):
+        super().__init__()
+        d = cfg["dim"]
+        self.seed, self.eval_seed = int(cfg["seed"]), int(cfg["eval_seed"])
+        # saved with the model so that a resumed run continues the same sequence of draws
+        self.register_buffer("calls", torch.zeros((), dtype=torch.long))
+        self.coarse = QueryStream(coarse_ch, d, cfg["coarse"]["num_queries"], cfg["sampling_backend"])
+        self.fine = QueryStream(fine_ch, d, cfg["fine"]["num_queries"], cfg["sampling_backend"])
+        self.transformer = PointTransformer(cfg["point_transformer"], grid)
+        self.coarse_head = GaussianHead(d, num_classes, embed_dim, cfg["coarse"]["scale_range"], grid)
+        self.fine_head = GaussianHead(d, num_classes, embed_dim, cfg["fine"]["scale_range"], grid)
+
+    def _generator(self, device) -> torch.Generator:
+        # training draws differ per call but repeat from the seed; evaluation draws are fixed
+        seed = self.seed * 1_000_003 + int(self.calls) if self.training else self.eval_seed
+        if self.training:
+            self.calls += 1
+        return torch.Generator(device=device).manual_seed(seed)
+
+    def forward(self, frame_inputs: FrameInputs, state=None):
+        gen = self._generator(frame_inputs.volume.device)
+        c_feat, c01 = self.coarse(frame_inputs.levels[-1], gen)
+        f_feat, f01 = self.fine(frame_inputs.volume, gen)
+        c_feat, f_feat = self.transformer(c_feat, f_feat, c01, f01, frame_inputs.image)
+        gaussians = Gaussians.cat([self.coarse_head(c_feat, c01), self.fine_head(f_feat, f01)])
+        return gaussians, torch.cat([c_feat, f_feat], dim=1), None
+
+
+ENCODERS = ("per_frame",)
+
+
+def build_encoder(cfg: dict, coarse_ch: int, fine_ch: int, num_classes: int, embed_dim: int, grid) -> GaussianEncoder:
+    kind = cfg["type"]
+    if kind == "per_frame":
+        return PerFrameGaussianEncoder(cfg, coarse_ch, fine_ch, num_classes, embed_dim, grid)
+    raise ValueError(f"model.encoder.type must be one of {ENCODERS}, got {kind!r}")

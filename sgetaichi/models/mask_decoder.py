@@ -1,0 +1,107 @@
+"""Mask2Former-style decoder over the fused voxel volume, with instance and semantic queries.
+
+Per layer: self-attention among all queries, cross-attention to the image tokens
+(3D position encodings on both sides), deformable cross-attention into the voxel
+volume (features sampled around each query's reference point), FFN. After each
+layer a shared head predicts class logits (non-free classes + "no object") and
+mask embeddings; masks are dot products of mask embeddings with voxel features.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .attention import FFN, DeformableSampler, MultiHeadAttention
+from .point_transformer import ImageContext
+from .position_encoding import PositionEncoder3D, denormalise_points, normalise_points
+
+
+def sample_volume(volume: torch.Tensor, points01: torch.Tensor) -> torch.Tensor:
+    """Trilinear samples of (B, C, X, Y, Z) at points (B, K, 3) in [0, 1] (zero outside): (B, K, C)."""
+    # grid_sample's last grid dim is ordered (W, H, D) = (z, y, x) for a (B, C, X, Y, Z) input
+    g = (points01.flip(-1) * 2 - 1).to(volume.dtype)
+    out = F.grid_sample(volume, g[:, None, None], mode="bilinear", padding_mode="zeros", align_corners=False)
+    return out[:, :, 0, 0].transpose(1, 2)
+
+
+def mask_logits(mask_embed: torch.Tensor, mask_feats: torch.Tensor, points: torch.Tensor | None = None) -> torch.Tensor:
+    """Mask logits of queries.
+
+    Args:
+        mask_embed: (B, Q, D); mask_feats: (B, D, X, Y, Z).
+        points: optional (B, P) flat voxel indices; then only those voxels are scored.
+    Returns:
+        (B, Q, P) or (B, Q, X * Y * Z).
+    """
+    f = mask_feats.flatten(2)
+    if points is not None:
+        f = f.gather(2, points[:, None].expand(-1, f.shape[1], -1))
+    return torch.einsum("bqd,bdp->bqp", mask_embed, f)
+
+
+class DecoderLayer(nn.Module):
+    def __init__(self, cfg: dict, grid):
+        super().__init__()
+        d, h = cfg["dim"], cfg["heads"]
+        self.grid = grid
+        self.n_self, self.n_img, self.n_vox, self.n_ffn = (nn.LayerNorm(d) for _ in range(4))
+        self.self_attn, self.img_attn = MultiHeadAttention(d, h), MultiHeadAttention(d, h)
+        self.vox = DeformableSampler(d, cfg["deform_points"], cfg["deform_radius_m"])
+        self.ffn = FFN(d, cfg["ffn_ratio"])
+
+    def forward(self, q, pos, ref01, vox, img: ImageContext):
+        y = self.n_self(q)
+        q = q + self.self_attn(y + pos, y + pos, y)
+        q = q + self.img_attn(self.n_img(q) + pos, img.tokens + img.pos, img.tokens)
+        y = self.n_vox(q)
+        pts = self.vox.points(y, denormalise_points(ref01, self.grid))  # (B, Q, P, 3) metres
+        b, nq, p, _ = pts.shape
+        samples = sample_volume(vox, normalise_points(pts, self.grid).reshape(b, nq * p, 3)).reshape(b, nq, p, -1)
+        q = q + self.vox.combine(samples, y)
+        return q + self.ffn(self.n_ffn(q))
+
+
+class MaskDecoder(nn.Module):
+    """``forward(vox (B, C_v, X, Y, Z), img, instance_queries (B, Q_i, D)) -> dict``.
+
+    ``instance_queries`` is the content of the instance queries this frame (learned
+    embeddings, with tracked slots replaced by their previous outputs). Output keys:
+    ``class_logits`` and ``mask_embed`` (lists per layer of (B, Q, C+1) and (B, Q, D),
+    Q = Q_i + Q_s, instance queries first), ``mask_feats`` (B, D, X, Y, Z),
+    ``query_out`` (B, Q_i, D) the last layer's instance query outputs.
+    """
+
+    def __init__(self, cfg: dict, vox_ch: int, num_classes: int, grid):
+        super().__init__()
+        d = cfg["dim"]
+        self.num_instance, self.num_semantic = cfg["instance_queries"], cfg["semantic_queries"]
+        self.instance_embed = nn.Embedding(self.num_instance, d)
+        self.semantic_embed = nn.Embedding(self.num_semantic, d)
+        g = torch.Generator().manual_seed(0)
+        self.ref_logits = nn.Parameter(torch.logit(torch.rand(self.num_instance + self.num_semantic, 3, generator=g)
+                                                   .clamp(0.05, 0.95)))
+        self.mask_proj = nn.Conv3d(vox_ch, d, 1)
+        self.pos = PositionEncoder3D(d)
+        self.layers = nn.ModuleList([DecoderLayer(cfg, grid) for _ in range(cfg["layers"])])
+        self.out_norm = nn.LayerNorm(d)
+        self.class_head = nn.Linear(d, num_classes + 1)
+        self.mask_head = nn.Sequential(nn.Linear(d, d), nn.ReLU(inplace=True), nn.Linear(d, d))
+
+    def initial_instance_queries(self, batch: int) -> torch.Tensor:
+        return self.instance_embed.weight[None].expand(batch, -1, -1)
+
+    def forward(self, vox, img: ImageContext, instance_queries):
+        b = vox.shape[0]
+        feats = self.mask_proj(vox)
+        q = torch.cat([instance_queries, self.semantic_embed.weight[None].expand(b, -1, -1)], dim=1)
+        ref01 = torch.sigmoid(self.ref_logits)[None].expand(b, -1, -1)
+        pos = self.pos(ref01)
+        classes, embeds = [], []
+        for layer in self.layers:
+            q = layer(q, pos, ref01, feats, img)
+            y = self.out_norm(q)
+            classes.append(self.class_head(y))
+            embeds.append(self.mask_head(y))
+        return {"class_logits": classes, "mask_embed": embeds, "mask_feats": feats,
+                "query_out": q[:, :self.num_instance]}

@@ -1,0 +1,134 @@
+"""Ground-truth segments, point sampling and Hungarian matching of queries to segments."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from scipy.optimize import linear_sum_assignment
+
+
+@dataclass
+class Segments:
+    """One frame's ground-truth segments of one sample.
+
+    labels (S,) model class indices; masks (S, V) bool over flat voxels; is_thing (S,);
+    instance_ids (S,) GT instance ids (0 for stuff).
+    """
+
+    labels: torch.Tensor
+    masks: torch.Tensor
+    is_thing: torch.Tensor
+    instance_ids: torch.Tensor
+
+
+def build_segments(semantics: torch.Tensor, instances: torch.Tensor, labels, valid: torch.Tensor | None = None) -> Segments:
+    """Segments of one sample from (X, Y, Z) semantics (class ids) and instances (0 = none).
+
+    Thing segments: one per instance id on thing-class voxels (label = the majority
+    class); stuff segments: one per stuff class present. Voxels where ``valid`` is
+    False are dropped from every mask.
+    """
+    sem, inst = semantics.reshape(-1), instances.reshape(-1)
+    idx = labels.to_index(sem)
+    keep = torch.ones_like(sem, dtype=torch.bool) if valid is None else valid.reshape(-1)
+    thing_vox = labels.index_is_thing.to(sem.device)[idx] & (inst > 0) & keep
+    out_l, out_m, out_t, out_i = [], [], [], []
+    for iid in torch.unique(inst[thing_vox]).tolist():
+        m = thing_vox & (inst == iid)
+        out_l.append(torch.mode(idx[m]).values)
+        out_m.append(m)
+        out_t.append(True)
+        out_i.append(iid)
+    stuff_vox = ~labels.index_is_thing.to(sem.device)[idx] & (idx < labels.num_nonfree) & keep
+    for c in torch.unique(idx[stuff_vox]).tolist():
+        out_l.append(torch.tensor(c, device=sem.device))
+        out_m.append(stuff_vox & (idx == c))
+        out_t.append(False)
+        out_i.append(0)
+    dev = sem.device
+    if not out_l:
+        return Segments(torch.zeros(0, dtype=torch.long, device=dev), torch.zeros(0, sem.numel(), dtype=torch.bool, device=dev),
+                        torch.zeros(0, dtype=torch.bool, device=dev), torch.zeros(0, dtype=torch.long, device=dev))
+    return Segments(torch.stack(out_l).long(), torch.stack(out_m), torch.tensor(out_t, device=dev),
+                    torch.tensor(out_i, dtype=torch.long, device=dev))
+
+
+def sample_points(semantics: torch.Tensor, labels, valid: torch.Tensor | None, n: int, generator: torch.Generator,
+                  occupied_fraction: float = 0.5) -> torch.Tensor:
+    """(n,) flat voxel indices for point-sampled mask losses: a share from occupied voxels, the rest uniform.
+
+    Only ``valid`` voxels are drawn (with replacement).
+    """
+    sem = semantics.reshape(-1)
+    ok = torch.ones_like(sem, dtype=torch.bool) if valid is None else valid.reshape(-1)
+    pool_all = torch.nonzero(ok).squeeze(1)
+    if len(pool_all) == 0:
+        pool_all = torch.arange(sem.numel(), device=sem.device)
+    pool_occ = torch.nonzero(ok & (sem != labels.free)).squeeze(1)
+    n_occ = int(n * occupied_fraction) if len(pool_occ) else 0
+    pick_occ = pool_occ[torch.randint(len(pool_occ), (n_occ,), generator=generator)] if n_occ else pool_occ[:0]
+    pick_all = pool_all[torch.randint(len(pool_all), (n - n_occ,), generator=generator)]
+    return torch.cat([pick_occ, pick_all])
+
+
+def batch_mask_costs(logits: torch.Tensor, targets: torch.Tensor):
+    """BCE and Dice costs (Q, S) of mask logits (Q, P) against targets (S, P) in {0, 1}."""
+    p = logits.shape[1]
+    t = targets.to(logits.dtype)
+    pos, neg = F.softplus(-logits), F.softplus(logits)
+    bce = (pos @ t.T + neg @ (1 - t).T) / p
+    s = logits.sigmoid()
+    dice = 1 - (2 * s @ t.T + 1) / (s.sum(-1)[:, None] + t.sum(-1)[None] + 1)
+    return bce, dice
+
+
+def hungarian(cost: torch.Tensor):
+    """Minimum-cost assignment of rows to columns: (row indices, column indices) int64."""
+    if cost.numel() == 0:
+        z = torch.zeros(0, dtype=torch.long)
+        return z, z
+    r, c = linear_sum_assignment(cost.detach().cpu().double().numpy())
+    return torch.as_tensor(r, dtype=torch.long), torch.as_tensor(c, dtype=torch.long)
+
+
+def match_queries(class_logits, point_logits, seg_points, segs: Segments, num_instance: int,
+                  carried: torch.Tensor, cfg: dict) -> torch.Tensor:
+    """Assign each GT segment of one sample to a query.
+
+    Instance queries (the first ``num_instance``) take thing segments; semantic queries
+    take stuff segments. ``carried`` (Q_i,) holds, per instance slot, the GT instance
+    id it tracked last frame (-1 none): a slot whose id is still present keeps it
+    without matching; the other thing segments are matched among the free slots.
+
+    Args:
+        class_logits: (Q, C+1); point_logits: (Q, P); seg_points: (S, P) targets.
+    Returns:
+        (S,) int64 query index per segment.
+    """
+    q = class_logits.shape[0]
+    s = len(segs.labels)
+    assign = torch.full((s,), -1, dtype=torch.long)
+    if s == 0:
+        return assign
+    with torch.no_grad():
+        prob = class_logits.softmax(-1)
+        bce, dice = batch_mask_costs(point_logits, seg_points)
+        cost = -cfg["class"] * prob[:, segs.labels] + cfg["mask"] * bce + cfg["dice"] * dice  # (Q, S)
+        cost = cost.cpu()
+    taken = torch.zeros(q, dtype=torch.bool)
+    carried = carried.cpu()
+    for j in torch.nonzero(segs.is_thing.cpu()).squeeze(1).tolist():
+        hit = torch.nonzero(carried == int(segs.instance_ids[j])).squeeze(1)
+        if len(hit):
+            assign[j] = hit[0]
+            taken[hit[0]] = True
+    slot_is_inst = torch.arange(q) < num_instance
+    for want_thing in (True, False):
+        rows = torch.nonzero((slot_is_inst == want_thing) & ~taken).squeeze(1)
+        cols = torch.nonzero((segs.is_thing.cpu() == want_thing) & (assign < 0)).squeeze(1)
+        if len(rows) == 0 or len(cols) == 0:
+            continue
+        r, c = hungarian(cost[rows][:, cols])
+        assign[cols[c]] = rows[r]
+    return assign

@@ -1,0 +1,95 @@
+"""Two-stream point transformer over Gaussian queries (coarse and fine), with image cross-attention.
+
+Per layer: the coarse stream does full self-attention, cross-attention to the image
+tokens and an FFN; the fine stream does sliding-window self-attention over its
+serialised order, deformable image cross-attention (features sampled at the
+projections of learned points around each query) and an FFN; then both streams,
+serialised jointly with level embeddings, exchange information by window attention,
+followed by an FFN per stream.
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .attention import FFN, DeformableSampler, MultiHeadAttention, window_attention
+from .camera_geometry import sample_across_cameras
+from .position_encoding import PositionEncoder3D, denormalise_points
+from .serialization import serialize
+
+
+class ImageContext:
+    """What the query layers need from the images of one frame.
+
+    tokens, pos: (B, T, D) flattened image features and their 3D position encoding;
+    feats: (B, N, D, h, w) maps for deformable sampling; intrinsics (B, N, 3, 3),
+    cam_to_ego (B, N, 4, 4), image_hw (H, W).
+    """
+
+    def __init__(self, tokens, pos, feats, intrinsics, cam_to_ego, image_hw):
+        self.tokens, self.pos, self.feats = tokens, pos, feats
+        self.intrinsics, self.cam_to_ego, self.image_hw = intrinsics, cam_to_ego, image_hw
+
+
+class PointTransformerLayer(nn.Module):
+    def __init__(self, cfg: dict, grid):
+        super().__init__()
+        d, h = cfg["dim"], cfg["heads"]
+        self.window, self.curve, self.depth, self.grid = cfg["window"], cfg["curve"], cfg["curve_depth"], grid
+        self.norms = nn.ModuleDict({k: nn.LayerNorm(d) for k in
+                                    ("c_self", "c_cross", "c_ffn", "f_self", "f_cross", "f_ffn", "x_attn", "x_ffn_c", "x_ffn_f")})
+        self.c_self, self.c_cross = MultiHeadAttention(d, h), MultiHeadAttention(d, h)
+        self.f_self, self.x_attn = MultiHeadAttention(d, h), MultiHeadAttention(d, h)
+        self.f_cross = DeformableSampler(d, cfg["deform_points"], cfg["deform_radius_m"])
+        self.c_ffn, self.f_ffn = FFN(d, cfg["ffn_ratio"]), FFN(d, cfg["ffn_ratio"])
+        self.x_ffn_c, self.x_ffn_f = FFN(d, cfg["ffn_ratio"]), FFN(d, cfg["ffn_ratio"])
+        self.level_embed = nn.Embedding(2, d)
+
+    def forward(self, coarse, fine, c_pos, f_pos, c_xyz, f_xyz, f_order, joint_order, img: ImageContext):
+        n = self.norms
+        # coarse stream
+        y = n["c_self"](coarse) + c_pos
+        coarse = coarse + self.c_self(y, y, n["c_self"](coarse))
+        coarse = coarse + self.c_cross(n["c_cross"](coarse) + c_pos, img.tokens + img.pos, img.tokens)
+        coarse = coarse + self.c_ffn(n["c_ffn"](coarse))
+        # fine stream
+        fine = fine + window_attention(self.f_self, n["f_self"](fine), f_order, self.window, pos=f_pos)
+        q = n["f_cross"](fine)
+        pts = self.f_cross.points(q, f_xyz)  # (B, K, P, 3) metres
+        b, k, p, _ = pts.shape
+        samples = sample_across_cameras(img.feats, pts.reshape(b, k * p, 3), img.intrinsics, img.cam_to_ego,
+                                        img.image_hw).reshape(b, k, p, -1)
+        fine = fine + self.f_cross.combine(samples, q)
+        fine = fine + self.f_ffn(n["f_ffn"](fine))
+        # cross-stream exchange
+        kc = coarse.shape[1]
+        joint = torch.cat([coarse + self.level_embed.weight[0], fine + self.level_embed.weight[1]], dim=1)
+        joint_pos = torch.cat([c_pos, f_pos], dim=1)
+        joint = joint + window_attention(self.x_attn, n["x_attn"](joint), joint_order, self.window, pos=joint_pos)
+        coarse, fine = joint[:, :kc] - self.level_embed.weight[0], joint[:, kc:] - self.level_embed.weight[1]
+        coarse = coarse + self.x_ffn_c(n["x_ffn_c"](coarse))
+        fine = fine + self.x_ffn_f(n["x_ffn_f"](fine))
+        return coarse, fine
+
+
+class PointTransformer(nn.Module):
+    """``forward(coarse (B, Kc, D), fine (B, Kf, D), c01 (B, Kc, 3), f01 (B, Kf, 3), img) -> (coarse, fine)``.
+
+    ``c01``/``f01`` are query coordinates normalised to [0, 1] over the grid.
+    """
+
+    def __init__(self, cfg: dict, grid):
+        super().__init__()
+        self.cfg, self.grid = cfg, grid
+        self.pos = PositionEncoder3D(cfg["dim"])
+        self.layers = nn.ModuleList([PointTransformerLayer(cfg, grid) for _ in range(cfg["layers"])])
+
+    def forward(self, coarse, fine, c01, f01, img: ImageContext):
+        curve, depth = self.cfg["curve"], self.cfg["curve_depth"]
+        f_order = serialize(f01, curve, depth)
+        joint_order = serialize(torch.cat([c01, f01], dim=1), curve, depth)
+        c_pos, f_pos = self.pos(c01), self.pos(f01)
+        c_xyz, f_xyz = denormalise_points(c01, self.grid), denormalise_points(f01, self.grid)
+        for layer in self.layers:
+            coarse, fine = layer(coarse, fine, c_pos, f_pos, c_xyz, f_xyz, f_order, joint_order, img)
+        return coarse, fine

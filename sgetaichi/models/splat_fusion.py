@@ -1,0 +1,48 @@
+"""Splat both streams' Gaussians into the voxel grid and fuse the result with the UNet volume."""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+import engine
+
+from .gaussian_head import Gaussians
+from .pyramid3d import conv_bn_relu3d
+
+
+def splat_gaussians(g: Gaussians, grid, cfg: dict):
+    """Splat embeddings and class probabilities of B batches of Gaussians (one engine call per sample).
+
+    Returns ``(embed (B, E, X, Y, Z), class_probs (B, C-1, X, Y, Z), occupancy (B, X, Y, Z))``;
+    in probabilistic mode the features are already weighted by occupancy, so
+    ``class_probs`` holds alpha * p(c) per voxel.
+    """
+    e = g.embeddings.shape[-1]
+    probs = g.class_logits.softmax(dim=-1)
+    feats, occs = [], []
+    for b in range(g.means.shape[0]):
+        field = engine.GaussianField(g.means[b], g.scales[b], g.rotations[b], g.opacities[b],
+                                     torch.cat([g.embeddings[b], probs[b]], dim=-1))
+        f, occ = field.splat(grid, cfg["mode"], cfg["scale_multiplier"], cfg["min_radius"], backend=cfg["backend"])
+        feats.append(f)
+        occs.append(occ)
+    f = torch.stack(feats).permute(0, 4, 1, 2, 3)
+    return f[:, :e], f[:, e:], torch.stack(occs)
+
+
+class SplatFusion(nn.Module):
+    """``forward(volume (B, C, X, Y, Z), embed (B, E, ...), occupancy (B, ...)) -> (B, out, X, Y, Z)``.
+
+    Concatenation, a 1x1 projection and a residual bottleneck of 3x3x3 convolutions.
+    """
+
+    def __init__(self, vol_ch: int, embed_ch: int, out_ch: int, mid_ch: int):
+        super().__init__()
+        self.proj = nn.Sequential(nn.Conv3d(vol_ch + embed_ch + 1, out_ch, 1, bias=False), nn.BatchNorm3d(out_ch),
+                                  nn.ReLU(inplace=True))
+        self.refine = nn.Sequential(conv_bn_relu3d(out_ch, mid_ch, 1), conv_bn_relu3d(mid_ch, mid_ch, 3),
+                                    nn.Conv3d(mid_ch, out_ch, 1))
+
+    def forward(self, volume, embed, occupancy):
+        x = self.proj(torch.cat([volume, embed, occupancy[:, None]], dim=1))
+        return x + self.refine(x)

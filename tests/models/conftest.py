@@ -1,0 +1,17 @@
+"""Model tests run torch on one thread: at these tiny sizes thread start-up and
+synchronisation cost more than the work (and the machine's cores are shared)."""
+import os
+import sys
+
+import pytest
+import torch
+
+sys.path.insert(0, os.path.dirname(__file__))  # the synthetic-scene helper beside these tests
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

@@ -1,0 +1,126 @@
+"""The whole model end to end at a tiny size: forward, losses, predict, state, and a short overfit."""
+import pytest
+import torch
+
+from sgetaichi.models import CPU_TINY, DEFAULTS, build_model, merge
+
+from synthetic import TABLE, make_batch, tiny_cfg
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)  # parameter initialisation only
+    return build_model(tiny_cfg(), TABLE)
+
+
+def test_forward_losses_predict_end_to_end(model):
+    model.train()
+    batch = make_batch(2)
+    out, state = model(batch)
+    losses, state = model.losses(out, batch, state)
+    assert {"loss", "loss_cls", "loss_mask", "loss_dice", "loss_gauss_sem", "loss_depth"} <= set(losses)
+    assert all(v.dim() == 0 and bool(torch.isfinite(v)) for v in losses.values())
+    total = sum(v for k, v in losses.items() if k != "loss")
+    assert torch.allclose(losses["loss"], total)
+    model.zero_grad()
+    losses["loss"].backward()
+    for name in ("backbone.conv1.weight", "lifting.head.depth.weight", "pyramid.stages.0.0.conv1.0.weight",
+                 "encoder.fine.mlp.0.weight", "encoder.transformer.layers.0.f_cross.offsets.weight",
+                 "encoder.fine_head.geometry.weight", "fusion.proj.0.weight", "decoder.instance_embed.weight",
+                 "decoder.ref_logits", "decoder.class_head.weight"):
+        g = dict(model.named_parameters())[name].grad
+        assert g is not None and bool(torch.isfinite(g).all()) and float(g.abs().sum()) > 0, name
+    pred, state = model.predict(out, state)
+    assert pred["semantics"].shape == (2, 16, 16, 4) and pred["semantics"].dtype == torch.int64
+    assert pred["instances"].shape == (2, 16, 16, 4) and pred["instances"].dtype == torch.int64
+    assert set(pred["semantics"].unique().tolist()) <= set(range(TABLE.num_classes))
+    things = torch.isin(pred["semantics"], torch.tensor(TABLE.thing_classes))
+    assert bool((pred["instances"][~things] == 0).all())
+
+
+def test_taichi_splat_backend_runs_the_model(model):
+    m = build_model(tiny_cfg(splat={"backend": "taichi"}), TABLE)
+    m.load_state_dict(model.state_dict())
+    batch = make_batch(1)
+    out, state = m(batch)
+    m.losses(out, batch, state)[0]["loss"].backward()
+    assert out["gauss_occupancy"].shape == (1, 16, 16, 4)
+
+
+def test_state_carries_tracked_queries_and_resets_on_first_frame(model):
+    model.train()
+    b0 = make_batch(1, frame=0)
+    out, state = model(b0)
+    _, state = model.losses(out, b0, state)
+    # the car (instance 1) is matched to one instance slot, which carries into the next frame
+    assert int((state["slot_gt"] == 1).sum()) == 1 and int(state["carry"].sum()) == 1
+    state = model.detach_state(state)
+    assert not state["queries"].requires_grad
+    b1 = make_batch(1, frame=1, car_x=11)
+    out1, state1 = model(b1, state)
+    _, state1 = model.losses(out1, b1, state1)
+    assert torch.equal(state1["slot_gt"] == 1, state["slot_gt"] == 1)  # same slot keeps the car
+    out2, state2 = model(make_batch(1, frame=0), model.detach_state(state1))
+    assert not bool(state2["carry"].any())  # is_first: fresh start
+
+
+def test_eval_predictions_keep_track_ids_over_a_scene(model):
+    model.eval()
+    state = None
+    with torch.no_grad():
+        out, state = model(make_batch(1, frame=0), state)
+        _, state = model.predict(out, state)
+        out, state = model(make_batch(1, frame=1), state)
+        pred, state = model.predict(out, state)
+    assert state["tracks"]["track_ids"].shape == (1, 6)
+    assert pred["instances"].max() <= state["tracks"]["next_id"].max()
+    model.train()
+
+
+def test_param_groups_cover_every_parameter_once(model):
+    groups = model.param_groups(2e-4, 2e-5, 0.01)
+    ids = [id(p) for g in groups for p in g["params"]]
+    assert len(ids) == len(set(ids)) == sum(1 for p in model.parameters() if p.requires_grad)
+    bb = {id(p) for p in model.backbone.parameters()}
+    for g in groups:
+        assert all((id(p) in bb) == (g["lr"] == 2e-5) for p in g["params"])
+        assert all(p.dim() > 1 or g["weight_decay"] == 0 for p in g["params"])
+
+
+def test_config_rejects_unknown_keys_and_presets_are_valid():
+    with pytest.raises(KeyError, match="model.decoder.nope"):
+        build_model({"decoder": {"nope": 1}}, TABLE)
+    merged = merge(DEFAULTS, CPU_TINY)
+    assert merged["grid"]["voxel_size"] == 0.8 and merged["encoder"]["fine"]["num_queries"] == 1024
+    assert DEFAULTS["encoder"]["fine"]["num_queries"] == 8192 and DEFAULTS["lifting"]["depth_bins"] == 92
+
+
+def test_bad_batch_raises_clear_errors(model):
+    batch = make_batch(1)
+    del batch["intrinsics"]
+    with pytest.raises(KeyError, match="intrinsics"):
+        model(batch)
+    batch = make_batch(1)
+    batch["cam_to_ego"][0, 0, 0, 3] = float("nan")
+    with pytest.raises(ValueError, match="cam_to_ego"):
+        model(batch)
+
+
+def test_overfits_a_few_frames():
+    torch.manual_seed(0)
+    m = build_model(tiny_cfg(loss={"num_points": 512}), TABLE).train()
+    opt = torch.optim.AdamW(m.param_groups(3e-3, 3e-3, 0.0))
+    frames = [make_batch(1, frame=i, car_x=9 + i) for i in range(2)]
+    history = []
+    for step in range(30):
+        state, total = None, 0.0
+        for batch in frames:
+            out, state = m(batch, state)
+            losses, state = m.losses(out, batch, state)
+            opt.zero_grad()
+            losses["loss"].backward()
+            opt.step()
+            state = m.detach_state(state)
+            total += float(losses["loss"])
+        history.append(total)
+    assert history[-1] < 0.4 * history[0], history

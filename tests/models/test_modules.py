@@ -1,0 +1,168 @@
+"""Shapes, values and gradients of the model's small modules on tiny inputs."""
+import math
+
+import torch
+
+import engine
+from sgetaichi.models.attention import MultiHeadAttention, window_attention
+from sgetaichi.models.camera_geometry import feature_pixel_centres, project, unproject
+from sgetaichi.models.gaussian_head import GaussianHead, inverse_sigmoid
+from sgetaichi.models.lifting import Lifting, depth_loss, downsample_lidar_depth, pool_frustum
+from sgetaichi.models.mask_decoder import sample_volume
+from sgetaichi.models.neck import FPNNeck
+from sgetaichi.models.pyramid3d import Pyramid3D
+from sgetaichi.models.query_sampling import feature_priority, sample_voxels, thin_priority
+
+from synthetic import cam_to_ego
+
+GRID = engine.VoxelGrid.from_range([-8, -8, -1, 8, 8, 3], 1.0)
+
+
+def _grads_ok(*tensors):
+    return all(t.grad is not None and bool(torch.isfinite(t.grad).all()) and float(t.grad.abs().sum()) > 0
+               for t in tensors)
+
+
+def test_neck_fuses_to_stride_16():
+    neck = FPNNeck([16, 32], 24)
+    c4 = torch.rand(2, 16, 4, 6, requires_grad=True)
+    c5 = torch.rand(2, 32, 2, 3, requires_grad=True)
+    out = neck([c4, c5])
+    assert out.shape == (2, 24, 4, 6)
+    out.sum().backward()
+    assert _grads_ok(c4, c5)
+
+
+def test_unproject_then_project_is_identity():
+    k = torch.tensor([[[50.0, 0, 40], [0, 50, 20], [0, 0, 1]]]).expand(1, 2, 3, 3)
+    c2e = torch.stack([cam_to_ego(0.3), cam_to_ego(2.0)]).float()[None]
+    uv = feature_pixel_centres(3, 4, 16)
+    pts = unproject(uv, torch.tensor([2.0, 7.0]), k, c2e)  # (1, 2, 2, 3, 4, 3)
+    for cam in range(2):
+        p = pts[:, cam].reshape(1, -1, 3)
+        uv2, z = project(p, k, c2e)
+        assert torch.allclose(uv2[0, cam], uv.expand(2, 3, 4, 2).reshape(-1, 2), atol=1e-3)
+        assert torch.allclose(z[0, cam], torch.tensor([2.0, 7.0]).repeat_interleave(12), atol=1e-4)
+    # the front camera's optical axis points along ego +x
+    centre = unproject(torch.tensor([[[40.0, 20.0]]]), torch.tensor([5.0]), k, c2e)[0, 0, 0, 0, 0]
+    assert torch.allclose(centre, torch.tensor([5 * math.cos(0.3), 5 * math.sin(0.3), 1.5]), atol=1e-4)
+
+
+def test_pool_frustum_sums_into_the_right_voxels():
+    pts = torch.tensor([[[0.5, 0.5, 0.5], [0.6, 0.4, 0.2], [-7.5, 7.5, 2.5], [100.0, 0, 0]]])
+    vals = torch.tensor([[[1.0, 0.0], [2.0, 1.0], [3.0, 5.0], [9.0, 9.0]]], requires_grad=True)
+    vol = pool_frustum(vals, pts, GRID)
+    assert vol.shape == (1, 2, 16, 16, 4)
+    assert torch.allclose(vol[0, :, 8, 8, 1], torch.tensor([3.0, 1.0]))
+    assert torch.allclose(vol[0, :, 0, 15, 3], torch.tensor([3.0, 5.0]))
+    assert float(vol.sum()) == 3.0 + 1.0 + 8.0  # the outside point is dropped
+    vol.sum().backward()
+    assert torch.equal(vals.grad[0, :, 0], torch.tensor([1.0, 1.0, 1.0, 0.0]))
+
+
+def test_lifting_shapes_and_gradients():
+    cfg = {"depth_bins": 6, "depth_min": 1.0, "depth_max": 7.0, "context_channels": 5, "mid_channels": 8}
+    lift = Lifting(cfg, 12, GRID, 16)
+    feats = torch.rand(1, 2, 12, 2, 4, requires_grad=True)
+    k = torch.tensor([[[32.0, 0, 32], [0, 32, 16], [0, 0, 1]]]).expand(1, 2, 3, 3)
+    c2e = torch.stack([cam_to_ego(0.0), cam_to_ego(math.pi)]).float()[None]
+    vol, logits = lift(feats, k, c2e, (32, 64))
+    assert vol.shape == (1, 5, 16, 16, 4) and logits.shape == (1, 2, 6, 2, 4)
+    lidar = torch.zeros(1, 2, 32, 64)
+    lidar[:, :, 16:, :] = 3.4
+    loss = vol.square().mean() + depth_loss(logits, lidar, cfg, 16)
+    loss.backward()
+    assert _grads_ok(feats)
+
+
+def test_lidar_depth_downsampling_takes_the_nearest_return():
+    d = torch.zeros(1, 1, 4, 4)
+    d[0, 0, 0, 0], d[0, 0, 1, 1], d[0, 0, 3, 3] = 5.0, 3.0, 7.0
+    out = downsample_lidar_depth(d, 2)
+    assert torch.equal(out[0, 0], torch.tensor([[3.0, 0.0], [0.0, 7.0]]))
+
+
+def test_depth_loss_is_the_bin_cross_entropy():
+    cfg = {"depth_bins": 4, "depth_min": 1.0, "depth_max": 5.0}
+    logits = torch.zeros(1, 1, 4, 1, 1)
+    logits[0, 0, 2] = 2.0
+    lidar = torch.full((1, 1, 2, 2), 3.5)  # bin 2
+    got = depth_loss(logits, lidar, cfg, 2)
+    want = -torch.log_softmax(logits[0, 0, :, 0, 0], 0)[2]
+    assert torch.allclose(got, want)
+
+
+def test_pyramid_levels_and_full_volume():
+    cfg = {"blocks": [1, 2, 1], "channels": [4, 6, 8], "strides": [1, 2, 2], "out_channels": 10}
+    pyr = Pyramid3D(3, cfg)
+    x = torch.rand(1, 3, 16, 16, 4, requires_grad=True)
+    levels, full = pyr(x)
+    assert [tuple(l.shape) for l in levels] == [(1, 4, 16, 16, 4), (1, 6, 8, 8, 2), (1, 8, 4, 4, 1)]
+    assert full.shape == (1, 10, 16, 16, 4)
+    full.sum().backward()
+    assert _grads_ok(x)
+
+
+def test_window_attention_with_one_window_is_full_attention():
+    g = torch.Generator().manual_seed(0)
+    attn = MultiHeadAttention(8, 2)
+    x = torch.randn(2, 10, 8, generator=g)
+    order = torch.stack([torch.randperm(10, generator=g) for _ in range(2)])
+    full = attn(x, x, x)
+    assert torch.allclose(window_attention(attn, x, order, window=16), full, atol=1e-6)
+    # windows of 4 over 10 tokens: tokens only see their own window
+    out = window_attention(attn, x, order, window=4)
+    first = order[0, :4]
+    alone = attn(x[:1, first], x[:1, first], x[:1, first])
+    assert torch.allclose(out[0, first], alone[0], atol=1e-6)
+
+
+def test_gaussian_head_ranges_and_centre_at_start():
+    head = GaussianHead(16, 5, 7, (0.1, 1.5), GRID)
+    feats = torch.randn(2, 30, 16, requires_grad=True)
+    c01 = torch.rand(2, 30, 3)
+    g = head(feats, c01)
+    assert g.means.shape == (2, 30, 3) and g.class_logits.shape == (2, 30, 5) and g.embeddings.shape == (2, 30, 7)
+    assert bool((g.scales > 0.1).all() & (g.scales < 1.5).all())
+    assert torch.allclose(g.rotations.norm(dim=-1), torch.ones(2, 30), atol=1e-5)
+    assert bool((g.opacities > 0).all() & (g.opacities < 1).all())
+    lo = torch.tensor(GRID.origin)
+    hi = torch.tensor(GRID.upper)
+    assert bool(((g.means >= lo) & (g.means <= hi)).all())
+    (g.means.sum() + g.scales.sum() + g.opacities.sum() + g.embeddings.sum()).backward()
+    assert _grads_ok(feats)
+    with torch.no_grad():  # zero deltas put each centre on its query coordinate
+        head.geometry.weight.zero_()
+        head.geometry.bias[:3] = 0
+        g0 = head(feats, c01)
+    assert torch.allclose(g0.means, lo + c01 * (hi - lo), atol=1e-4)
+    assert torch.allclose(torch.sigmoid(inverse_sigmoid(torch.tensor([0.2, 0.7]))), torch.tensor([0.2, 0.7]))
+
+
+def test_priority_thinning_keeps_one_maximum_per_block():
+    vol = torch.rand(1, 3, 4, 4, 2, generator=torch.Generator().manual_seed(0))
+    p = feature_priority(vol)
+    assert torch.isclose(p.max(), torch.tensor(1.0))
+    t = thin_priority(p)
+    blocks = t[0].reshape(2, 2, 2, 2, 1, 2).permute(0, 2, 4, 1, 3, 5).reshape(4, 8)
+    pblocks = p[0].reshape(2, 2, 2, 2, 1, 2).permute(0, 2, 4, 1, 3, 5).reshape(4, 8)
+    assert bool(((blocks > 0).sum(1) == 1).all())
+    assert torch.equal(blocks.amax(1), pblocks.amax(1))
+
+
+def test_sample_voxels_draws_distinct_positive_voxels():
+    p = torch.zeros(4, 4, 2)
+    p[1, 2, 1], p[3, 0, 0], p[0, 0, 1] = 1.0, 0.5, 0.2
+    idx = sample_voxels(p, 3, torch.Generator().manual_seed(0))
+    assert idx.shape == (3, 3)
+    assert {tuple(r) for r in idx.tolist()} == {(1, 2, 1), (3, 0, 0), (0, 0, 1)}
+    more = sample_voxels(p, 6, torch.Generator().manual_seed(0))
+    assert len({tuple(r) for r in more.tolist()}) == 6
+
+
+def test_sample_volume_reads_voxel_centres():
+    vol = torch.arange(16 * 16 * 4, dtype=torch.float32).reshape(1, 1, 16, 16, 4)
+    idx = torch.tensor([[3, 5, 1], [15, 0, 3]])
+    p01 = (idx + 0.5) / torch.tensor([16.0, 16.0, 4.0])
+    got = sample_volume(vol, p01[None])
+    assert torch.allclose(got[0, :, 0], vol[0, 0, idx[:, 0], idx[:, 1], idx[:, 2]])

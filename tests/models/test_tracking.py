@@ -1,0 +1,120 @@
+"""Tracker, panoptic fusion, matching and loss terms on hand-made cases."""
+import torch
+
+from sgetaichi.models.labels import LabelSpace
+from sgetaichi.models.losses import dice_loss, gaussian_semantic_loss
+from sgetaichi.models.matching import build_segments, match_queries
+from sgetaichi.models.panoptic import panoptic_fusion
+from sgetaichi.models.tracker import init_tracks, reset_tracks, slots_to_instances, update_tracks
+
+from synthetic import TABLE
+
+LABELS = LabelSpace(TABLE)
+CAR, ROAD = TABLE.id_of("car"), TABLE.id_of("driveable_surface")
+
+
+def test_ids_kept_for_a_perfectly_detected_object():
+    tr = init_tracks(1, 4)
+    det = torch.tensor([[False, True, False, False]])
+    ids = []
+    for _ in range(5):
+        tr = update_tracks(tr, det, max_missed=2)
+        ids.append(int(tr["track_ids"][0, 1]))
+    assert ids == [1, 1, 1, 1, 1]
+    # a second object appearing later gets a new id, the first keeps its own
+    tr = update_tracks(tr, torch.tensor([[True, True, False, False]]), 2)
+    assert tr["track_ids"][0].tolist() == [2, 1, 0, 0]
+
+
+def test_track_ends_after_max_missed_frames():
+    tr = update_tracks(init_tracks(1, 2), torch.tensor([[True, False]]), max_missed=2)
+    none = torch.tensor([[False, False]])
+    for _ in range(2):  # missed twice: still alive
+        tr = update_tracks(tr, none, 2)
+        assert int(tr["track_ids"][0, 0]) == 1
+    tr = update_tracks(tr, none, 2)  # third miss: ended
+    assert int(tr["track_ids"][0, 0]) == 0
+    tr = update_tracks(tr, torch.tensor([[True, False]]), 2)
+    assert int(tr["track_ids"][0, 0]) == 2  # a re-detection is a new track
+
+
+def test_reset_starts_ids_again_per_sequence():
+    tr = update_tracks(init_tracks(2, 2), torch.ones(2, 2, dtype=torch.bool), 1)
+    tr = reset_tracks(tr, torch.tensor([True, False]))
+    assert tr["track_ids"].tolist() == [[0, 0], [1, 2]] and tr["next_id"].tolist() == [1, 3]
+    slot = torch.tensor([[[-1, 0], [1, 1]]])
+    assert slots_to_instances(slot, torch.tensor([[7, 9]])).tolist() == [[[0, 7], [9, 9]]]
+
+
+def _space(shape=(4, 4, 2)):
+    sem = torch.full(shape, TABLE.free_class)
+    inst = torch.zeros(shape, dtype=torch.long)
+    sem[:, :, 0] = ROAD
+    sem[1:3, 1:3, 1] = CAR
+    inst[1:3, 1:3, 1] = 5
+    return sem, inst
+
+
+def test_segments_of_things_and_stuff():
+    sem, inst = _space()
+    segs = build_segments(sem, inst, LABELS)
+    assert segs.is_thing.tolist() == [True, False]
+    assert segs.instance_ids.tolist() == [5, 0]
+    assert LABELS.to_class(segs.labels).tolist() == [CAR, ROAD]
+    assert segs.masks.sum(1).tolist() == [4, 16]
+    valid = torch.ones_like(sem, dtype=torch.bool)
+    valid[0] = False
+    assert build_segments(sem, inst, LABELS, valid).masks.sum(1).tolist() == [4, 12]
+
+
+def test_matching_keeps_tracked_queries_and_matches_the_rest():
+    sem, inst = _space()
+    segs = build_segments(sem, inst, LABELS)
+    pts = torch.arange(sem.numel())
+    targets = segs.masks[:, pts]
+    q, c = 5, LABELS.num_nonfree + 1  # 3 instance + 2 semantic queries
+    logits = torch.zeros(q, c)
+    point_logits = torch.full((q, len(pts)), -5.0)
+    point_logits[0] = torch.where(targets[0], 5.0, -5.0)  # query 0 fits the car best...
+    point_logits[3] = torch.where(targets[1], 5.0, -5.0)
+    cfg = {"class": 2.0, "mask": 5.0, "dice": 5.0}
+    free = torch.full((3,), -1)
+    a = match_queries(logits, point_logits, targets, segs, 3, free, cfg)
+    assert a.tolist() == [0, 3]
+    # ...but slot 2 tracked instance 5 last frame, so it keeps it
+    a = match_queries(logits, point_logits, targets, segs, 3, torch.tensor([-1, -1, 5]), cfg)
+    assert a.tolist() == [2, 3]
+
+
+def test_panoptic_fusion_assigns_voxels_to_confident_queries():
+    d = 2
+    feats = torch.zeros(1, d, 2, 2, 1)
+    feats[0, 0, 0] = 1.0  # x = 0 row: channel 0
+    feats[0, 1, 1, 0] = 1.0  # voxel (1, 0): channel 1
+    embed = torch.tensor([[[10.0, -10.0], [-10.0, 10.0], [10.0, 10.0]]])
+    c = LABELS.num_nonfree + 1
+    logits = torch.full((1, 3, c), -10.0)
+    logits[0, 0, LABELS.to_index(torch.tensor(CAR))] = 10.0   # instance query 0: car
+    logits[0, 1, LABELS.to_index(torch.tensor(ROAD))] = 10.0  # instance query 1: road (stuff)
+    logits[0, 2, -1] = 10.0                                   # query 2: no object
+    sem, slot, det = panoptic_fusion(logits, embed, feats, LABELS, 2, {"score_threshold": 0.3, "mask_threshold": 0.5})
+    assert sem[0, :, :, 0].tolist() == [[CAR, CAR], [ROAD, TABLE.free_class]]
+    assert slot[0, :, :, 0].tolist() == [[0, 0], [-1, -1]]
+    assert det.tolist() == [[True, False]]
+
+
+def test_gaussian_semantic_loss_by_hand():
+    c1 = LABELS.num_nonfree
+    probs = torch.zeros(1, c1, 2, 1, 1)
+    occ = torch.tensor([0.8, 0.1]).reshape(1, 2, 1, 1)
+    probs[0, 3, 0] = 0.6  # alpha * p(class 3) at voxel 0
+    target = torch.tensor([3, c1]).reshape(1, 2, 1, 1)  # voxel 1 is free
+    got = gaussian_semantic_loss(probs, occ, target, None, 0.25)
+    want = (-torch.log(torch.tensor(0.6)) - 0.25 * torch.log(torch.tensor(0.9))) / 1.25
+    assert torch.allclose(got, want)
+
+
+def test_dice_loss_perfect_and_opposite():
+    t = torch.tensor([[1.0, 0.0, 1.0]])
+    assert float(dice_loss(torch.tensor([[20.0, -20.0, 20.0]]), t)) < 1e-6
+    assert float(dice_loss(torch.tensor([[-20.0, 20.0, -20.0]]), t)) > 0.7

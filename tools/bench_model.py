@@ -1,0 +1,193 @@
+"""Benchmark the occupancy model on this machine: time and peak memory per stage.
+
+Runs (1) a paper-scale config forward at batch 1 (nuScenes: VoVNetV2-99, 6 cameras
+at 800x320, 200x200x16 grid) and (2) the CPU-scale config (``presets.CPU_TINY``)
+forward+backward, on random inputs with a realistic camera rig. Prints a table
+and writes JSON.
+
+    python tools/bench_model.py --json bench_model.json
+    python tools/bench_model.py --skip-paper            # CPU config only
+    python tools/bench_model.py --paper-fine-queries 2048  # cap the paper run
+
+Peak memory is the growth of the process's resident set (ru_maxrss) over the
+stage; ru_maxrss never decreases, so a stage that stays below an earlier peak
+reads 0: read the column as "new peak", and the first run's stages as exact.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import math
+import os
+import resource
+import sys
+import time
+
+os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import torch  # noqa: E402
+
+import engine  # noqa: E402
+from sgetaichi.classes import OCC3D_NUSCENES  # noqa: E402
+from sgetaichi.models import CPU_TINY, build_model, merge, DEFAULTS  # noqa: E402
+from sgetaichi.models.gaussian_encoder import FrameInputs  # noqa: E402
+from sgetaichi.models.splat_fusion import splat_gaussians  # noqa: E402
+
+
+def rig(n: int, height: float = 1.6) -> torch.Tensor:
+    """(n, 4, 4) cameras at the ego origin, spread evenly in yaw, OpenCV axes."""
+    base = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]], dtype=torch.float64)
+    out = []
+    for i in range(n):
+        a = 2 * math.pi * i / n
+        rz = torch.tensor([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1.0]], dtype=torch.float64)
+        m = torch.eye(4, dtype=torch.float64)
+        m[:3, :3] = rz @ base
+        m[2, 3] = height
+        out.append(m)
+    return torch.stack(out)
+
+
+def random_batch(cfg: dict, b: int, n: int, h: int, w: int, table, seed: int = 0) -> dict:
+    """A batch of random images and labels on the config's grid with a plausible rig."""
+    g = torch.Generator().manual_seed(seed)
+    grid = engine.VoxelGrid.from_range(cfg["grid"]["pc_range"], cfg["grid"]["voxel_size"])
+    k = torch.tensor([[w * 0.6, 0, w / 2], [0, w * 0.6, h / 2], [0, 0, 1.0]])
+    sem = torch.randint(0, table.num_classes, (b, *grid.shape), generator=g)
+    sem = torch.where(torch.rand(sem.shape, generator=g) < 0.8, table.free_class, sem)
+    inst = torch.where(torch.isin(sem, torch.tensor(table.thing_classes)),
+                       torch.randint(1, 20, sem.shape, generator=g), 0)
+    depth = torch.where(torch.rand(b, n, h, w, generator=g) < 0.05, torch.rand(b, n, h, w, generator=g) * 40 + 2, 0)
+    return {"images": torch.rand(b, n, 3, h, w, generator=g), "intrinsics": k.expand(b, n, 3, 3).clone(),
+            "cam_to_ego": rig(n).float().expand(b, n, 4, 4).clone(),
+            "ego_motion": torch.eye(4, dtype=torch.float64).expand(b, 4, 4).clone(),
+            "is_first": torch.ones(b, dtype=torch.bool), "lidar_depth": depth, "semantics": sem, "instances": inst,
+            "mask_camera": torch.ones(sem.shape, dtype=torch.bool)}
+
+
+def rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+class Stages:
+    """Times and peak-RSS growth of named stages."""
+
+    def __init__(self):
+        self.rows = []
+
+    def run(self, name, fn, *args):
+        m0, t0 = rss_mb(), time.perf_counter()
+        out = fn(*args)
+        self.rows.append({"stage": name, "seconds": time.perf_counter() - t0, "peak_rss_growth_mb": rss_mb() - m0})
+        return out
+
+
+def staged_forward(model, batch, st: Stages):
+    """The model's forward split into the benchmark's stages (same calls as OccupancyModel.forward)."""
+    hw = tuple(batch["images"].shape[-2:])
+    intr, c2e = batch["intrinsics"].float(), batch["cam_to_ego"].float()
+    feats = st.run("backbone+neck", model.image_features, batch["images"])
+    volume, _ = st.run("lifting", model.lifting, feats, intr, c2e, hw)
+    levels, full = st.run("pyramid", model.pyramid, volume)
+
+    def encode():
+        img = model.encoder_tokens(feats, intr, c2e, hw, model.stride, model.grid)
+        return model.encoder(FrameInputs(levels, full, img, batch["is_first"], batch["ego_motion"]), None)
+
+    gaussians, _, _ = st.run("gaussian_encoder", encode)
+    embed, probs, occ = st.run("splatting", splat_gaussians, gaussians, model.grid, model.cfg["splat"])
+
+    def decode():
+        vox = model.fusion(full, embed, occ)
+        img = model.decoder_tokens(feats, intr, c2e, hw, model.stride, model.grid)
+        return model.decoder(vox, img, model.decoder.initial_instance_queries(feats.shape[0]))
+
+    st.run("fusion+decoder", decode)
+
+
+def bench_paper(args) -> dict:
+    cfg = merge(DEFAULTS, {"backbone": {"type": args.paper_backbone},
+                           "encoder": {"fine": {"num_queries": args.paper_fine_queries}},
+                           "splat": {"backend": args.backend}})
+    model = build_model(cfg, OCC3D_NUSCENES).eval()
+    batch = random_batch(cfg, 1, 6, 320, 800, OCC3D_NUSCENES)
+    st = Stages()
+    with torch.no_grad():
+        t0 = time.perf_counter()
+        staged_forward(model, batch, st)
+        total = time.perf_counter() - t0
+    return {"config": "paper nuScenes (%s, 6 x 800x320, 200x200x16, %d fine queries)"
+                      % (args.paper_backbone, args.paper_fine_queries),
+            "stages": st.rows, "total_seconds": total, "peak_rss_mb": rss_mb()}
+
+
+def bench_cpu(args) -> dict:
+    cfg = merge(DEFAULTS, copy.deepcopy(CPU_TINY))
+    cfg["splat"]["backend"] = args.backend
+    model = build_model(cfg, OCC3D_NUSCENES).train()
+    batch = random_batch(cfg, 1, args.cpu_cams, 112, 256, OCC3D_NUSCENES)
+    # warm-up (Taichi compiles), then timed steps
+    out, state = model(batch)
+    model.losses(out, batch, state)[0]["loss"].backward()
+    times = []
+    st = None
+    for _ in range(args.repeats):
+        model.zero_grad(set_to_none=True)
+        t0 = time.perf_counter()
+        out, state = model(batch)
+        loss = model.losses(out, batch, state)[0]["loss"]
+        t1 = time.perf_counter()
+        loss.backward()
+        times.append((t1 - t0, time.perf_counter() - t1))
+    st = Stages()
+    with torch.no_grad():
+        staged_forward(model, batch, st)
+    fwd = min(t[0] for t in times)
+    bwd = min(t[1] for t in times)
+    return {"config": f"CPU_TINY ({args.cpu_cams} x 256x112, 100x100x8)", "stages": st.rows,
+            "forward_plus_losses_seconds": fwd, "backward_seconds": bwd, "step_seconds": fwd + bwd,
+            "all_steps": times, "peak_rss_mb": rss_mb(),
+            "parameters": sum(p.numel() for p in model.parameters())}
+
+
+def table(res: dict) -> str:
+    lines = [res["config"], f"{'stage':<20}{'seconds':>10}{'RSS +MB':>10}"]
+    for r in res["stages"]:
+        lines.append(f"{r['stage']:<20}{r['seconds']:>10.3f}{r['peak_rss_growth_mb']:>10.0f}")
+    for k in ("total_seconds", "forward_plus_losses_seconds", "backward_seconds", "step_seconds", "peak_rss_mb"):
+        if k in res:
+            lines.append(f"{k:<20}{res[k]:>10.3f}")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--json", default="bench_model.json", help="where to write the results")
+    p.add_argument("--backend", default="taichi", choices=["taichi", "torch"], help="splat backend")
+    p.add_argument("--skip-paper", action="store_true", help="only the CPU config")
+    p.add_argument("--skip-cpu", action="store_true", help="only the paper config")
+    p.add_argument("--paper-backbone", default="vovnet99", choices=["vovnet99", "resnet50"])
+    p.add_argument("--paper-fine-queries", type=int, default=8192, help="cap the paper run's fine queries")
+    p.add_argument("--cpu-cams", type=int, default=6)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch's default)")
+    args = p.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    engine.init("cpu")
+    results = {"torch_threads": torch.get_num_threads(), "backend": args.backend}
+    if not args.skip_cpu:
+        results["cpu"] = bench_cpu(args)
+        print(table(results["cpu"]), flush=True)
+    if not args.skip_paper:
+        results["paper"] = bench_paper(args)
+        print(table(results["paper"]), flush=True)
+    with open(args.json, "w") as f:
+        json.dump(results, f, indent=1)
+    print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()
