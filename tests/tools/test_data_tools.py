@@ -170,3 +170,56 @@ def test_show_sample_writes_png(nus, tmp_path):
     img = cv2.imread(out)
     assert img is not None and img.shape[0] > 100 and img.shape[1] > 400
     assert img.reshape(-1, 3).std(0).min() > 10          # not a blank picture
+
+
+def test_prepare_waymo_converts_mmdet3d_infos(tmp_path):
+    """A TrackOcc-style (mmdet3d v1.1) info pickle over the same files gives the same items as the
+    writer's own info file."""
+    import pickle
+
+    import prepare_waymo
+    from sgetaichi.data.formats import write_waymo
+    from sgetaichi.data.frame_info import load_info
+    from sgetaichi.data.toy_scene import make_toy_scene
+
+    occ_root, data_root = tmp_path / "occ", tmp_path / "kitti"
+    scene = make_toy_scene("seg", 3, num_cameras=5, class_table="occ3d_waymo")
+    write_waymo([("train", scene)], str(occ_root))
+    _, ours = load_info(str(occ_root / "waymo_infos_train.json"), str(occ_root))
+    data_list = []
+    for f in ours:
+        idx = f.frame_index                               # split 0, sequence 0
+        images = {}
+        for k, (cam, path) in enumerate(zip(prepare_waymo.WAYMO_CAMS, f.image_paths)):
+            os.makedirs(data_root / "training" / f"image_{k}", exist_ok=True)
+            img = cv2.imread(path)
+            cv2.imwrite(str(data_root / "training" / f"image_{k}" / f"{idx:07d}.jpg"), img,
+                        [cv2.IMWRITE_JPEG_QUALITY, 100])
+            images[cam] = {"img_path": f"{idx:07d}.jpg", "cam2img": f.intrinsics[k].tolist(),
+                           "lidar2cam": np.linalg.inv(f.cam_to_ego[k]).tolist()}
+        pts = np.fromfile(f.lidar_path, np.float32).reshape(-1, 4)
+        pts[:, :3] = pts[:, :3] @ f.lidar_to_ego[:3, :3].T.astype(np.float32) + f.lidar_to_ego[:3, 3].astype(np.float32)
+        os.makedirs(data_root / "training" / "velodyne", exist_ok=True)
+        pts.tofile(data_root / "training" / "velodyne" / f"{idx:07d}.bin")
+        data_list.append({"sample_idx": idx, "timestamp": f.timestamp_us, "ego2global": f.ego_to_global.tolist(),
+                          "images": images, "lidar_points": {"lidar_path": f"{idx:07d}.bin", "num_pts_feats": 4}})
+    with open(tmp_path / "infos.pkl", "wb") as fh:
+        pickle.dump({"metainfo": {"version": "1.1"}, "data_list": data_list[::-1]}, fh)
+    out = str(tmp_path / "converted.json")
+    assert prepare_waymo.convert(str(tmp_path / "infos.pkl"), str(data_root), str(occ_root), "train", out,
+                                 grid={"range": list(scene.grid_range), "voxel_size": scene.voxel_size,
+                                       "shape": list(scene.frames[0].semantics.shape)}) == 3
+    a = build_dataset("waymo", str(occ_root), "train")
+    b = build_dataset("waymo", str(occ_root), "train", info_file=out)
+    assert [f.frame_index for f in b.frames] == [0, 1, 2] and b.frames[1].prev == b.frames[0].token
+    for i in range(3):
+        x, y = a[i], b[i]
+        for k in ("semantics", "instances", "mask_camera", "mask_lidar", "intrinsics", "cam_to_ego", "ego_motion"):
+            assert torch_equal(x[k], y[k]), k
+        # same returns, now stored in the ego frame: same depth maps (float32 rounding aside)
+        np.testing.assert_allclose(x["lidar_depth"].numpy(), y["lidar_depth"].numpy(), atol=1e-4)
+
+
+def torch_equal(a, b):
+    import torch
+    return bool(torch.allclose(a.double(), b.double(), atol=1e-6)) if a.is_floating_point() else bool(torch.equal(a, b))
