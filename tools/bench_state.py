@@ -42,14 +42,18 @@ def ring_cameras(n, width, height, device):
 
 def timed(fn, repeat):
     fn()  # warm-up: compiles (or loads from the offline cache) the kernels
-    times = []
+    times, cpu = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
         if torch.cuda.is_available():
             torch.cuda.synchronize()
         times.append((time.perf_counter() - t0) * 1e3)
-    return {"median_ms": statistics.median(times), "best_ms": min(times)}
+        cpu.append((time.process_time() - c0) * 1e3)
+    # wall time suffers when other processes share the cores; process CPU time (all threads,
+    # spin-waits included) much less so, and is reported beside it
+    return {"median_ms": statistics.median(times), "best_ms": min(times), "cpu_best_ms": min(cpu),
+            "cpu_median_ms": statistics.median(cpu)}
 
 
 def main():
@@ -113,10 +117,13 @@ def main():
             "torch": torch.__version__}
     print(f"GaussianState refresh, K={k}, M={cfg.num_new}, grid {grid.shape}, 6 cameras, arch={arch}, "
           f"{info['eligible']} eligible, load {info['load_avg'][0]:.1f} on {info['cpu_count']} cores")
-    print(f"{'step':56s} {'taichi ms (med/best)':>21s} {'torch ms (med/best)':>21s} {'torch/taichi':>13s}")
+    print(f"{'step':56s} {'taichi wall ms':>18s} {'torch wall ms':>18s} {'torch/taichi':>13s} "
+          f"{'cpu ms taichi / torch':>22s}")
+    print(f"{'':56s} {'median / best':>18s} {'median / best':>18s} {'median, best':>13s}")
     for r in rows:
-        print(f"{r['step']:56s} {r['taichi']['median_ms']:9.2f} / {r['taichi']['best_ms']:7.2f}   "
-              f"{r['torch']['median_ms']:9.2f} / {r['torch']['best_ms']:7.2f}   {r['ratio_median']:6.2f}x")
+        ti_, to = r["taichi"], r["torch"]
+        print(f"{r['step']:56s} {ti_['median_ms']:8.2f} / {ti_['best_ms']:7.2f} {to['median_ms']:8.2f} / {to['best_ms']:7.2f}"
+              f"  {r['ratio_median']:5.2f}x {r['ratio_best']:5.2f}x {ti_['cpu_median_ms']:9.2f} / {to['cpu_median_ms']:8.2f}")
     if args.out:
         with open(args.out, "w") as f:
             json.dump({"config": info, "results": rows}, f, indent=2)

@@ -11,6 +11,7 @@ way (:meth:`Refresh.gather`). The slot buffers are plain tensors; the state is i
 """
 import dataclasses
 import functools
+import math
 from typing import NamedTuple
 
 import taichi as ti
@@ -28,7 +29,7 @@ NO_CLASS = -1  # class of a slot that has not been decoded yet
 
 @dataclasses.dataclass(frozen=True)
 class StateConfig:
-    """The state's hyper-parameters (defaults from SGE)."""
+    """The state's hyper-parameters (data; defaults as in the ``engine.state`` functions)."""
 
     num_slots: int = 8192     # K
     num_new: int = 2048       # M: at least this many new slots per refresh
@@ -52,6 +53,9 @@ class StateConfig:
                 raise ValueError(f"StateConfig.{name} must lie in [0, 1], got {getattr(self, name)!r}")
         if not self.lam_dist > 0:
             raise ValueError(f"StateConfig.lam_dist must be positive, got {self.lam_dist!r}")
+        for name in ("tau_rho", "tau_alpha", "beta"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"StateConfig.{name} must be finite, got {getattr(self, name)!r}")
 
 
 class Refresh(NamedTuple):

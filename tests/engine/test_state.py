@@ -364,7 +364,6 @@ def test_refresh_invariants_over_many_steps(device):
 
 
 def test_refresh_backends_agree_and_seed_reproduces(device):
-    cfg = StateConfig(num_slots=40, num_new=10, policy="topk")
     for cfg in (StateConfig(num_slots=40, num_new=10), StateConfig(num_slots=40, num_new=10, policy="topk")):
         a = _run_refreshes(12, "taichi", 5, cfg, device, check=False)
         b = _run_refreshes(12, "torch", 5, cfg, device, check=False)
@@ -373,7 +372,7 @@ def test_refresh_backends_agree_and_seed_reproduces(device):
             assert torch.allclose(getattr(a, name).double(), getattr(b, name).double(), atol=1e-5), name
             assert torch.equal(getattr(a, name), getattr(c, name)), name
     d = _run_refreshes(12, "taichi", 6, cfg, device, check=False)
-    assert not torch.equal(a.slot_id, d.slot_id)
+    assert not torch.equal(a.ref_positions, d.ref_positions)
 
 
 def test_refresh_gather_indexes_model_features():
