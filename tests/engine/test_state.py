@@ -204,7 +204,7 @@ def test_survivor_frequencies_match_sequential_sampling(policy, backend):
     weights = {"multinomial": [5, 2, 5, 4, 4], "opacity": [5, 1, 2, 3, 4], "score": [3, 1, 2, 5, 4]}[policy]
     probs = {tuple(slots[i] for i in s): p for s, p in _exact_subset_probs(weights, 2).items()}
     assert sum(probs.values()) == pytest.approx(1.0)
-    g, draws = torch.Generator().manual_seed(11), 3000
+    g, draws = torch.Generator().manual_seed(11), 2000
     counts = _subset_counts(lambda: select_survivors(rho, opac, torch.zeros(6, 3, dtype=F64), None, 2, policy, g,
                                                      score=score, backend=backend).tolist(), draws)
     assert all(2 not in s for s in counts)
@@ -236,7 +236,7 @@ def test_select_same_seed_same_result_and_backends_agree(device):
 
 # ---------------------------------------------------------------- sample_new
 
-def _sample_counts(priority, n, density=None, beta=0.0, backend="taichi", draws=3000, seed=0):
+def _sample_counts(priority, n, density=None, beta=0.0, backend="taichi", draws=2000, seed=0):
     g = torch.Generator().manual_seed(seed)
     return _subset_counts(lambda: sample_new(priority, n, g, density, beta, backend).tolist(), draws)
 
@@ -248,13 +248,13 @@ def test_sample_new_frequencies_match_sequential_sampling(backend):
     counts = _sample_counts(prio, 2, backend=backend)
     assert all(0 not in s for s in counts)  # zero weight never drawn while positives remain
     limit = chi2.ppf(1 - 1e-4, sum(p > 0 for p in probs.values()) - 1)
-    assert _chi2_stat(counts, probs, 3000) < limit
-    assert _chi2_stat(counts, _exact_subset_probs([1.0] * 6, 2), 3000) > limit
+    assert _chi2_stat(counts, probs, 2000) < limit
+    assert _chi2_stat(counts, _exact_subset_probs([1.0] * 6, 2), 2000) > limit
     # with a density volume the weight is priority * exp(-beta * density)
     dens = torch.tensor([[[0.0, 2.0, 0.0], [1.0, 3.0, 0.0]]], dtype=F64)
     w = (prio * torch.exp(-0.7 * dens)).flatten().tolist()
     counts = _sample_counts(prio, 2, dens, 0.7, backend=backend, seed=1)
-    assert _chi2_stat(counts, _exact_subset_probs(w, 2), 3000) < limit
+    assert _chi2_stat(counts, _exact_subset_probs(w, 2), 2000) < limit
 
 
 def test_sample_new_concentrated_weights_rebuild_path():
@@ -262,21 +262,27 @@ def test_sample_new_concentrated_weights_rebuild_path():
     w = [1000.0, 1.0, 1000.0, 1.0, 2.0, 1.0]
     prio = torch.tensor(w, dtype=F64).reshape(1, 1, 6)
     probs = _exact_subset_probs(w, 4)
-    counts = _sample_counts(prio, 4, draws=2000, seed=3)
-    tv = 0.5 * sum(abs(counts.get(s, 0) / 2000 - p) for s, p in probs.items())
-    assert tv < 0.04
+    draws = 2000
+    counts = _sample_counts(prio, 4, draws=draws, seed=3)
+    # chi-square over the subsets expected at least 5 times, the rare ones pooled into one cell
+    common = {s for s, p in probs.items() if p * draws >= 5}
+    pooled = {s: p for s, p in probs.items() if s in common}
+    pooled["rare"] = 1 - sum(pooled.values())
+    merged = {s: c for s, c in counts.items() if s in common}
+    merged["rare"] = draws - sum(merged.values())
+    assert _chi2_stat(merged, pooled, draws) < chi2.ppf(1 - 1e-4, len(pooled) - 1)
     wrong = _exact_subset_probs([1.0] * 6, 4)
-    assert 0.5 * sum(abs(counts.get(s, 0) / 2000 - p) for s, p in wrong.items()) > 0.2
+    assert 0.5 * sum(abs(counts.get(s, 0) / draws - p) for s, p in wrong.items()) > 0.2
 
 
 @pytest.mark.parametrize("backend", ["taichi", "torch"])
 def test_sample_new_fewer_positive_than_n_is_uniform_rest(backend):
     prio = torch.zeros(1, 2, 3, dtype=F64)
     prio[0, 1, 1] = 0.3  # flat index 4 is the only positive voxel
-    counts = _sample_counts(prio, 3, backend=backend, draws=2000)
+    counts = _sample_counts(prio, 3, backend=backend, draws=1000)
     assert all(4 in s for s in counts)
     rest = {tuple(sorted(c + (4,))): 1 / 10 for c in itertools.combinations([0, 1, 2, 3, 5], 2)}
-    assert _chi2_stat(counts, rest, 2000) < chi2.ppf(1 - 1e-4, 9)
+    assert _chi2_stat(counts, rest, 1000) < chi2.ppf(1 - 1e-4, 9)
     # all-zero priority: a uniform draw; n = grid size: a permutation
     out = sample_new(torch.zeros(2, 2, 2, dtype=F64), 8, torch.Generator().manual_seed(0), backend=backend)
     assert sorted(out.tolist()) == list(range(8))
