@@ -104,19 +104,42 @@ def load_checkpoint(path, map_location="cpu") -> dict:
 
 
 # ------------------------------------------------------------------ RNG states
-def rng_state() -> dict:
-    """This process's global RNG states (python, numpy, torch CPU and CUDA)."""
+def module_generators(model: torch.nn.Module | None) -> dict:
+    """``{"module.path:attr": torch.Generator}`` of every generator a module holds as an attribute.
+
+    Models keep private generators (e.g. for loss point sampling) outside their
+    state dict; exact resume needs their states too.
+    """
+    found = {}
+    if model is None:
+        return found
+    for path, mod in model.named_modules():
+        for attr, value in vars(mod).items():
+            if isinstance(value, torch.Generator):
+                found[f"{path}:{attr}"] = value
+    return found
+
+
+def rng_state(model: torch.nn.Module | None = None) -> dict:
+    """This process's RNG states: python, numpy, torch CPU and CUDA, and ``model``'s own generators."""
     return {
         "python": random.getstate(),
         "numpy": np.random.get_state(),
         "torch": torch.get_rng_state(),
         "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+        "generators": {k: g.get_state() for k, g in module_generators(model).items()},
     }
 
 
-def set_rng_state(state: dict) -> None:
+def set_rng_state(state: dict, model: torch.nn.Module | None = None) -> None:
+    """Restore :func:`rng_state`; a generator of ``model`` missing from ``state`` is an error."""
     random.setstate(state["python"])
     np.random.set_state(state["numpy"])
     torch.set_rng_state(state["torch"])
     if state.get("cuda") is not None and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
+    saved = state.get("generators", {})
+    for name, gen in module_generators(model).items():
+        if name not in saved:
+            raise CheckpointError(f"the checkpoint holds no state for the model's generator {name}")
+        gen.set_state(saved[name])

@@ -34,12 +34,13 @@ class Components:
 
 
 def class_table_for(dataset, data_cfg: dict) -> ClassTable:
-    """The dataset's class table: its ``class_table`` attribute, else the one of its format."""
-    table = getattr(dataset, "class_table", None)
-    if isinstance(table, ClassTable):
-        return table
-    if isinstance(table, str):
-        return get_table(table)
+    """The dataset's class table (its ``table`` / ``class_table`` attribute), else the one of its format."""
+    for name in ("table", "class_table"):
+        table = getattr(dataset, name, None)
+        if isinstance(table, ClassTable):
+            return table
+        if isinstance(table, str):
+            return get_table(table)
     fmt = data_cfg.get("format")
     if fmt not in FORMAT_TABLES:
         raise ValueError(f"data.format {fmt!r} has no class table; known formats: {sorted(FORMAT_TABLES)}")

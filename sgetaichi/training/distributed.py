@@ -44,10 +44,12 @@ def init_distributed(device_type: str = "cpu", backend: str | None = None) -> Di
     if device_type == "cuda":
         if not torch.cuda.is_available():
             raise RuntimeError("init_distributed(device_type='cuda'): no CUDA GPU is visible")
-        if local >= torch.cuda.device_count():
+        # One visible GPU per process (see launch.pin_gpu_per_rank), or all of them.
+        index = 0 if torch.cuda.device_count() == 1 else local
+        if index >= torch.cuda.device_count():
             raise RuntimeError(f"LOCAL_RANK {local} but only {torch.cuda.device_count()} GPUs are visible")
-        torch.cuda.set_device(local)
-        device = torch.device("cuda", local)
+        torch.cuda.set_device(index)
+        device = torch.device("cuda", index)
     else:
         device = torch.device("cpu")
     if world > 1 and not dist.is_initialized():

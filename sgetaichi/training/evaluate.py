@@ -31,12 +31,12 @@ def _numpy(x) -> np.ndarray:
 def scene_sequences(dataset) -> list[tuple[str, list[int]]]:
     """[(scene name, dataset indices of its frames in time order)] in the dataset's scene order.
 
-    Uses ``dataset.scene_sequences()`` or ``dataset.frames`` (FrameInfo-like: ``scene``,
+    Uses ``dataset.scenes()`` or ``dataset.frames`` (FrameInfo-like: ``scene``,
     ``frame_index``) when the dataset has them, else reads every item's "scene" and
     "frame_index" (slow: loads the items).
     """
-    if hasattr(dataset, "scene_sequences"):
-        return [(str(s), list(ix)) for s, ix in dataset.scene_sequences()]
+    if callable(getattr(dataset, "scenes", None)):
+        return [(str(s), list(ix)) for s, ix in dataset.scenes()]
     frames = getattr(dataset, "frames", None)
     if frames is not None and len(frames) == len(dataset) and all(hasattr(f, "scene") for f in frames):
         keys = [(f.scene, int(f.frame_index)) for f in frames]

@@ -88,8 +88,8 @@ class TrainLogger:
 
     def step(self, loss: float, lr: float, samples_per_s: float) -> None:
         if self.bar is not None:
-            self.bar.update(1)
             self.bar.set_postfix(loss=f"{loss:.4f}", lr=f"{lr:.2e}", sps=f"{samples_per_s:.2f}", refresh=False)
+            self.bar.update(1)
 
     def log(self, global_step: int, stage: str, epoch: int, iteration: int, lr: float,
             samples_per_s: float, scalars: dict) -> None:

@@ -60,15 +60,28 @@ def autocast_context(device: torch.device, amp: str):
 
 
 def grid_geometry(dataset) -> tuple[tuple[float, float, float], float]:
-    """(origin (3,) metres, voxel size metres) of the dataset's voxel grid."""
-    grid = getattr(dataset, "grid", None)
-    if grid is not None and hasattr(grid, "origin"):
-        return tuple(grid.origin), float(grid.voxel_size)
-    if isinstance(grid, dict) and "range" in grid:
-        return tuple(grid["range"][:3]), float(grid["voxel_size"])
-    rng, vs = getattr(dataset, "grid_range", None), getattr(dataset, "voxel_size", None)
-    if rng is not None and vs is not None:
-        return tuple(rng[:3]), float(vs)
+    """(origin (3,) metres, voxel size metres) of the dataset's voxel grid.
+
+    Looks for ``grid`` (a VoxelGrid, or a dict with "range" and "voxel_size") or
+    ``grid_range`` + ``voxel_size`` on the dataset and on what it wraps (``reader``,
+    ``frames``, ``dataset``).
+    """
+    todo, seen = [dataset], set()
+    while todo:
+        obj = todo.pop(0)
+        if obj is None or id(obj) in seen:
+            continue
+        seen.add(id(obj))
+        grid = getattr(obj, "grid", None)
+        if grid is not None and hasattr(grid, "origin"):
+            return tuple(grid.origin), float(grid.voxel_size)
+        if isinstance(grid, dict) and "range" in grid:
+            return tuple(grid["range"][:3]), float(grid["voxel_size"])
+        rng, vs = getattr(obj, "grid_range", None), getattr(obj, "voxel_size", None)
+        if rng is not None and vs is not None:
+            return tuple(rng[:3]), float(vs)
+        todo += [getattr(obj, k, None) for k in ("reader", "frames", "dataset") if not isinstance(
+            getattr(obj, k, None), (list, tuple))]
     raise ValueError(f"{type(dataset).__name__} exposes no voxel grid (grid / grid_range + voxel_size); "
                      "the 3D augmentation needs it")
 
@@ -126,7 +139,7 @@ class Trainer:
                 self.ema.load_state_dict(ckpt["ema"])
             self.position = dict(ckpt["position"])
             states = ckpt["rng"]
-            ckpt_mod.set_rng_state(states[self.ctx.rank % len(states)])
+            ckpt_mod.set_rng_state(states[self.ctx.rank % len(states)], self.model)
         else:
             seed_everything(self.seed + 1000 * self.ctx.rank)
         self.logger = None
@@ -172,7 +185,7 @@ class Trainer:
     # ------------------------------------------------------------ checkpoint
     def _save(self, stage: str, it: int, epoch: int, order, global_step: int, done: bool) -> None:
         """Checkpoint after ``it`` iterations of ``stage``; ``order`` is the running epoch's sample order."""
-        rng = dist_mod.all_gather_objects(ckpt_mod.rng_state(), self.ctx)
+        rng = dist_mod.all_gather_objects(ckpt_mod.rng_state(self.model), self.ctx)
         if self.ctx.is_main:
             position = {"stage": stage, "stage_index": self.stages.index(stage), "iteration": it,
                         "epoch": epoch, "sampler_order": list(order) if order is not None else None, "global_step": global_step,

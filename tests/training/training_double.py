@@ -36,6 +36,8 @@ class DoubleModel(nn.Module):
         self.unused = nn.Linear(2, 2)   # never used: DDP must cope (find_unused_parameters)
         self.dropout = float(cfg["dropout"])
         self.decay = float(cfg["memory"]["decay"])
+        # A private generator outside the state dict (like a loss's point sampler): resume must restore it.
+        self._loss_gen = torch.Generator().manual_seed(0)
 
     def forward(self, batch, state=None):
         imgs = batch["images"].float()
@@ -50,6 +52,8 @@ class DoubleModel(nn.Module):
     def losses(self, outputs, batch, state):
         target = batch["semantics"].long().clone()
         target[batch["mask_camera"] == 0] = 255
+        keep = torch.rand(target.shape, generator=self._loss_gen) < 0.7   # random voxel subset
+        target[~keep] = 255
         ce = F.cross_entropy(outputs["logits"].float(), target, ignore_index=255)
         return {"loss": ce, "loss_ce": ce.detach()}, state
 

@@ -1,0 +1,41 @@
+# CPU scale on the synthetic "tiny" world (8 train / 2 val scenes of 40 frames, 6 cameras at 256x112,
+# a 100x100x8 grid at 0.8 m). Generate the data first:
+#   python tools/make_synthetic.py --preset tiny --format nuscenes --out data/synthetic_tiny --seed 0
+# then train (2 CPU cores):
+#   python tools/train.py configs/cpu_tiny.yaml --ti-arch cpu
+# The model section is sgetaichi.models.presets.CPU_TINY.
+data:
+  format: nuscenes
+  root: data/synthetic_tiny
+  image_size: null            # the stored 256x112
+  val: {split: val}
+model:
+  grid: {pc_range: [-40.0, -40.0, -1.0, 40.0, 40.0, 5.4], voxel_size: 0.8}
+  backbone: {type: resnet_tiny, widths: [16, 32, 64, 128]}
+  neck: {channels: 64}
+  lifting: {depth_bins: 32, depth_min: 1.0, depth_max: 45.0, context_channels: 32, mid_channels: 64}
+  pyramid: {blocks: [1, 1, 1], channels: [16, 32, 48], strides: [1, 2, 2], out_channels: 48}
+  encoder:
+    dim: 64
+    coarse: {num_queries: 128}
+    fine: {num_queries: 1024}
+    point_transformer: {layers: 2, dim: 64, heads: 4, window: 256, deform_points: 4, ffn_ratio: 2.0}
+  splat: {embed_dim: 32}
+  fusion: {channels: 64, mid_channels: 16}
+  decoder: {layers: 2, dim: 64, heads: 4, instance_queries: 48, semantic_queries: 16, deform_points: 4,
+            ffn_ratio: 2.0}
+  loss: {num_points: 4096}
+train:
+  batch_size: 1
+  num_workers: 1
+  optimizer: {lr: 2.0e-3, backbone_lr: 2.0e-3, weight_decay: 0.01}   # a from-scratch backbone: one rate
+  schedule: {warmup_iters: 20, warmup_ratio: 0.01, min_lr_ratio: 0.01}
+  ema: {enabled: false}
+  single: {epochs: 1, max_iters: 240, augment: {flip_prob: 0.5, max_rotation_deg: 5.0}}
+  multi: {epochs: 1, max_iters: 30, clip_len: 2}
+  log_interval: 5
+  checkpoint_interval: 50
+  keep_checkpoints: 2
+eval:
+  protocol: lags
+  mask: camera
