@@ -1,4 +1,6 @@
 """The synthetic world: generation, ids and tracks, sensors against each other, masks, determinism, kernels."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -229,8 +231,12 @@ def test_lidar_agrees_with_camera_depth(rec):
 def test_kernels_match_numpy_references(rec):
     scene = S.build_scene("test", 0, SEED)
     fw = S.frame_world(scene, 0.5, KEEP_RADIUS)
+    # the numpy twins are slow: keep the primitives that reach into the grid (plenty for the comparison)
+    near = np.nonzero(np.abs(fw.prim_f[:, :2]).max(1) - fw.prim_f[:, 8] < 24.0)[0]
+    fw = replace(fw, prim_f=fw.prim_f[near], prim_i=fw.prim_i[near])
+    assert len(near) > 15 and {0, 1, 2} <= set(fw.prim_i[:, 0])
     rng = np.random.default_rng(0)
-    d = rng.normal(size=(4000, 3))
+    d = rng.normal(size=(1500, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     o = np.array([0.9, 0.1, 1.7])
     a, b = S.cast_rays(fw, o, d), _cast_rays_reference(fw, o, d)
@@ -251,9 +257,11 @@ def test_kernels_match_numpy_references(rec):
     # camera depth: every pixel ray's distance times its z factor
     dirs, origin, zf = pixel_rays(rec.cameras[0])
     out = S.render_camera(fw, rec.cameras[0])
-    ref = _cast_rays_reference(fw, origin, dirs.reshape(-1, 3))
+    ref = _cast_rays_reference(fw, origin, dirs[::2, ::2].reshape(-1, 3), t_far=250.0)
     fin = np.isfinite(ref["t"])
-    assert np.allclose(out["depth"].ravel()[fin], (ref["t"] * zf.ravel())[fin], rtol=1e-4, atol=1e-3)
+    got = out["depth"][::2, ::2].ravel()
+    assert fin.sum() > 500 and np.array_equal(np.isfinite(got), fin)
+    assert np.allclose(got[fin], (ref["t"] * zf[::2, ::2].ravel())[fin], rtol=1e-4, atol=1e-3)
 
 
 def test_waymo_variant_uses_its_rig_and_table():

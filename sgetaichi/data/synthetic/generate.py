@@ -8,9 +8,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from ...classes import get_table
 from ..records import FrameRecord, ObjectBox, SceneRecord
 from .kinds import class_lut, thing_kinds
-from .motion import plan_ego, spawn_traffic
+from .motion import footprints, plan_ego, spawn_traffic
 from .presets import Preset, get_preset
 from .raycast import camera_mask_rays, cast_rays, cull_by_range, lidar_sweep, mask_rays, render_camera
 from .rig import LIDARS, camera_rig, lidar_to_ego
@@ -35,7 +36,7 @@ def build_scene(preset, scene_index: int, seed: int) -> SceneWorld:
     layout, ground, origin, res, static, ids = build_town(preset, rng)
     times = np.arange(preset.frames) * KEYFRAME_DT
     ego, stops = plan_ego(layout, float(times[-1]), rng)
-    movers = spawn_traffic(layout, ego, stops, times, preset, rng, ids)
+    movers = spawn_traffic(layout, ego, stops, times, preset, rng, ids, footprints(static))
     az, el = rng.uniform(0, 2 * np.pi), np.deg2rad(rng.uniform(35, 65))
     sun = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
     return SceneWorld(ground, origin, res, static + movers, ego, times, sun,
@@ -63,7 +64,6 @@ def render_frame(preset, scene: SceneWorld, index: int, seed: int = 0, scene_ind
     preset = get_preset(preset)
     table = preset.class_table
     lut, things = class_lut(table), thing_kinds(table)
-    from ...classes import get_table
     free = get_table(table).free_class
     t = float(scene.times[index])
     fw = frame_world(scene, t, keep_radius=KEEP_RADIUS)

@@ -18,6 +18,8 @@ from .town import CURB, INNER_LANE, OUTER_LANE, ROAD_HALF, SIDEWALK, Layout
 from .world import Track, WorldObject
 
 DT = 0.05          # simulation step, seconds
+EGO_FRONT = 3.9    # metres from the ego's rear axle (its pose) to its front bumper
+EGO_CENTRE = 1.4   # metres from the rear axle to the body's centre
 
 
 def _fillet_path(corners, radii, step=0.25) -> np.ndarray:
@@ -98,7 +100,8 @@ def plan_ego(layout: Layout, duration: float, rng) -> tuple[Track, list]:
     events = []
     for (jpos, hin), turn in zip(junctions, turns):
         din = dirs[hin]
-        stop_pt = jpos - din * (ROAD_HALF + SIDEWALK + 1.5) + np.array([din[1], -din[0]]) * OUTER_LANE
+        # the ego's pose is its rear axle: stop with the front bumper ~1.5 m before the crossing
+        stop_pt = jpos - din * (ROAD_HALF + SIDEWALK + 1.5 + EGO_FRONT) + np.array([din[1], -din[0]]) * OUTER_LANE
         k = int(np.argmin(np.hypot(*(path - stop_pt).T)))
         events.append((s_path[k], turn, jpos, hin, rng.random() < 0.5))
     cruise = rng.uniform(7.0, 10.0)
@@ -150,12 +153,34 @@ def _line_track(p0, direction, length, speed, t0, s_start=0.0, pause=None) -> Tr
                  np.array([s_start, s_p, s_p, length]))
 
 
-def spawn_traffic(layout: Layout, ego: Track, stops: list, times: np.ndarray, preset, rng, ids) -> list:
-    """Moving vehicles, cyclists and pedestrians near the ego's route, without collisions."""
+def footprints(objects: list) -> np.ndarray:
+    """(N, 3) x, y, radius (metres, global) of the parts of static objects below 2 m, buildings left out
+    (they stand off the roads and sidewalks): what a mover must not walk or drive through."""
+    rows = []
+    for obj in objects:
+        if obj.kind == KIND["building"]:
+            continue
+        f = obj.parts_f
+        low = (f[:, 2] - f[:, 5]) < 2.0
+        if not low.any():
+            continue
+        r = float(np.max(np.hypot(f[low, 0], f[low, 1]) + np.hypot(f[low, 3], f[low, 4])))
+        x, y, _ = obj.track.pose(0.0)
+        rows.append((x, y, r))
+    return np.array(rows, dtype=np.float64).reshape(-1, 3)
+
+
+def spawn_traffic(layout: Layout, ego: Track, stops: list, times: np.ndarray, preset, rng, ids,
+                  obstacles: np.ndarray | None = None) -> list:
+    """Moving vehicles, cyclists and pedestrians near the ego's route, clear of the ego, of each other
+    and of the static ``obstacles`` (N, 3) x, y, radius."""
+    obstacles = np.zeros((0, 3)) if obstacles is None else obstacles
     lo, hi = layout.extent
     span = hi - lo
     dense_t = np.arange(times[0], times[-1] + 1e-6, 0.25)
-    ego_xy = ego.pose(dense_t)[:, :2]
+    ego_pose = ego.pose(dense_t)
+    # the ego's body centre lies ahead of its rear axle
+    ego_xy = ego_pose[:, :2] + EGO_CENTRE * np.stack([np.cos(ego_pose[:, 2]), np.sin(ego_pose[:, 2])], 1)
     accepted, accepted_xy = [], []
     dirs = {0: np.array([1.0, 0.0]), 1: np.array([0.0, 1.0])}
 
@@ -165,6 +190,10 @@ def spawn_traffic(layout: Layout, ego: Track, stops: list, times: np.ndarray, pr
             return
         if np.min(np.hypot(*(xy - ego_xy).T)) < clearance + 2.5:
             return
+        if len(obstacles):
+            near = np.hypot(*(obstacles[:, None, :2] - xy[None, :: 2]).transpose(2, 0, 1))
+            if np.any(near < obstacles[:, 2:3] + clearance * 0.6):
+                return
         for oxy, ocl in accepted_xy:
             if np.min(np.hypot(*(xy - oxy).T)) < clearance + ocl:
                 return

@@ -94,7 +94,7 @@ def _static(kind_name, parts, x, y, yaw, ids) -> WorldObject:
     return WorldObject(ids(), KIND[kind_name], f, i, Track.static(x, y, yaw))
 
 
-def _block_objects(layout: Layout, bi: int, bj: int, rng, ids, ground, gorigin, res) -> list:
+def _block_objects(layout: Layout, bi: int, bj: int, rng, ids) -> list:
     """Buildings, trees, hedges and lots of one block [bi B, (bi+1) B] x [bj B, (bj+1) B]."""
     B = layout.block
     x0, y0 = bi * B + ROAD_HALF + SIDEWALK, bj * B + ROAD_HALF + SIDEWALK
@@ -219,6 +219,6 @@ def build_town(preset, rng, res: float = 0.25):
     objs = []
     for bi in range(-1, n + 1):
         for bj in range(-1, n + 1):
-            objs += _block_objects(layout, bi, bj, rng, ids, ground, origin, res)
+            objs += _block_objects(layout, bi, bj, rng, ids)
     objs += _street_objects(layout, rng, ids)
     return layout, ground, origin, res, objs, ids

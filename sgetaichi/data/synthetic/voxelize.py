@@ -15,6 +15,7 @@ import taichi as ti
 
 from engine import _runtime
 
+from .kinds import KIND
 from .world import BOX, CYLINDER, FrameWorld
 
 _NONE = -1
@@ -80,7 +81,7 @@ def _priorities(fw: FrameWorld, thing_kinds) -> np.ndarray:
     return np.where(np.asarray(thing_kinds)[fw.prim_i[:, 1]], 2, 1).astype(np.int32)
 
 
-def _decode(key: np.ndarray, n: int) -> np.ndarray:
+def _decode(key: np.ndarray) -> np.ndarray:
     out = np.full(key.shape, _NONE, np.int32)
     hit = key >= 0
     out[hit] = (1 << 24) - 1 - (key[hit] & ((1 << 24) - 1))
@@ -98,7 +99,6 @@ def _ground_layer(fw: FrameWorld, grid_range, voxel_size, shape):
     gy = ey + s * X + c * Y - fw.ground_origin[1]
     i = np.floor(gx / fw.ground_res).astype(np.int64)
     j = np.floor(gy / fw.ground_res).astype(np.int64)
-    from .kinds import KIND
     kinds = np.full(X.shape, KIND["terrain"], np.int16)
     ok = (i >= 0) & (i < fw.ground.shape[0]) & (j >= 0) & (j < fw.ground.shape[1])
     kinds[ok] = fw.ground[i[ok], j[ok]]
@@ -124,7 +124,7 @@ def voxelize(fw: FrameWorld, grid_range, voxel_size: float, thing_kinds, sub: in
         gp = np.array([grid_range[0], grid_range[1], grid_range[2], voxel_size], np.float32)
         _scatter_kernel(np.ascontiguousarray(fw.prim_f), np.ascontiguousarray(fw.prim_i),
                         _priorities(fw, thing_kinds), key, gp, int(sub))
-    prim = _decode(key, len(fw.prim_f))
+    prim = _decode(key)
     return prim, _kinds(fw, prim, grid_range, voxel_size)
 
 
@@ -163,7 +163,7 @@ def _voxelize_reference(fw: FrameWorld, grid_range, voxel_size: float, thing_kin
             ins = (x / h[0]) ** 2 + (y / h[1]) ** 2 + (z / h[2]) ** 2 <= 1
         val = prio[k] * (1 << 24) + ((1 << 24) - 1 - k)
         best = np.where(ins.any(1), np.maximum(best, val), best)
-    prim = _decode(best.reshape(shape).astype(np.int64), len(fw.prim_f))
+    prim = _decode(best.reshape(shape).astype(np.int64))
     return prim, _kinds(fw, prim, grid_range, voxel_size)
 
 
