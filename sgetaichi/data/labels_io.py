@@ -6,8 +6,9 @@ Files (all ``np.savez_compressed``; every array indexed [X, Y, Z]):
   ``mask_lidar`` and ``mask_camera`` uint8 0/1 - exactly as the released files.
 * sgetaichi ``instances.npz`` (beside ``labels.npz``): ``instances`` uint16,
   the per-voxel instance id; 0 = no instance (stuff or free); an id is unique in
-  its scene and the same object keeps it in every frame (nuScenes instance
-  ``i`` of the scene, 1-based, in the order of the writer's instance table).
+  its scene and the same object keeps it in every frame. Synthetic data: the
+  generator's object id; real nuScenes: the ids ``tools/prepare_nuscenes.py``
+  assigns from the boxes (1-based, order of first appearance in the scene).
 * Occ3D-Waymo / TrackOcc ``<frame:03d>_04.npz``: ``semantics`` uint8 (15 = free),
   ``instances`` uint16 (0 = none), ``mask_lidar``, ``mask_camera``, ``infov``
   uint8 0/1 (TrackOcc reads the three masks with ``.astype(bool)``).
