@@ -18,3 +18,7 @@ from . import state
 from .state import GaussianState
 
 __all__ = ["init", "current_arch", "BackendUnavailableError", "VoxelGrid", "GaussianField", "Cameras", "state", "GaussianState"]
+from . import losses
+from .raster import render_depth
+
+__all__ += ["losses", "render_depth"]
