@@ -9,6 +9,10 @@ and writes JSON.
     python tools/bench_model.py --skip-paper            # CPU config only
     python tools/bench_model.py --paper-fine-queries 2048  # cap the paper run
 
+Wall and CPU (process) seconds are both given: on a machine shared with other
+jobs, wall time inflates; CPU seconds / threads is closer to an idle machine's
+wall time. The load average at the start is recorded in the JSON.
+
 Peak memory is the growth of the process's resident set (ru_maxrss) over the
 stage; ru_maxrss never decreases, so a stage that stays below an earlier peak
 reads 0: read the column as "new peak", and the first run's stages as exact.
@@ -74,13 +78,18 @@ def rss_mb() -> float:
 class Stages:
     """Times and peak-RSS growth of named stages."""
 
-    def __init__(self):
+    def __init__(self, verbose: bool = False):
         self.rows = []
+        self.verbose = verbose
 
     def run(self, name, fn, *args):
-        m0, t0 = rss_mb(), time.perf_counter()
+        m0, t0, c0 = rss_mb(), time.perf_counter(), time.process_time()
         out = fn(*args)
-        self.rows.append({"stage": name, "seconds": time.perf_counter() - t0, "peak_rss_growth_mb": rss_mb() - m0})
+        row = {"stage": name, "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0,
+               "peak_rss_growth_mb": rss_mb() - m0}
+        self.rows.append(row)
+        if self.verbose:
+            print(f"  {name}: {row['seconds']:.2f} s", flush=True)
         return out
 
 
@@ -113,12 +122,12 @@ def bench_paper(args) -> dict:
                            "splat": {"backend": args.backend}})
     model = build_model(cfg, OCC3D_NUSCENES).eval()
     batch = random_batch(cfg, 1, 6, 320, 800, OCC3D_NUSCENES)
-    st = Stages()
+    st = Stages(verbose=True)
     with torch.no_grad():
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         staged_forward(model, batch, st)
-        total = time.perf_counter() - t0
-    return {"config": "paper nuScenes (%s, 6 x 800x320, 200x200x16, %d fine queries)"
+        total, total_cpu = time.perf_counter() - t0, time.process_time() - c0
+    return {"total_cpu_seconds": total_cpu, "config": "paper nuScenes (%s, 6 x 800x320, 200x200x16, %d fine queries)"
                       % (args.paper_backbone, args.paper_fine_queries),
             "stages": st.rows, "total_seconds": total, "peak_rss_mb": rss_mb()}
 
@@ -135,12 +144,12 @@ def bench_cpu(args) -> dict:
     st = None
     for _ in range(args.repeats):
         model.zero_grad(set_to_none=True)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out, state = model(batch)
         loss = model.losses(out, batch, state)[0]["loss"]
         t1 = time.perf_counter()
         loss.backward()
-        times.append((t1 - t0, time.perf_counter() - t1))
+        times.append((t1 - t0, time.perf_counter() - t1, time.process_time() - c0))
     st = Stages()
     with torch.no_grad():
         staged_forward(model, batch, st)
@@ -148,17 +157,19 @@ def bench_cpu(args) -> dict:
     bwd = min(t[1] for t in times)
     return {"config": f"CPU_TINY ({args.cpu_cams} x 256x112, 100x100x8)", "stages": st.rows,
             "forward_plus_losses_seconds": fwd, "backward_seconds": bwd, "step_seconds": fwd + bwd,
+            "step_cpu_seconds": min(t[2] for t in times),
             "all_steps": times, "peak_rss_mb": rss_mb(),
             "parameters": sum(p.numel() for p in model.parameters())}
 
 
 def table(res: dict) -> str:
-    lines = [res["config"], f"{'stage':<20}{'seconds':>10}{'RSS +MB':>10}"]
+    lines = [res["config"], f"{'stage':<28}{'wall s':>10}{'CPU s':>10}{'RSS +MB':>10}"]
     for r in res["stages"]:
-        lines.append(f"{r['stage']:<20}{r['seconds']:>10.3f}{r['peak_rss_growth_mb']:>10.0f}")
-    for k in ("total_seconds", "forward_plus_losses_seconds", "backward_seconds", "step_seconds", "peak_rss_mb"):
+        lines.append(f"{r['stage']:<28}{r['seconds']:>10.3f}{r['cpu_seconds']:>10.3f}{r['peak_rss_growth_mb']:>10.0f}")
+    for k in ("total_seconds", "total_cpu_seconds", "forward_plus_losses_seconds", "backward_seconds", "step_seconds",
+              "step_cpu_seconds", "peak_rss_mb"):
         if k in res:
-            lines.append(f"{k:<20}{res[k]:>10.3f}")
+            lines.append(f"{k:<28}{res[k]:>10.3f}")
     return "\n".join(lines)
 
 
@@ -177,7 +188,8 @@ def main(argv=None):
     if args.threads:
         torch.set_num_threads(args.threads)
     engine.init("cpu")
-    results = {"torch_threads": torch.get_num_threads(), "backend": args.backend}
+    results = {"torch_threads": torch.get_num_threads(), "backend": args.backend,
+               "load_average_at_start": os.getloadavg()}
     if not args.skip_cpu:
         results["cpu"] = bench_cpu(args)
         print(table(results["cpu"]), flush=True)

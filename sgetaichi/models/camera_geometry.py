@@ -72,8 +72,25 @@ def sample_image_features(feats: torch.Tensor, uv: torch.Tensor, depth: torch.Te
 
 
 def sample_across_cameras(feats, points, intrinsics, cam_to_ego, image_hw) -> torch.Tensor:
-    """Features (B, K, C) at ego points (B, K, 3): the mean over the cameras that see each point."""
+    """Features (B, K, C) at ego points (B, K, 3): the mean over the cameras that see each point.
+
+    Each camera samples only the points that project inside it (a point is usually seen
+    by one or two of the N cameras), so the work does not grow with N.
+    """
+    b, n, c, h, w = feats.shape
+    height, width = image_hw
     uv, z = project(points, intrinsics, cam_to_ego)
-    samples, valid = sample_image_features(feats, uv, z, image_hw)
-    count = valid.sum(dim=1).clamp_min(1).to(samples.dtype)
-    return samples.sum(dim=1) / count[..., None]
+    grid = torch.stack([uv[..., 0] / width * 2 - 1, uv[..., 1] / height * 2 - 1], dim=-1)
+    valid = (z > 0.1) & (grid.abs() <= 1).all(dim=-1)  # (B, N, K)
+    k = points.shape[1]
+    total = feats.new_zeros(b * k, c)
+    for bi in range(b):
+        for ni in range(n):
+            idx = torch.nonzero(valid[bi, ni]).squeeze(1)
+            if len(idx) == 0:
+                continue
+            g = grid[bi, ni, idx].to(feats.dtype).reshape(1, 1, -1, 2)
+            s = F.grid_sample(feats[bi, ni][None], g, mode="bilinear", padding_mode="zeros", align_corners=False)
+            total = total.index_add(0, idx + bi * k, s[0, :, 0].T)
+    count = valid.sum(dim=1).clamp_min(1).to(feats.dtype).reshape(b * k, 1)
+    return (total / count).reshape(b, k, c)

@@ -30,6 +30,8 @@ def test_forward_losses_predict_end_to_end(model):
                  "decoder.ref_logits", "decoder.class_head.weight"):
         g = dict(model.named_parameters())[name].grad
         assert g is not None and bool(torch.isfinite(g).all()) and float(g.abs().sum()) > 0, name
+    # every parameter takes part (DistributedDataParallel needs no find_unused_parameters)
+    assert [n for n, p in model.named_parameters() if p.grad is None] == []
     pred, state = model.predict(out, state)
     assert pred["semantics"].shape == (2, 16, 16, 4) and pred["semantics"].dtype == torch.int64
     assert pred["instances"].shape == (2, 16, 16, 4) and pred["instances"].dtype == torch.int64
@@ -124,3 +126,30 @@ def test_overfits_a_few_frames():
             total += float(losses["loss"])
         history.append(total)
     assert history[-1] < 0.4 * history[0], history
+
+
+def test_predict_keeps_the_track_id_of_a_perfectly_detected_object(model):
+    """Hand-made decoder outputs: instance query 2 sees the same car in every frame."""
+    labels = model.labels
+    q, d = model.num_instance + model.decoder.num_semantic, 4
+    car = int(labels.to_index(torch.tensor(TABLE.id_of("car"))))
+    feats = torch.zeros(1, d, 16, 16, 4)
+    logits = torch.full((1, q, labels.num_nonfree + 1), -10.0)
+    logits[..., -1] = 10.0
+    logits[0, 2, -1], logits[0, 2, car] = -10.0, 10.0
+    embed = torch.zeros(1, q, d)
+    embed[0, 2, 0] = 10.0
+    state = model.init_state(1, "cpu")
+    ids = []
+    for frame in range(4):
+        feats.zero_()
+        feats[0, 0] = -10.0
+        feats[0, 0, 3 + frame:6 + frame, 7:9, 1:3] = 1.0  # the car moves along x
+        outputs = {"class_logits": [logits], "mask_embed": [embed], "mask_feats": feats,
+                   "query_out": torch.zeros(1, model.num_instance, model.cfg["decoder"]["dim"])}
+        pred, state = model.predict(outputs, state)
+        car_vox = pred["instances"][0, 3 + frame:6 + frame, 7:9, 1:3]
+        assert bool((pred["instances"][0] > 0).sum() == car_vox.numel())
+        ids.append(car_vox.unique().tolist())
+    assert ids == [[1], [1], [1], [1]]
+    assert bool(state["carry"][0, 2]) and int(state["carry"].sum()) == 1

@@ -166,3 +166,21 @@ def test_sample_volume_reads_voxel_centres():
     p01 = (idx + 0.5) / torch.tensor([16.0, 16.0, 4.0])
     got = sample_volume(vol, p01[None])
     assert torch.allclose(got[0, :, 0], vol[0, 0, idx[:, 0], idx[:, 1], idx[:, 2]])
+
+
+def test_sample_across_cameras_matches_the_dense_per_camera_mean():
+    from sgetaichi.models.camera_geometry import sample_across_cameras, sample_image_features
+
+    g = torch.Generator().manual_seed(0)
+    feats = torch.randn(2, 2, 5, 4, 8, generator=g, requires_grad=True)
+    k = torch.tensor([[32.0, 0, 64], [0, 32, 32], [0, 0, 1]]).expand(2, 2, 3, 3)
+    c2e = torch.stack([cam_to_ego(0.0), cam_to_ego(math.pi)]).float().expand(2, 2, 4, 4)
+    pts = (torch.rand(2, 50, 3, generator=g) - 0.5) * torch.tensor([16.0, 16.0, 2.0])
+    got = sample_across_cameras(feats, pts, k, c2e, (64, 128))
+    uv, z = project(pts, k, c2e)
+    dense, valid = sample_image_features(feats, uv, z, (64, 128))
+    want = dense.sum(1) / valid.sum(1).clamp_min(1)[..., None]
+    assert 0 < int(valid.sum()) < valid.numel()
+    assert torch.allclose(got, want, atol=1e-5)
+    got.sum().backward()
+    assert bool(torch.isfinite(feats.grad).all()) and float(feats.grad.abs().sum()) > 0
