@@ -32,7 +32,6 @@ class Bins(NamedTuple):
 
     ids: torch.Tensor  # (M,) int32
     offsets: torch.Tensor  # (N * tiles_y * tiles_x + 1,) int32
-    boxes: torch.Tensor  # (N * K, 4) int32 inclusive pixel footprint u0, u1, v0, v1 (empty: u1 < u0)
     tiles_x: int
     tiles_y: int
 
@@ -104,5 +103,4 @@ def bin_gaussians(means2d, variances, depths, opacities, valid, width: int, heig
     n_tiles = n * tiles_y * tiles_x
     offsets = torch.zeros(n_tiles + 1, dtype=torch.int64, device=dev)
     offsets[1:] = torch.cumsum(torch.bincount(key // max(k, 1), minlength=n_tiles), 0)
-    boxes = torch.stack([u0, u1, v0, v1], dim=-1).reshape(n * k, 4).to(torch.int32)
-    return Bins(ids, offsets.to(torch.int32), boxes, tiles_x, tiles_y)
+    return Bins(ids, offsets.to(torch.int32), tiles_x, tiles_y)

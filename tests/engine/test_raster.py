@@ -304,3 +304,30 @@ def test_cuda_matches_cpu_reference():
         d, a = render_depth(fc, cams.to(dtype=dtype, device="cuda"))
         torch.testing.assert_close(a.cpu().double(), a_ref, rtol=tol, atol=tol)
         torch.testing.assert_close(d.cpu().double(), d_ref, rtol=tol, atol=tol * 10)
+
+
+def test_footprint_contains_every_pixel_alpha_reaches():
+    """Brute force over pixels: alpha >= 1/255 only inside the opacity-aware box, for opacities near 1/255 too."""
+    from engine.raster._tiles import pixel_boxes
+
+    gen = torch.Generator().manual_seed(9)
+    cams = _cameras(torch.device("cpu"), width=40, height=30)
+    field = _field(gen, 60, torch.device("cpu"), opacity=(0.0, 1.0), scale=(0.05, 1.5))
+    opac = torch.cat([field.opacities[:40], torch.tensor([1 / 255 * 1.0001, 0.005, 0.01, 0.02] * 5, dtype=F64)])
+    proj = project_gaussians(field.means, field.scales, field.rotations, cams.intrinsics, cams.world_to_cam, 40, 30,
+                             0.01, 1e10)
+    o = opac.expand(2, -1)
+    u0, u1, v0, v1 = pixel_boxes(proj.means2d, proj.variances, o, proj.valid, 40, 30)
+    vs, us = torch.meshgrid(torch.arange(30, dtype=F64), torch.arange(40, dtype=F64), indexing="ij")
+    dx = proj.means2d[..., 0, None, None] - (us + 0.5)
+    dy = proj.means2d[..., 1, None, None] - (vs + 0.5)
+    c = proj.conics[..., None, None, :]
+    alpha = o[..., None, None] * torch.exp(-(0.5 * (c[..., 0] * dx * dx + c[..., 2] * dy * dy) + c[..., 1] * dx * dy))
+    reach = (alpha >= 1 / 255) & proj.valid[..., None, None]
+    ui, vi = us.long(), vs.long()
+    inside = (ui >= u0[..., None, None]) & (ui <= u1[..., None, None]) & (vi >= v0[..., None, None]) \
+        & (vi <= v1[..., None, None])
+    assert int(reach.sum()) > 1000
+    assert not bool((reach & ~inside).any())
+    # and the box is not loose: gsplat's 3.33-sigma box would be at least as large
+    assert float(inside.sum()) < 1.5 * float(reach.sum())
