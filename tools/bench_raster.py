@@ -70,13 +70,15 @@ def _params(field: GaussianField):
     return [t.detach().clone().requires_grad_() for t in (field.means, field.scales, field.rotations, field.opacities)]
 
 
-def _time(fn, repeat: int) -> float:
-    times = []
+def _time(fn, repeat: int):
+    """Median wall time and median process CPU time (s): the CPU is shared, so both are kept."""
+    walls, cpus = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+    return statistics.median(walls), statistics.median(cpus)
 
 
 def bench_one(field, cams, backend: str, repeat: int):
@@ -92,7 +94,10 @@ def bench_one(field, cams, backend: str, repeat: int):
 
     fwd()  # compile / warm caches
     out = fwd()
-    return {"forward_s": _time(fwd, repeat), "forward_backward_s": _time(fwd_bwd, repeat)}, out
+    f_wall, f_cpu = _time(fwd, repeat)
+    fb_wall, fb_cpu = _time(fwd_bwd, repeat)
+    return {"forward_s": f_wall, "forward_backward_s": fb_wall, "forward_cpu_s": f_cpu,
+            "forward_backward_cpu_s": fb_cpu}, out
 
 
 def scene_stats(field, cams):
@@ -132,11 +137,14 @@ def main(argv=None):
             row["torch"] = ref
             row["ratio_forward"] = ref["forward_s"] / tai["forward_s"]
             row["ratio_forward_backward"] = ref["forward_backward_s"] / tai["forward_backward_s"]
+            row["ratio_forward_cpu"] = ref["forward_cpu_s"] / tai["forward_cpu_s"]
+            row["ratio_forward_backward_cpu"] = ref["forward_backward_cpu_s"] / tai["forward_backward_cpu_s"]
             row["max_abs_diff_depth_m"] = float((d_t - d_r).abs().max())
             row["max_abs_diff_alpha"] = float((a_t - a_r).abs().max())
         rows.append(row)
 
-    print(f"\nrender_depth, K={args.k}, 6 cameras, float32, {args.arch}, torch threads {torch.get_num_threads()}")
+    print(f"\nrender_depth, K={args.k}, 6 cameras, float32, {args.arch}, torch threads {torch.get_num_threads()}; "
+          "wall seconds (median), ratios = torch / taichi (CPU-time ratios in the JSON)")
     print(f"{'res':>8} {'pairs':>8} {'per tile':>8} | {'taichi fwd':>10} {'fwd+bwd':>9} | "
           f"{'torch fwd':>9} {'fwd+bwd':>9} | {'x fwd':>7} {'x f+b':>7} | {'max|dD|':>8}")
     for r in rows:

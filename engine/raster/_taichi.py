@@ -216,6 +216,7 @@ def composite(means2d, conics, opacities, depths, bins: Bins, width: int, height
         ``(depth (N, H, W) = sum w z, alpha (N, H, W) = sum w)``, differentiable with
         respect to the four inputs.
     """
+    ensure_init()
     layout = default_layout() if layout is None else layout
     if layout not in LAYOUTS:
         raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")

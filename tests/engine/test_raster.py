@@ -128,6 +128,8 @@ def test_analytic_opaque_gaussian_gives_its_distance(backend, device):
     assert float(ed[0, 15, 20]) == pytest.approx(10.0, abs=1e-9)  # pixel centre (20.5, 15.5) = the mean
     assert float(alpha[0, 15, 20]) == pytest.approx(0.999, abs=1e-12)  # the cap
     assert float(depth[0, 15, 20]) == pytest.approx(0.999 * 10.0, abs=1e-9)
+    _, alpha_half = render_depth(field, cam, backend=backend, alpha_cap=0.5)
+    assert float(alpha_half[0, 15, 20]) == pytest.approx(0.5, abs=1e-12)
 
 
 @pytest.mark.parametrize("backend", ["taichi", "torch"])
@@ -225,15 +227,19 @@ def test_huge_gaussian_spanning_many_tiles(device):
 
 def test_float32_close_to_float64_reference(device):
     gen = torch.Generator().manual_seed(4)
-    field = _field(gen, 30, device)
+    field = _field(gen, 30, device, opacity=(0.1, 0.95))
     cams = _cameras(device)
-    d_ref, a_ref = render_depth(field, cams, backend="torch")
+    weights = [torch.rand(2, 29, 37, generator=gen, dtype=F64).to(device) for _ in range(2)]
+    d_ref, a_ref, g_ref = _render_and_grads(_leaves(field), cams, "torch", weights)
     f32 = GaussianField(*(t.float() for t in (field.means, field.scales, field.rotations, field.opacities)))
-    d, a = render_depth(f32, cams.to(torch.float32))
-    assert d.dtype == torch.float32
+    d, a, g = _render_and_grads(_leaves(f32), cams.to(torch.float32), "taichi", [w.float() for w in weights])
+    assert d.dtype == torch.float32 and g[0].dtype == torch.float32
     # a float32 alpha right at the 1/255 skip threshold may flip; everything else agrees to rounding
+    d, a, d_ref, a_ref = d.detach(), a.detach(), d_ref.detach(), a_ref.detach()
     assert float((a.double() - a_ref).abs().mean()) < 1e-5
     assert float((d.double() - d_ref).abs().mean()) < 1e-4
+    for x, y in zip(g, g_ref):
+        assert float((x.double() - y).norm() / y.norm()) < 1e-3
 
 
 def test_expected_depth_and_empty_field(device):
