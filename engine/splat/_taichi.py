@@ -98,16 +98,6 @@ def _kernels(real_name: str, mode: str):
     l1 = ti.types.ndarray(dtype=ti.i64, ndim=1)
 
     @ti.func
-    def _voxel(v, dims: ti.template()):
-        yz = dims[1] * dims[2]
-        return v // yz, (v // dims[2]) % dims[1], v % dims[2]
-
-    @ti.func
-    def _inside(lo: ti.template(), hi: ti.template(), i, vx, vy, vz):
-        return (lo[i, 0] <= vx and vx <= hi[i, 0] and lo[i, 1] <= vy and vy <= hi[i, 1]
-                and lo[i, 2] <= vz and vz <= hi[i, 2])
-
-    @ti.func
     def _offset(means: ti.template(), prec: ti.template(), g: ti.template(), i, vx, vy, vz):
         half = ti.cast(0.5, real)
         d0 = g[0] + (ti.cast(vx, real) + half) * g[3] - means[i, 0]
@@ -117,67 +107,112 @@ def _kernels(real_name: str, mode: str):
              + 2.0 * (prec[i, 3] * d0 * d1 + prec[i, 4] * d0 * d2 + prec[i, 5] * d1 * d2))
         return d0, d1, d2, ti.exp(-0.5 * q)
 
+    @ti.func
+    def _block_rows(b, bv, dims: ti.template(), lo: ti.template(), hi: ti.template(), i, x):
+        """For slice x of cube i: the y range of the cube inside block b, and the block's flat range."""
+        yz = dims[1] * dims[2]
+        nvox = dims[0] * dims[1] * dims[2]
+        vb0 = b * bv
+        vb1 = ti.min(vb0 + bv, nvox)
+        va = ti.max(vb0, x * yz) - x * yz
+        vb = ti.min(vb1, (x + 1) * yz) - x * yz  # exclusive, may be <= va
+        y0 = ti.max(ti.cast(lo[i, 1], ti.i64), va // dims[2])
+        y1 = ti.min(ti.cast(hi[i, 1], ti.i64), (vb - 1) // dims[2])
+        return ti.cast(y0, ti.i32), ti.cast(y1, ti.i32), vb0, vb1
+
+    @ti.func
+    def _x_range(b, bv, dims: ti.template(), lo: ti.template(), hi: ti.template(), i):
+        yz = dims[1] * dims[2]
+        nvox = dims[0] * dims[1] * dims[2]
+        vb0 = b * bv
+        vb1 = ti.min(vb0 + bv, nvox)
+        xa = ti.max(ti.cast(lo[i, 0], ti.i64), vb0 // yz)
+        xb = ti.min(ti.cast(hi[i, 0], ti.i64), (vb1 - 1) // yz)
+        return ti.cast(xa, ti.i32), ti.cast(xb, ti.i32)
+
     @ti.kernel
-    def coefficients(means: r2, prec: r2, weight: r1, lo: i2, hi: i2, entry: i1, start: l1,
-                     g: r1, dims: l1, b0: ti.i64, a: r3, occ: r1, tnz: r1, nzero: i1, ssum: r1):
-        """A[bw, lv, t] for the wave's blocks; per-voxel occupancy and the backward's products."""
+    def fill_e(means: r2, prec: r2, lo: i2, hi: i2, entry: i1, start: l1, g: r1, dims: l1, b0: ti.i64,
+               e_buf: r3):
+        """e_i(x) at every (voxel, entry) pair of the wave's blocks; e_buf comes in zeroed."""
+        bv = e_buf.shape[1]
+        for bw, t in ti.ndrange(e_buf.shape[0], e_buf.shape[2]):
+            b = b0 + bw
+            s0 = start[b]
+            if t < start[b + 1] - s0:
+                i = entry[s0 + t]
+                xa, xb = _x_range(b, bv, dims, lo, hi, i)
+                for x in range(xa, xb + 1):
+                    y0, y1, vb0, vb1 = _block_rows(b, bv, dims, lo, hi, i, x)
+                    for y in range(y0, y1 + 1):
+                        for z in range(lo[i, 2], hi[i, 2] + 1):
+                            v = (ti.cast(x, ti.i64) * dims[1] + y) * dims[2] + z
+                            if vb0 <= v and v < vb1:
+                                _, _, _, e = _offset(means, prec, g, i, x, y, z)
+                                e_buf[bw, v - vb0, t] = e
+
+    @ti.kernel
+    def voxel_pass(weight: r1, entry: i1, start: l1, g: r1, dims: l1, b0: ti.i64, e_buf: r3, a: r3,
+                   occ: r1, tnz: r1, nzero: i1, ssum: r1):
+        """Per voxel: products and sums over its row of e, and the row of A = (alpha / S) p or p.
+
+        ``a`` may be ``e_buf`` itself: each entry is read before it is overwritten.
+        """
         nvox = dims[0] * dims[1] * dims[2]
         for bw, lv in ti.ndrange(a.shape[0], a.shape[1]):
             b = b0 + bw
             v = b * a.shape[1] + lv
-            s0 = start[b]
-            n = ti.cast(start[b + 1] - s0, ti.i32)
-            t_nz = ti.cast(1.0, real)
-            nz = 0
-            s = ti.cast(0.0, real)
-            vx, vy, vz = _voxel(v, dims)
-            for t in range(a.shape[2]):
-                val = ti.cast(0.0, real)
-                if t < n and v < nvox:
-                    i = entry[s0 + t]
-                    if _inside(lo, hi, i, vx, vy, vz):
-                        _, _, _, e = _offset(means, prec, g, i, vx, vy, vz)
-                        val = weight[i] * e
-                        s += val
-                        if ti.static(prob):
-                            one_m = 1.0 - e
-                            if one_m != 0.0:
-                                t_nz *= one_m
-                            else:
-                                nz += 1
-                a[bw, lv, t] = val
             if v < nvox:
+                s0 = start[b]
+                n = ti.cast(start[b + 1] - s0, ti.i32)
+                t_nz = ti.cast(1.0, real)
+                nz = 0
+                s = ti.cast(0.0, real)
+                for t in range(n):
+                    e = e_buf[bw, lv, t]
+                    s += weight[entry[s0 + t]] * e
+                    if ti.static(prob):
+                        one_m = 1.0 - e
+                        if one_m != 0.0:
+                            t_nz *= one_m
+                        else:
+                            nz += 1
+                k = ti.cast(1.0, real)
                 if ti.static(prob):
-                    alpha = ti.cast(0.0, real)
+                    alpha = ti.cast(1.0, real)
                     if nz == 0:
                         alpha = 1.0 - t_nz
-                    else:
-                        alpha = ti.cast(1.0, real)
                     k = ti.cast(0.0, real)
                     if s > g[4]:
                         k = alpha / s
-                    for t in range(n):
-                        a[bw, lv, t] = a[bw, lv, t] * k
                     occ[v] = alpha
                     tnz[v] = t_nz
                     nzero[v] = nz
                 else:
                     occ[v] = s
                 ssum[v] = s
+                for t in range(n):
+                    a[bw, lv, t] = k * weight[entry[s0 + t]] * e_buf[bw, lv, t]
+                for t in range(n, a.shape[2]):
+                    a[bw, lv, t] = ti.cast(0.0, real)
+            else:
+                for t in range(a.shape[2]):
+                    a[bw, lv, t] = ti.cast(0.0, real)
 
     @ti.kernel
-    def pair_grads(means: r2, prec: r2, weight: r1, lo: i2, hi: i2, entry: i1, start: l1,
-                   g: r1, dims: l1, b0: ti.i64, da: r3, extra: r3, occ: r1, gocc: r1,
-                   tnz: r1, nzero: i1, ssum: r1):
-        """dA (= G . f_i per pair) -> dL/dp_i in ``da`` and the rest of dL/de_i in ``extra``."""
+    def pair_grads(weight: r1, entry: i1, start: l1, g: r1, dims: l1, b0: ti.i64, e_buf: r3, da: r3,
+                   extra: r3, occ: r1, gocc: r1, tnz: r1, nzero: i1, ssum: r1):
+        """dA (= G . f_i per pair) -> dL/dp_i in ``da``; the alpha part of dL/de_i in ``extra``.
+
+        Rows are walked without cube tests: entries that are not pairs get values
+        that entry_grads never reads.
+        """
         nvox = dims[0] * dims[1] * dims[2]
         for bw, lv in ti.ndrange(da.shape[0], da.shape[1]):
             b = b0 + bw
             v = b * da.shape[1] + lv
-            s0 = start[b]
-            n = ti.cast(start[b + 1] - s0, ti.i32)
             if v < nvox:
-                vx, vy, vz = _voxel(v, dims)
+                s0 = start[b]
+                n = ti.cast(start[b + 1] - s0, ti.i32)
                 if ti.static(prob):
                     s = ssum[v]
                     k = ti.cast(0.0, real)
@@ -185,48 +220,35 @@ def _kernels(real_name: str, mode: str):
                     if s > g[4]:
                         k = occ[v] / s
                         for t in range(n):
-                            i = entry[s0 + t]
-                            if _inside(lo, hi, i, vx, vy, vz):
-                                _, _, _, e = _offset(means, prec, g, i, vx, vy, vz)
-                                gm += da[bw, lv, t] * weight[i] * e
+                            gm += da[bw, lv, t] * weight[entry[s0 + t]] * e_buf[bw, lv, t]
                         gm /= s
                     galpha = gocc[v] + gm
                     nz = nzero[v]
                     t_nz = tnz[v]
                     for t in range(n):
-                        i = entry[s0 + t]
-                        gp = ti.cast(0.0, real)
-                        ge = ti.cast(0.0, real)
-                        if _inside(lo, hi, i, vx, vy, vz):
-                            _, _, _, e = _offset(means, prec, g, i, vx, vy, vz)
-                            gp = k * (da[bw, lv, t] - gm)
-                            one_m = 1.0 - e
-                            dalpha = ti.cast(0.0, real)
-                            if one_m != 0.0:
-                                if nz == 0:
-                                    dalpha = t_nz / one_m
-                            elif nz == 1:
-                                dalpha = t_nz
-                            ge = galpha * dalpha
-                        da[bw, lv, t] = gp
-                        extra[bw, lv, t] = ge
+                        one_m = 1.0 - e_buf[bw, lv, t]
+                        dalpha = ti.cast(0.0, real)
+                        if one_m != 0.0:
+                            if nz == 0:
+                                dalpha = t_nz / one_m
+                        elif nz == 1:
+                            dalpha = t_nz
+                        da[bw, lv, t] = k * (da[bw, lv, t] - gm)
+                        extra[bw, lv, t] = galpha * dalpha
                 else:
                     go = gocc[v]
                     for t in range(n):
                         da[bw, lv, t] = da[bw, lv, t] + go
-                        extra[bw, lv, t] = ti.cast(0.0, real)
 
     @ti.kernel
-    def entry_grads(means: r2, prec: r2, weight: r1, lo: i2, hi: i2, entry: i1, start: l1,
-                    g: r1, dims: l1, b0: ti.i64, da: r3, extra: r3, gpar: r2):
-        """Per (block, Gaussian) entry: sum over the block's voxels of d/dmu, d/dP, d/dw."""
-        nvox = dims[0] * dims[1] * dims[2]
+    def entry_grads(means: r2, prec: r2, weight: r1, lo: i2, hi: i2, entry: i1, start: l1, g: r1,
+                    dims: l1, b0: ti.i64, e_buf: r3, da: r3, extra: r3, gpar: r2):
+        """Per (block, Gaussian) entry: sums over its pairs of dL/dmu, dL/dP (6), dL/dw."""
         bv = da.shape[1]
         for bw, t in ti.ndrange(da.shape[0], da.shape[2]):
             b = b0 + bw
             s0 = start[b]
-            n = ti.cast(start[b + 1] - s0, ti.i32)
-            if t < n:
+            if t < start[b + 1] - s0:
                 i = entry[s0 + t]
                 w = weight[i]
                 a0 = ti.cast(0.0, real)
@@ -239,24 +261,31 @@ def _kernels(real_name: str, mode: str):
                 p4 = ti.cast(0.0, real)
                 p5 = ti.cast(0.0, real)
                 aw = ti.cast(0.0, real)
-                for lv in range(bv):
-                    v = b * bv + lv
-                    vx, vy, vz = _voxel(v, dims)
-                    if v < nvox and _inside(lo, hi, i, vx, vy, vz):
-                        d0, d1, d2, e = _offset(means, prec, g, i, vx, vy, vz)
-                        gp = da[bw, lv, t]
-                        aw += gp * e
-                        gee = (gp * w + extra[bw, lv, t]) * e
-                        a0 += gee * (prec[i, 0] * d0 + prec[i, 3] * d1 + prec[i, 4] * d2)
-                        a1 += gee * (prec[i, 3] * d0 + prec[i, 1] * d1 + prec[i, 5] * d2)
-                        a2 += gee * (prec[i, 4] * d0 + prec[i, 5] * d1 + prec[i, 2] * d2)
-                        h = -0.5 * gee
-                        p0 += h * d0 * d0
-                        p1 += h * d1 * d1
-                        p2 += h * d2 * d2
-                        p3 += 2.0 * h * d0 * d1
-                        p4 += 2.0 * h * d0 * d2
-                        p5 += 2.0 * h * d1 * d2
+                xa, xb = _x_range(b, bv, dims, lo, hi, i)
+                for x in range(xa, xb + 1):
+                    y0, y1, vb0, vb1 = _block_rows(b, bv, dims, lo, hi, i, x)
+                    for y in range(y0, y1 + 1):
+                        for z in range(lo[i, 2], hi[i, 2] + 1):
+                            v = (ti.cast(x, ti.i64) * dims[1] + y) * dims[2] + z
+                            if vb0 <= v and v < vb1:
+                                lv = v - vb0
+                                d0, d1, d2, _ = _offset(means, prec, g, i, x, y, z)
+                                e = e_buf[bw, lv, t]
+                                gp = da[bw, lv, t]
+                                aw += gp * e
+                                gee = e * gp * w
+                                if ti.static(prob):
+                                    gee += e * extra[bw, lv, t]
+                                a0 += gee * (prec[i, 0] * d0 + prec[i, 3] * d1 + prec[i, 4] * d2)
+                                a1 += gee * (prec[i, 3] * d0 + prec[i, 1] * d1 + prec[i, 5] * d2)
+                                a2 += gee * (prec[i, 4] * d0 + prec[i, 5] * d1 + prec[i, 2] * d2)
+                                h = -0.5 * gee
+                                p0 += h * d0 * d0
+                                p1 += h * d1 * d1
+                                p2 += h * d2 * d2
+                                p3 += 2.0 * h * d0 * d1
+                                p4 += 2.0 * h * d0 * d2
+                                p5 += 2.0 * h * d1 * d2
                 j = s0 + t
                 gpar[j, 0] = a0
                 gpar[j, 1] = a1
@@ -269,7 +298,7 @@ def _kernels(real_name: str, mode: str):
                 gpar[j, 8] = p5
                 gpar[j, 9] = aw
 
-    return coefficients, pair_grads, entry_grads
+    return fill_e, voxel_pass, pair_grads, entry_grads
 
 
 def _waves(start: torch.Tensor, bv: int):
@@ -300,59 +329,56 @@ class _SplatFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, means, prec6, weight, feats, lo, hi, entry, start, g, dims, mode):
-        real = "f64" if means.dtype == torch.float64 else "f32"
-        coefficients, _, _ = _kernels(real, mode)
-        bv = int(dims[3])
-        nblk = len(start) - 1
+        fill_e, voxel_pass, _, _ = _kernels("f64" if means.dtype == torch.float64 else "f32", mode)
+        bv, nblk, c = int(dims[3]), len(start) - 1, feats.shape[1]
         opts = dict(dtype=feats.dtype, device=feats.device)
-        c = feats.shape[1]
         out = torch.empty(nblk * bv, c, **opts)
         occ = torch.zeros(nblk * bv, **opts)
         tnz, ssum = torch.empty(nblk * bv, **opts), torch.empty(nblk * bv, **opts)
         nzero = torch.empty(nblk * bv, dtype=torch.int32, device=feats.device)
         # Detached: Taichi keys compiled kernels on requires_grad too.
-        args = (means.detach(), prec6.detach(), weight.detach(), lo, hi, entry, start, g, dims)
+        means_d, prec_d, weight_d = means.detach(), prec6.detach(), weight.detach()
         fpad = torch.cat([feats.detach(), feats.new_zeros(1, c)])
         out_b = out.view(nblk, bv, c)
         for b0, b1, width in _waves(start, bv):
-            a = torch.empty(b1 - b0, bv, width, **opts)
-            coefficients(*args, b0, a, occ, tnz, nzero, ssum)
+            a = torch.zeros(b1 - b0, bv, width, **opts)
+            fill_e(means_d, prec_d, lo, hi, entry, start, g, dims, b0, a)
+            voxel_pass(weight_d, entry, start, g, dims, b0, a, a, occ, tnz, nzero, ssum)
             fb = fpad[_padded_entries(entry, start, b0, b1, width, len(feats))]
             torch.bmm(a, fb, out=out_b[b0:b1])
         ctx.mode = mode
-        ctx.save_for_backward(means, prec6, weight, feats, lo, hi, entry, start, g, dims, occ)
+        ctx.save_for_backward(means, prec6, weight, feats, lo, hi, entry, start, g, dims)
         return out, occ
 
     @staticmethod
     def backward(ctx, gout, gocc):
-        means, prec6, weight, feats, lo, hi, entry, start, g, dims, occ = ctx.saved_tensors
-        real = "f64" if means.dtype == torch.float64 else "f32"
-        coefficients, pair_grads, entry_grads = _kernels(real, ctx.mode)
-        bv = int(dims[3])
-        nblk = len(start) - 1
+        means, prec6, weight, feats, lo, hi, entry, start, g, dims = ctx.saved_tensors
+        fill_e, voxel_pass, pair_grads, entry_grads = _kernels(
+            "f64" if means.dtype == torch.float64 else "f32", ctx.mode)
+        bv, nblk = int(dims[3]), len(start) - 1
         k, c = feats.shape
         opts = dict(dtype=feats.dtype, device=feats.device)
         gout = torch.zeros(nblk * bv, c, **opts) if gout is None else gout.contiguous()
         gocc = torch.zeros(nblk * bv, **opts) if gocc is None else gocc.contiguous()
-        occ2 = torch.empty_like(occ)
-        tnz, ssum = torch.empty_like(occ), torch.empty_like(occ)
+        occ, tnz, ssum = (torch.empty(nblk * bv, **opts) for _ in range(3))
         nzero = torch.empty(nblk * bv, dtype=torch.int32, device=feats.device)
-        args = (means.detach(), prec6.detach(), weight.detach(), lo, hi, entry, start, g, dims)
+        means_d, prec_d, weight_d = means.detach(), prec6.detach(), weight.detach()
         fpad = torch.cat([feats.detach(), feats.new_zeros(1, c)])
         gfeat = torch.zeros(k + 1, c, **opts)
         gpar = torch.empty(len(entry), 10, **opts)
         g_b = gout.view(nblk, bv, c)
         for b0, b1, width in _waves(start, bv):
-            a = torch.empty(b1 - b0, bv, width, **opts)
-            coefficients(*args, b0, a, occ2, tnz, nzero, ssum)
+            e_buf = torch.zeros(b1 - b0, bv, width, **opts)
+            a = torch.empty_like(e_buf)
+            fill_e(means_d, prec_d, lo, hi, entry, start, g, dims, b0, e_buf)
+            voxel_pass(weight_d, entry, start, g, dims, b0, e_buf, a, occ, tnz, nzero, ssum)
             ids = _padded_entries(entry, start, b0, b1, width, k)
-            fb = fpad[ids]
             gblk = g_b[b0:b1]
             gfeat.index_add_(0, ids.reshape(-1), torch.bmm(a.transpose(1, 2), gblk).reshape(-1, c))
-            da = torch.bmm(gblk, fb.transpose(1, 2))
-            extra = torch.empty_like(da)
-            pair_grads(*args, b0, da, extra, occ2, gocc, tnz, nzero, ssum)
-            entry_grads(*args, b0, da, extra, gpar)
+            da = torch.bmm(gblk, fpad[ids].transpose(1, 2))
+            extra = a  # A is spent: its buffer holds the alpha part of dL/de
+            pair_grads(weight_d, entry, start, g, dims, b0, e_buf, da, extra, occ, gocc, tnz, nzero, ssum)
+            entry_grads(means_d, prec_d, weight_d, lo, hi, entry, start, g, dims, b0, e_buf, da, extra, gpar)
         gp = torch.zeros(k, 10, **opts).index_add_(0, entry.long(), gpar)
         return (gp[:, 0:3], gp[:, 3:9], gp[:, 9], gfeat[:k]) + (None,) * 7
 

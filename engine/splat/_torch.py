@@ -81,7 +81,8 @@ def splat_torch(field, grid, mode: str, scale_multiplier: float, min_radius: int
             bounds.append((begin, k))
             begin, run = k, 0
         run += n
-    if run:
+    if run or not bounds:
+        # An empty field still runs one (empty) chunk, so outputs stay attached to the inputs.
         bounds.append((begin, len(counts)))
     grad = torch.is_grad_enabled() and any(
         t.requires_grad for t in (field.means, field.scales, field.rotations, field.opacities, field.features))

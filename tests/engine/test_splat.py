@@ -1,0 +1,221 @@
+"""engine.splat: the Taichi backend against the torch reference, gradients, edge cases, errors."""
+import math
+
+import pytest
+import torch
+
+import engine
+from engine import GaussianField, VoxelGrid
+from engine.geometry import random_rotations
+from engine.splat import splat
+from tests.conftest import requires_cuda
+
+MODES = ("probabilistic", "sum")
+GRID = VoxelGrid((-1.0, -2.0, 0.5), 0.5, (7, 6, 5))
+
+
+def random_field(gen, k=24, c=3, dtype=torch.float64, grid=GRID, margin=1.5, device="cpu"):
+    """Anisotropic Gaussians, some straddling the border and some wholly outside."""
+    lo = torch.tensor(grid.origin, dtype=dtype) - margin
+    hi = torch.tensor(grid.upper, dtype=dtype) + margin
+    means = lo + (hi - lo) * torch.rand(k, 3, generator=gen, dtype=dtype)
+    scales = torch.exp(math.log(0.1) + math.log(8.0) * torch.rand(k, 3, generator=gen, dtype=dtype))
+    rot = random_rotations(k, gen, dtype) * (0.5 + torch.rand(k, 1, generator=gen, dtype=dtype))
+    op = 0.05 + 0.9 * torch.rand(k, generator=gen, dtype=dtype)
+    feats = torch.randn(k, c, generator=gen, dtype=dtype)
+    return [t.to(device) for t in (means, scales, rot, op, feats)]
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_forward_matches_torch_reference_float64(mode, gen):
+    means, scales, rot, op, feats = random_field(gen)
+    op[:3] = 0.0  # skipped Gaussians
+    means[3] = torch.tensor([-30.0, 40.0, 2.0], dtype=torch.float64)  # far outside: reaches the border voxel
+    field = GaussianField(means, scales, rot, op, feats)
+    f_ti, o_ti = splat(field, GRID, mode=mode)
+    f_ref, o_ref = splat(field, GRID, mode=mode, backend="torch")
+    assert f_ti.shape == (7, 6, 5, 3) and o_ti.shape == (7, 6, 5)
+    assert f_ti.dtype == torch.float64
+    assert o_ref.abs().max() > 0.1  # the field reaches the grid
+    torch.testing.assert_close(f_ti, f_ref, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(o_ti, o_ref, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("c", [1, 512])
+def test_float32_and_channel_extremes(c, gen):
+    params = [t.float() for t in random_field(gen, k=16, c=c)]
+    field = GaussianField(*params)
+    for mode in MODES:
+        f_ti, o_ti = field.splat(GRID, mode=mode, scale_multiplier=2.0)
+        f_ref, o_ref = field.splat(GRID, mode=mode, scale_multiplier=2.0, backend="torch")
+        assert f_ti.dtype == torch.float32 and f_ti.shape == (7, 6, 5, c)
+        torch.testing.assert_close(f_ti, f_ref, rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(o_ti, o_ref, rtol=1e-4, atol=1e-5)
+
+
+NAMES = ("means", "scales", "rotations", "opacities", "features")
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("which", range(5), ids=NAMES)
+def test_gradcheck(mode, which, gen):
+    grid = VoxelGrid((0.0, 0.0, 0.0), 0.5, (4, 3, 3))
+    params = random_field(gen, k=4, c=2, grid=grid, margin=0.3)
+    params[1] = params[1].clamp(0.2, 0.8)
+
+    def fn(x):
+        p = list(params)
+        p[which] = x
+        feats, occ = splat(GaussianField(*p), grid, mode=mode)
+        return feats, occ
+
+    x = params[which].clone().requires_grad_()
+    assert torch.autograd.gradcheck(fn, (x,), eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_gradients_match_torch_reference(mode, gen):
+    params = [t.requires_grad_() for t in random_field(gen, k=12, c=4)]
+    # One mean exactly on a voxel centre: e = 1 there, a zero factor in the product.
+    with torch.no_grad():
+        params[0][0] = torch.tensor(GRID.origin, dtype=torch.float64) + 2.5 * GRID.voxel_size
+    wf = torch.randn(7, 6, 5, 4, generator=gen, dtype=torch.float64)
+    wo = torch.randn(7, 6, 5, generator=gen, dtype=torch.float64)
+    grads = {}
+    for backend in ("taichi", "torch"):
+        f, o = splat(GaussianField(*params), GRID, mode=mode, backend=backend)
+        grads[backend] = torch.autograd.grad((f * wf).sum() + (o * wo).sum(), params)
+    for name, a, b in zip(NAMES, grads["taichi"], grads["torch"]):
+        assert a.abs().max() > 0, name
+        torch.testing.assert_close(a, b, rtol=1e-8, atol=1e-10, msg=name)
+
+
+def test_truncation_and_min_radius_hand_made():
+    """One isotropic Gaussian on a 1D row of voxels: known values, exact zeros past the cube."""
+    grid = VoxelGrid((0.0, 0.0, 0.0), 1.0, (11, 1, 1))
+    dt = torch.float64
+    mean = torch.tensor([[5.5, 0.5, 0.5]], dtype=dt)  # on voxel 5's centre
+    field = GaussianField(mean, torch.full((1, 3), 0.5, dtype=dt), torch.tensor([[1.0, 0, 0, 0]], dtype=dt),
+                          torch.tensor([0.8], dtype=dt), torch.tensor([[2.0]], dtype=dt))
+    j = torch.arange(11, dtype=dt)
+    dense = 0.8 * torch.exp(-0.5 * (j - 5) ** 2 / 0.25)
+    for backend in ("taichi", "torch"):
+        # r = ceil(0.5 * 3 / 1) = 2: voxels 3..7
+        _, occ = splat(field, grid, mode="sum", backend=backend)
+        want = torch.where((j >= 3) & (j <= 7), dense, torch.zeros_like(dense))
+        torch.testing.assert_close(occ[:, 0, 0], want, rtol=1e-12, atol=0)
+        # min_radius 4 wins over 2: voxels 1..9, and 0 and 10 stay exactly 0
+        feats, occ = splat(field, grid, mode="sum", min_radius=4, backend=backend)
+        want = torch.where((j >= 1) & (j <= 9), dense, torch.zeros_like(dense))
+        torch.testing.assert_close(occ[:, 0, 0], want, rtol=1e-12, atol=0)
+        torch.testing.assert_close(feats[:, 0, 0, 0], 2.0 * want, rtol=1e-12, atol=0)
+        # scale_multiplier 1: r = ceil(0.5) = 1, voxels 4..6
+        _, occ = splat(field, grid, mode="sum", scale_multiplier=1.0, backend=backend)
+        assert torch.nonzero(occ[:, 0, 0]).squeeze(1).tolist() == [4, 5, 6]
+        # probabilistic: alpha = e (one Gaussian) and F = alpha * f; alpha = 1 on the mean's voxel
+        feats, occ = splat(field, grid, mode="probabilistic", backend=backend)
+        e = torch.where((j >= 3) & (j <= 7), dense / 0.8, torch.zeros_like(dense))
+        torch.testing.assert_close(occ[:, 0, 0], e, rtol=1e-12, atol=0)
+        assert occ[5, 0, 0] == 1.0
+        torch.testing.assert_close(feats[:, 0, 0, 0], 2.0 * e, rtol=1e-12, atol=0)
+
+
+def test_gaussian_outside_reaches_the_clamped_border_voxels():
+    grid = VoxelGrid((0.0, 0.0, 0.0), 1.0, (6, 1, 1))
+    dt = torch.float64
+    field = GaussianField(torch.tensor([[-2.0, 0.5, 0.5]], dtype=dt), torch.full((1, 3), 1.0, dtype=dt),
+                          torch.tensor([[1.0, 0, 0, 0]], dtype=dt), torch.tensor([1.0], dtype=dt),
+                          torch.ones(1, 1, dtype=dt))
+    for backend in ("taichi", "torch"):
+        # centre clamps to voxel 0; r = 3: voxels 0..3
+        _, occ = splat(field, grid, mode="sum", backend=backend)
+        j = torch.arange(6, dtype=dt)
+        want = torch.where(j <= 3, torch.exp(-0.5 * (j + 0.5 + 2.0) ** 2), torch.zeros_like(j))
+        torch.testing.assert_close(occ[:, 0, 0], want, rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_zero_opacity_is_skipped(mode, gen):
+    params = random_field(gen, k=10)
+    base = [t[:6] for t in params]
+    more = [t.clone() for t in params]
+    more[3][6:] = 0.0
+    for backend in ("taichi", "torch"):
+        f0, o0 = splat(GaussianField(*base), GRID, mode=mode, backend=backend)
+        f1, o1 = splat(GaussianField(*more), GRID, mode=mode, backend=backend)
+        torch.testing.assert_close(f1, f0, rtol=1e-12, atol=1e-14)
+        torch.testing.assert_close(o1, o0, rtol=1e-12, atol=1e-14)
+    # all-zero opacities: even alpha (which ignores opacity) stays 0
+    alone = [t.clone() for t in params]
+    alone[3].zero_()
+    f, o = splat(GaussianField(*alone), GRID, mode=mode)
+    assert not f.any() and not o.any()
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("backend", ["taichi", "torch"])
+def test_empty_field(mode, backend):
+    params = [torch.zeros(0, n, dtype=torch.float64, requires_grad=True) for n in (3, 3, 4)]
+    params += [torch.zeros(0, dtype=torch.float64, requires_grad=True),
+               torch.zeros(0, 5, dtype=torch.float64, requires_grad=True)]
+    f, o = splat(GaussianField(*params), GRID, mode=mode, backend=backend)
+    assert f.shape == (7, 6, 5, 5) and o.shape == (7, 6, 5)
+    assert not f.any() and not o.any()
+    (f.sum() + o.sum()).backward()
+    assert params[4].grad is not None and params[4].grad.shape == (0, 5)
+
+
+def _one_field():
+    dt = torch.float64
+    return GaussianField(torch.zeros(1, 3, dtype=dt), torch.ones(1, 3, dtype=dt),
+                         torch.tensor([[1.0, 0, 0, 0]], dtype=dt), torch.ones(1, dtype=dt), torch.ones(1, 2, dtype=dt))
+
+
+@pytest.mark.parametrize("kwargs, error, match", [
+    (dict(mode="max"), ValueError, "mode"),
+    (dict(backend="jax"), ValueError, "backend"),
+    (dict(scale_multiplier=0.0), ValueError, "scale_multiplier"),
+    (dict(scale_multiplier=float("nan")), ValueError, "scale_multiplier"),
+    (dict(min_radius=-1), ValueError, "min_radius"),
+    (dict(min_radius=1.5), ValueError, "min_radius"),
+])
+def test_bad_arguments(kwargs, error, match):
+    with pytest.raises(error, match=match):
+        splat(_one_field(), GRID, **kwargs)
+
+
+def test_bad_grid_and_field():
+    with pytest.raises(TypeError, match="grid"):
+        splat(_one_field(), (0, 0, 0))
+    with pytest.raises(TypeError, match="field"):
+        splat({"means": torch.zeros(1, 3)}, GRID)
+
+
+@requires_cuda
+@pytest.mark.parametrize("mode", MODES)
+def test_cuda_matches_reference(mode, gen):
+    params = random_field(gen, device="cuda")
+    field = GaussianField(*params)
+    if engine.current_arch() != "cuda":
+        # The engine runs on the CPU in this process: CUDA tensors are refused, naming the fix.
+        with pytest.raises(engine.BackendUnavailableError, match="engine.init"):
+            splat(field, GRID, mode=mode)
+        return
+    f_ti, o_ti = splat(field, GRID, mode=mode)
+    f_ref, o_ref = splat(field, GRID, mode=mode, backend="torch")
+    torch.testing.assert_close(f_ti, f_ref, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(o_ti, o_ref, rtol=1e-10, atol=1e-12)
+
+
+@requires_cuda
+@pytest.mark.parametrize("mode", MODES)
+def test_cuda_gradients_match_reference(mode, gen):
+    if engine.current_arch() != "cuda":
+        pytest.skip("the engine runs on the CPU in this process (set SGETAICHI_TEST_ARCH=cuda)")
+    params = [t.requires_grad_() for t in random_field(gen, k=12, c=4, device="cuda")]
+    grads = {}
+    for backend in ("taichi", "torch"):
+        f, o = splat(GaussianField(*params), GRID, mode=mode, backend=backend)
+        grads[backend] = torch.autograd.grad(f.square().sum() + o.sum(), params)
+    for name, a, b in zip(NAMES, grads["taichi"], grads["torch"]):
+        torch.testing.assert_close(a, b, rtol=1e-8, atol=1e-10, msg=name)
