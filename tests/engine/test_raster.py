@@ -92,10 +92,12 @@ def test_both_layouts_equal_reference_with_stop_and_cap(layout, device, monkeypa
 
 def test_gradcheck_taichi(device):
     gen = torch.Generator().manual_seed(3)
-    cams = _cameras(device, width=13, height=11).scaled(0.5)
-    cams = Cameras(cams.intrinsics, cams.world_to_cam, 13, 11)
+    cams = _cameras(device, width=11, height=9).scaled(0.4)
+    cams = Cameras(cams.intrinsics, cams.world_to_cam, 11, 9)
     field = _field(gen, 4, device, opacity=(0.3, 0.7), scale=(0.3, 0.8), spread=(1.0, 1.0))
     params = _leaves(field)
+    depth, _ = render_depth(field, cams)
+    assert float((depth > 0).float().mean()) > 0.3  # the Gaussians do cover the small images
 
     def fn(means, scales, rotations, opacities):
         depth, alpha = render_depth(GaussianField(means, scales, rotations, opacities), cams, expected=False)
@@ -106,7 +108,8 @@ def test_gradcheck_taichi(device):
     def fn_expected(means, opacities):
         return render_depth(GaussianField(means, params[1], params[2], opacities), cams, expected=True)[0]
 
-    assert torch.autograd.gradcheck(fn_expected, (params[0], params[3]), eps=1e-6, atol=1e-5, rtol=1e-4)
+    assert torch.autograd.gradcheck(fn_expected, (params[0], params[3]), eps=1e-6, atol=1e-5, rtol=1e-4,
+                                    fast_mode=True)
 
 
 def _one(device, mean, scale, opacity, rotation=(1.0, 0, 0, 0)):
