@@ -11,7 +11,7 @@ from sgetaichi.classes import OCC3D_NUSCENES
 from sgetaichi.data import Occ3DNuScenes, build_dataset
 from sgetaichi.data.box_instances import voxel_centers
 
-synthetic = pytest.importorskip("sgetaichi.data.synthetic")
+from sgetaichi.data import synthetic  # noqa: E402  (part of the project: an import error must fail, not skip)
 nuscenes = pytest.importorskip("nuscenes.nuscenes")
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "..", "tools"))
 import make_synthetic  # noqa: E402
@@ -26,7 +26,7 @@ def nus(tmp_path_factory):
     """(root, records) of the test preset: written by the CLI, regenerated in-process to compare."""
     root = str(tmp_path_factory.mktemp("synth") / "nus")
     meta = make_synthetic.main(["--preset", "test", "--format", "nuscenes", "--out", root, "--seed", str(SEED),
-                                "--version", "v1.0-mini", "--quiet"])
+                                "--version", "v1.0-mini", "--quiet", "--arch", "auto"])
     assert meta["scenes"] == {"train": 1, "val": 1}
     records = list(synthetic.generate(synthetic.get_preset("test", dataset="nuscenes"), SEED))
     return root, records
@@ -148,7 +148,7 @@ def test_prepare_nuscenes_reproduces_generator_instances(nus, tmp_path):
 def test_waymo_round_trip(tmp_path):
     root = str(tmp_path / "w")
     make_synthetic.main(["--preset", "test", "--format", "waymo", "--out", root, "--seed", str(SEED), "--frames", "2",
-                         "--num-val", "0", "--quiet"])
+                         "--num-val", "0", "--quiet", "--arch", "auto"])
     rec = synthetic.generate_scene(synthetic.get_preset("test", dataset="waymo", frames=2, num_val=0), 0, SEED)
     ds = build_dataset("waymo", root, "train", lidar_depth=True)
     assert len(ds) == 2 and ds.table.name == "occ3d_waymo"
