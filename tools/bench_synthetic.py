@@ -4,6 +4,7 @@
 
 For "test" and "tiny" every scene is generated (in memory, nothing written); for "full" only
 ``--full-frames`` keyframes of one scene, and the whole preset is extrapolated from them.
+Times are wall-clock (and CPU seconds summed over threads, which a busy machine inflates less).
 Sizes: in memory (every array of a FrameRecord) and as compressed npz (labels; images and
 LiDAR raw), per frame.
 """
@@ -35,15 +36,16 @@ def bench_preset(name: str, seed: int, max_frames: int | None):
 
     p = get_preset(name)
     scenes = p.num_train + p.num_val
-    t_build, t_frames, mems, npzs, n = 0.0, 0.0, [], [], 0
+    t_build, t_frames, cpu_frames, mems, npzs, n = 0.0, 0.0, 0.0, [], [], 0
     for si in range(scenes if max_frames is None else 1):
         t0 = time.perf_counter()
         sc = build_scene(p, si, seed)
         t_build += time.perf_counter() - t0
         for k in range(p.frames if max_frames is None else min(max_frames, p.frames)):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             f = render_frame(p, sc, k, seed, si)
             t_frames += time.perf_counter() - t0
+            cpu_frames += time.process_time() - c0
             m, z = _frame_bytes(f)
             mems.append(m)
             npzs.append(z)
@@ -53,7 +55,7 @@ def bench_preset(name: str, seed: int, max_frames: int | None):
     total = scenes * (t_build / done_scenes) + scenes * p.frames * per_frame
     return {"preset": name, "scenes": scenes, "frames_per_scene": p.frames, "image_size": list(p.image_size),
             "grid_shape": list(p.grid_shape), "frames_timed": n, "build_s_per_scene": t_build / done_scenes,
-            "frame_s": per_frame, "total_s": total, "extrapolated": max_frames is not None,
+            "frame_s": per_frame, "frame_cpu_s": cpu_frames / n, "total_s": total, "extrapolated": max_frames is not None,
             "mem_mb_per_frame": float(np.mean(mems)) / 1e6, "npz_mb_per_frame": float(np.mean(npzs)) / 1e6}
 
 
@@ -108,7 +110,7 @@ def main(argv=None):
         r = bench_preset(name, a.seed, a.full_frames if name == "full" else None)
         out["presets"].append(r)
         print(f"{name:<5} {r['scenes']} scenes x {r['frames_per_scene']} frames  build {r['build_s_per_scene']:.1f} s/scene  "
-              f"frame {r['frame_s']:.2f} s  total {r['total_s'] / 60:.1f} min{' (extrapolated)' if r['extrapolated'] else ''}  "
+              f"frame {r['frame_s']:.2f} s ({r['frame_cpu_s']:.2f} CPU-s)  total {r['total_s'] / 60:.1f} min{' (extrapolated)' if r['extrapolated'] else ''}  "
               f"mem {r['mem_mb_per_frame']:.2f} MB/frame  npz {r['npz_mb_per_frame']:.2f} MB/frame")
     with open(a.json, "w") as fh:
         json.dump(out, fh, indent=1)

@@ -153,53 +153,86 @@ def _line_track(p0, direction, length, speed, t0, s_start=0.0, pause=None) -> Tr
                  np.array([s_start, s_p, s_p, length]))
 
 
+def _disc_offsets(centre, half_len: float, half_wid: float):
+    """A rectangle footprint as discs along its length: (C, 2) local centres and the radius."""
+    r = max(half_wid, 0.15)
+    n = max(int(np.ceil(half_len / r)), 1)
+    span = max(half_len - r, 0.0)
+    offs = np.stack([np.linspace(-span, span, n), np.zeros(n)], 1) + np.asarray(centre[:2])
+    return offs, r
+
+
+def _place_discs(pose, offs) -> np.ndarray:
+    """(T, C, 2) disc centres for poses (T, 3) x, y, yaw."""
+    c, s = np.cos(pose[:, 2])[:, None], np.sin(pose[:, 2])[:, None]
+    return np.stack([pose[:, :1] + c * offs[None, :, 0] - s * offs[None, :, 1],
+                     pose[:, 1:2] + s * offs[None, :, 0] + c * offs[None, :, 1]], -1)
+
+
 def footprints(objects: list) -> np.ndarray:
-    """(N, 3) x, y, radius (metres, global) of the parts of static objects below 2 m, buildings left out
-    (they stand off the roads and sidewalks): what a mover must not walk or drive through."""
+    """(N, 3) x, y, radius (metres, global): discs covering the parts below 2 m of the static objects,
+    buildings left out (they stand off the roads and sidewalks): what a mover must not go through."""
     rows = []
     for obj in objects:
         if obj.kind == KIND["building"]:
             continue
-        f = obj.parts_f
-        low = (f[:, 2] - f[:, 5]) < 2.0
-        if not low.any():
-            continue
-        r = float(np.max(np.hypot(f[low, 0], f[low, 1]) + np.hypot(f[low, 3], f[low, 4])))
-        x, y, _ = obj.track.pose(0.0)
-        rows.append((x, y, r))
+        pose = obj.track.pose(np.array([0.0]))
+        for f in obj.parts_f[(obj.parts_f[:, 2] - obj.parts_f[:, 5]) < 2.0]:
+            long_x = f[3] >= f[4]
+            offs, r = _disc_offsets((0, 0), max(f[3], f[4]), min(f[3], f[4]))
+            yaw = f[6] + (0.0 if long_x else np.pi / 2)
+            offs = offs @ np.array([[np.cos(yaw), np.sin(yaw)], [-np.sin(yaw), np.cos(yaw)]]) + f[:2]
+            for xy in _place_discs(pose, offs)[0]:
+                rows.append((xy[0], xy[1], r))
     return np.array(rows, dtype=np.float64).reshape(-1, 3)
 
 
 def spawn_traffic(layout: Layout, ego: Track, stops: list, times: np.ndarray, preset, rng, ids,
                   obstacles: np.ndarray | None = None) -> list:
     """Moving vehicles, cyclists and pedestrians near the ego's route, clear of the ego, of each other
-    and of the static ``obstacles`` (N, 3) x, y, radius."""
+    and of the static ``obstacles`` (N, 3) x, y, radius, with footprints as discs along each body."""
     obstacles = np.zeros((0, 3)) if obstacles is None else obstacles
     lo, hi = layout.extent
     span = hi - lo
     dense_t = np.arange(times[0], times[-1] + 1e-6, 0.25)
     ego_pose = ego.pose(dense_t)
-    # the ego's body centre lies ahead of its rear axle
-    ego_xy = ego_pose[:, :2] + EGO_CENTRE * np.stack([np.cos(ego_pose[:, 2]), np.sin(ego_pose[:, 2])], 1)
-    accepted, accepted_xy = [], []
+    ego_offs, ego_r = _disc_offsets((EGO_CENTRE, 0.0), 2.45, 0.95)
+    ego_discs = _place_discs(ego_pose, ego_offs)
+    accepted, accepted_discs = [], []
     dirs = {0: np.array([1.0, 0.0]), 1: np.array([0.0, 1.0])}
+    MARGIN = 0.4
 
-    def try_add(name, parts, track, clearance):
-        xy = track.pose(dense_t)[:, :2]
-        if np.min(np.hypot(*(xy - ego_xy).T)) > 110:       # never near the ego: not worth rendering
+    def clear(a, ra, b, rb, at):
+        """True where discs a (T, Ca, 2) stay MARGIN clear of discs b (T, Cb, 2) at the times ``at``."""
+        d = np.linalg.norm(a[at][:, :, None] - b[at][:, None], axis=-1)
+        return not np.any(d < ra + rb + MARGIN)
+
+    def try_add(name, parts, track, clearance=None):
+        f, i = parts
+        obj = WorldObject(ids.peek(), KIND[name], f, i, track, moving=True)
+        c, size = obj.local_bbox()
+        offs, r = _disc_offsets(c, size[0] / 2, size[1] / 2)
+        pose = track.pose(dense_t)
+        dist = np.hypot(*(pose[:, :2] - ego_pose[:, :2]).T)
+        near = dist < 90.0                     # beyond, an overlap is never seen
+        if not near.any() or dist.min() > 75:
             return
-        if np.min(np.hypot(*(xy - ego_xy).T)) < clearance + 2.5:
+        discs = _place_discs(pose, offs)
+        if not clear(discs, r, ego_discs, ego_r, near):
             return
         if len(obstacles):
-            near = np.hypot(*(obstacles[:, None, :2] - xy[None, :: 2]).transpose(2, 0, 1))
-            if np.any(near < obstacles[:, 2:3] + clearance * 0.6):
+            pts = discs[near].reshape(-1, 2)
+            box = (obstacles[:, 0] > pts[:, 0].min() - 8) & (obstacles[:, 0] < pts[:, 0].max() + 8) & \
+                (obstacles[:, 1] > pts[:, 1].min() - 8) & (obstacles[:, 1] < pts[:, 1].max() + 8)
+            ob = obstacles[box]
+            if len(ob) and np.any(np.linalg.norm(pts[:, None] - ob[None, :, :2], axis=-1) < ob[None, :, 2] + r + MARGIN):
                 return
-        for oxy, ocl in accepted_xy:
-            if np.min(np.hypot(*(xy - oxy).T)) < clearance + ocl:
+        for od, orad in accepted_discs:
+            if not clear(discs, r, od, orad, near):
                 return
-        f, i = parts
-        accepted.append(WorldObject(ids(), KIND[name], f, i, track, moving=True))
-        accepted_xy.append((xy, clearance))
+        obj.instance_id = ids()
+        accepted.append(obj)
+        accepted_discs.append((discs, r))
 
     density = float(preset.traffic)
     for axis in (0, 1):
@@ -210,7 +243,7 @@ def spawn_traffic(layout: Layout, ego: Track, stops: list, times: np.ndarray, pr
                 base = (np.array([lo, line]) if axis == 0 else np.array([line, lo])) if direction > 0 else \
                     (np.array([hi, line]) if axis == 0 else np.array([line, hi]))
                 # vehicles in the inner lane
-                for _ in range(rng.poisson(span / 45 * density)):
+                for _ in range(rng.poisson(span / 35 * density)):
                     name = rng.choice(["car"] * 10 + ["truck", "bus", "bus", "trailer"])
                     p = O.VEHICLES[name](rng)
                     tr = _line_track(base + right * INNER_LANE, d, span, rng.uniform(6, 12), times[0],
@@ -224,7 +257,7 @@ def spawn_traffic(layout: Layout, ego: Track, stops: list, times: np.ndarray, pr
                                          s_start=rng.uniform(0, span))
                         try_add("cyclist", O.cyclist(rng), tr, 1.5)
                 # pedestrians on both sidewalks, walking either way
-                for _ in range(rng.poisson(span / 25 * density)):
+                for _ in range(rng.poisson(span / 18 * density)):
                     off = ROAD_HALF + rng.uniform(1.3, SIDEWALK - 0.4)
                     tr = _line_track(base + right * off, d, span, rng.uniform(0.9, 1.6), times[0],
                                      s_start=rng.uniform(0, span))

@@ -44,6 +44,9 @@ class IdCounter:
     def __init__(self):
         self.next = 1
 
+    def peek(self) -> int:
+        return self.next
+
     def __call__(self) -> int:
         self.next += 1
         return self.next - 1
