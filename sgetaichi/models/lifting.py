@@ -40,7 +40,8 @@ def pool_frustum(values: torch.Tensor, points: torch.Tensor, grid) -> torch.Tens
         (B, C, X, Y, Z) volume; points outside the grid are dropped.
     """
     b, p, c = values.shape
-    idx = grid.world_to_index(points)
+    values = values.float()  # sum pooling in float32 even under bf16 autocast
+    idx = grid.world_to_index(points.float())
     inside = grid.contains_index(idx)
     flat = grid.flat_index(idx.clamp_min(0)) + torch.arange(b, device=idx.device)[:, None] * grid.num_voxels
     flat, vals = flat[inside], values[inside]
@@ -97,6 +98,6 @@ def depth_loss(logits: torch.Tensor, lidar_depth: torch.Tensor, cfg: dict, strid
     if not bool(valid.any()):
         return logits.sum() * 0.0
     bins = ((target - d0) / ((d1 - d0) / nb)).long().clamp(0, nb - 1)
-    logp = F.log_softmax(logits, dim=2)
+    logp = F.log_softmax(logits.float(), dim=2)
     picked = logp.gather(2, bins[:, :, None]).squeeze(2)
     return -(picked[valid]).mean()

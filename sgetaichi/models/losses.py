@@ -7,7 +7,7 @@ import torch.nn.functional as F
 
 def dice_loss(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
     """Sum over rows of 1 - Dice between sigmoid(logits) (M, P) and targets (M, P)."""
-    s = logits.sigmoid()
+    s = logits.float().sigmoid()
     t = targets.to(s.dtype)
     return (1 - (2 * (s * t).sum(-1) + 1) / (s.sum(-1) + t.sum(-1) + 1)).sum()
 
@@ -51,7 +51,7 @@ def gaussian_semantic_loss(class_probs: torch.Tensor, occupancy: torch.Tensor, t
     Returns:
         the weighted mean NLL (scalar).
     """
-    probs = torch.cat([class_probs, (1 - occupancy)[:, None]], dim=1).clamp(1e-6, 1.0)
+    probs = torch.cat([class_probs.float(), (1 - occupancy.float())[:, None]], dim=1).clamp(1e-6, 1.0)
     nll = -probs.log().gather(1, target_index[:, None]).squeeze(1)
     free = class_probs.shape[1]
     w = torch.where(target_index == free, free_weight, 1.0).to(nll.dtype)

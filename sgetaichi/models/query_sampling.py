@@ -7,7 +7,7 @@ import torch.nn.functional as F
 
 def feature_priority(volume: torch.Tensor) -> torch.Tensor:
     """(B, C, X, Y, Z) -> (B, X, Y, Z): L2 norm of each voxel's feature over the per-sample maximum."""
-    norm = volume.detach().norm(dim=1)
+    norm = volume.detach().float().norm(dim=1)
     return norm / norm.flatten(1).amax(dim=1).clamp_min(1e-12)[:, None, None, None]
 
 

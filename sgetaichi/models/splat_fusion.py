@@ -18,14 +18,16 @@ def splat_gaussians(g: Gaussians, grid, cfg: dict):
     ``class_probs`` holds alpha * p(c) per voxel.
     """
     e = g.embeddings.shape[-1]
-    probs = g.class_logits.softmax(dim=-1)
     feats, occs = [], []
-    for b in range(g.means.shape[0]):
-        field = engine.GaussianField(g.means[b], g.scales[b], g.rotations[b], g.opacities[b],
-                                     torch.cat([g.embeddings[b], probs[b]], dim=-1))
-        f, occ = field.splat(grid, cfg["mode"], cfg["scale_multiplier"], cfg["min_radius"], backend=cfg["backend"])
-        feats.append(f)
-        occs.append(occ)
+    # the engine works in float32/float64: leave any autocast region (bf16 training) here
+    with torch.autocast(g.means.device.type, enabled=False):
+        probs = g.class_logits.float().softmax(dim=-1)
+        for b in range(g.means.shape[0]):
+            field = engine.GaussianField(g.means[b].float(), g.scales[b].float(), g.rotations[b].float(),
+                                         g.opacities[b].float(), torch.cat([g.embeddings[b].float(), probs[b]], dim=-1))
+            f, occ = field.splat(grid, cfg["mode"], cfg["scale_multiplier"], cfg["min_radius"], backend=cfg["backend"])
+            feats.append(f)
+            occs.append(occ)
     f = torch.stack(feats).permute(0, 4, 1, 2, 3)
     return f[:, :e], f[:, e:], torch.stack(occs)
 

@@ -153,3 +153,15 @@ def test_predict_keeps_the_track_id_of_a_perfectly_detected_object(model):
         ids.append(car_vox.unique().tolist())
     assert ids == [[1], [1], [1], [1]]
     assert bool(state["carry"][0, 2]) and int(state["carry"].sum()) == 1
+
+
+def test_bf16_autocast_keeps_losses_in_float32(model):
+    """The trainer runs bf16 autocast on CUDA; the same code path under CPU autocast."""
+    batch = make_batch(1)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out, state = model(batch)
+        losses, state = model.losses(out, batch, state)
+    assert all(v.dtype == torch.float32 and bool(torch.isfinite(v)) for v in losses.values())
+    losses["loss"].backward()
+    pred, _ = model.predict(out, state)
+    assert pred["semantics"].dtype == torch.int64
