@@ -120,6 +120,15 @@ def test_train_then_test_on_the_test_preset(test_world, tmp_path, capsys):
     assert [r["stage"] for r in rows] == ["single", "single", "multi"]
     assert all(float(r["loss"]) > 0 for r in rows) and "loss_depth" in rows[0]
 
+    # Killed after the first iteration, resumed: the same next losses with the real model.
+    from sgetaichi.config import load_config
+    from sgetaichi.training import Trainer
+
+    resolved = load_config(cfg)
+    Trainer(resolved, tmp_path / "killed").run(stop_after=1)
+    rest = Trainer(resolved, tmp_path / "killed", resume=True).run()
+    assert [h["loss"] for h in rest] == [float(r["loss"]) for r in rows[1:]]
+
     res, preds = tmp_path / "res.json", tmp_path / "preds"
     assert test_tool.main([str(cfg), str(work / "checkpoints" / "iter_0000003.pth"), "--ti-arch", "cpu",
                            "--out", str(res), "--save-preds", str(preds)]) == 0
