@@ -76,7 +76,9 @@ class OccupancyModel(nn.Module):
         self.decoder_tokens = ImageTokens(nc, dd)
         self.decoder = MaskDecoder(cfg["decoder"], cfg["fusion"]["channels"], self.labels.num_nonfree, self.grid)
         self.num_instance = cfg["decoder"]["instance_queries"]
-        self._loss_gen = torch.Generator().manual_seed(int(cfg["loss"]["seed"]))
+        # point-sampling draws repeat from the seed and a call count that is saved with the
+        # weights, so a resumed run continues the same sequence
+        self.register_buffer("loss_calls", torch.zeros((), dtype=torch.long))
 
     # ------------------------------------------------------------------ state
     def init_state(self, batch: int, device) -> dict:
@@ -173,10 +175,12 @@ class OccupancyModel(nn.Module):
         q_total = last_cls.shape[1]
         n_cls = last_cls.shape[-1] - 1
         pts, seg_pts, segments = [], [], []
+        gen = torch.Generator().manual_seed(int(lc["seed"]) * 1_000_003 + int(self.loss_calls))
+        self.loss_calls += 1
         for i in range(b):
             segs = build_segments(sem[i], inst[i], self.labels, None if valid is None else valid[i])
             p = sample_points(sem[i], self.labels, None if valid is None else valid[i], lc["num_points"],
-                              self._loss_gen, lc["occupied_point_fraction"]).to(sem.device)
+                              gen, lc["occupied_point_fraction"]).to(sem.device)
             pts.append(p)
             seg_pts.append(segs.masks[:, p])
             segments.append(segs)

@@ -165,3 +165,20 @@ def test_bf16_autocast_keeps_losses_in_float32(model):
     losses["loss"].backward()
     pred, _ = model.predict(out, state)
     assert pred["semantics"].dtype == torch.int64
+
+
+def test_losses_repeat_after_reloading_the_weights():
+    """Every random draw is seeded from saved buffers: a reloaded model gives the same next loss."""
+    cfg = tiny_cfg()
+    a = build_model(cfg, TABLE).train()
+    batch = make_batch(1)
+    out, st = a(batch)
+    a.losses(out, batch, st)  # advance the counters
+    b = build_model(cfg, TABLE).train()
+    b.load_state_dict(a.state_dict())
+    out_a, st_a = a(batch)
+    out_b, st_b = b(batch)
+    la, _ = a.losses(out_a, batch, st_a)
+    lb, _ = b.losses(out_b, batch, st_b)
+    assert torch.equal(out_a["gaussians"].means, out_b["gaussians"].means)
+    assert all(torch.allclose(la[k], lb[k]) for k in la)
