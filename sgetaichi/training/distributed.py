@@ -81,15 +81,15 @@ def all_gather_objects(obj, ctx: DistContext) -> list:
 
 
 def mean_scalars(values: dict, ctx: DistContext) -> dict:
-    """``{name: float}`` averaged over ranks (every rank must pass the same names)."""
-    if not ctx.enabled or not values:
+    """``{name: float}`` averaged over the ranks that report each name (a collective call)."""
+    if not ctx.enabled:
         return dict(values)
-    names = sorted(values)
-    t = torch.tensor([float(values[n]) for n in names], dtype=torch.float64,
-                     device=ctx.device if ctx.device.type == "cuda" else "cpu")
-    dist.all_reduce(t)
-    t /= ctx.world_size
-    return dict(zip(names, t.tolist()))
+    sums: dict = {}
+    for part in all_gather_objects({k: float(v) for k, v in values.items()}, ctx):
+        for k, v in part.items():
+            total, n = sums.get(k, (0.0, 0))
+            sums[k] = (total + v, n + 1)
+    return {k: total / n for k, (total, n) in sorted(sums.items())}
 
 
 def shard_scenes(scene_ids: list, ctx: DistContext) -> list:

@@ -1,5 +1,8 @@
 """Two CPU processes on gloo: DDP keeps the ranks in sync, data is sharded, metrics are reduced."""
+import csv
 import socket
+
+import pytest
 
 import torch
 import torch.multiprocessing as mp
@@ -35,6 +38,10 @@ def test_two_gloo_ranks_stay_in_sync(tmp_path):
     assert len(r0["losses"]) == len(r1["losses"]) == 6
     assert not set(r0["seen"][:4]) & set(r1["seen"][:4])
     assert r0["losses"] != r1["losses"]
+    # The logged loss is the mean over ranks.
+    with open(work / "log.csv") as f:
+        logged = [float(r["loss"]) for r in csv.DictReader(f)]
+    assert logged == pytest.approx([(a + b) / 2 for a, b in zip(r0["losses"], r1["losses"])], rel=1e-12)
 
     # Rank 0 alone wrote the checkpoints, holding both ranks' RNG states.
     latest = ck.load_checkpoint(ck.latest_checkpoint(work))
