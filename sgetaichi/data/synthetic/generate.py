@@ -6,6 +6,8 @@ does all keyframes; ``generate`` yields the train and val splits.
 """
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 from ...classes import get_table
@@ -43,19 +45,31 @@ def build_scene(preset, scene_index: int, seed: int) -> SceneWorld:
                       info={"stops": len(stops), "static": len(static), "moving": len(movers), "layout": layout})
 
 
-def _masks(preset: Preset, fw, occ, cameras, L):
+@lru_cache(maxsize=4)
+def _mask_rays(preset: Preset):
+    """The rig's mask rays (fixed in the ego frame): LiDAR (R, 3) ego directions, and per camera
+    (origin (3,), directions (R_c, 3)). Cached: they cost more to build than to cast."""
+    L = lidar_to_ego(preset.dataset)
     spec = LIDARS[preset.dataset]
     gr, vs = preset.grid_range, preset.voxel_size
-    d = mask_rays(gr, vs, L[2, 3], preset.mask_lidar_density, spec["elev"][1]) @ L[:3, :3].T
+    lid = mask_rays(gr, vs, L[2, 3], preset.mask_lidar_density, spec["elev"][1]) @ L[:3, :3].T
+    cams = tuple((c.cam_to_ego[:3, 3].copy(), camera_mask_rays(c, gr, vs, preset.mask_lidar_density))
+                 for c in camera_rig(preset.dataset, preset.image_size))
+    return np.ascontiguousarray(lid, dtype=np.float32), cams
+
+
+def _masks(preset: Preset, fw, occ, L):
+    spec = LIDARS[preset.dataset]
+    gr, vs = preset.grid_range, preset.voxel_size
+    d, cams = _mask_rays(preset)
     hit = cast_rays(fw, L[:3, 3], d, spec["max_range"], prims=cull_by_range(fw, L[:3, 3], spec["max_range"]))
     # a ray without a return marks nothing; one with a return stops at its first occupied voxel
     # (or one voxel past the surface it hit, should that surface be too thin to occupy a voxel)
     tmax = np.where(np.isfinite(hit["t"]), hit["t"] + vs, -1.0)
     mask_lidar = observe(occ, L[:3, 3], d, tmax, gr, vs)
     cam = np.zeros_like(mask_lidar)
-    for calib in cameras:
-        dirs = camera_mask_rays(calib, gr, vs, preset.mask_lidar_density)
-        observe(occ, calib.cam_to_ego[:3, 3], dirs, 1e6, gr, vs, mask=cam)
+    for origin, dirs in cams:
+        observe(occ, origin, dirs, 1e6, gr, vs, mask=cam)
     return mask_lidar, (cam & mask_lidar).astype(np.uint8)
 
 
@@ -81,7 +95,7 @@ def render_frame(preset, scene: SceneWorld, index: int, seed: int = 0, scene_ind
     L = lidar_to_ego(preset.dataset)
     spec = LIDARS[preset.dataset]
     pts, hit_ids, _ = lidar_sweep(fw, L, spec["beams"], preset.lidar_azimuths, spec["elev"], spec["max_range"])
-    mask_lidar, mask_camera = _masks(preset, fw, occ, cameras, L)
+    mask_lidar, mask_camera = _masks(preset, fw, occ, L)
     noise_seeds = _rng(seed, scene_index, 1000 + index).integers(0, 2 ** 31, len(cameras))
     images = [render_camera(fw, c, seed=int(s))["rgb"] for c, s in zip(cameras, noise_seeds)]
 

@@ -13,7 +13,7 @@ import taichi as ti
 from engine import _runtime
 
 from .kinds import KIND, KIND_ALBEDO
-from .world import BOX, CYLINDER, ELLIPSOID, FrameWorld
+from .world import BOX, CYLINDER, FrameWorld
 
 GROUND, NOTHING = -1, -2
 _INF = 1e30
