@@ -24,15 +24,19 @@ class MultiHeadAttention(nn.Module):
         self.o = nn.Linear(dim, dim)
 
     def _split(self, x):
-        return x.reshape(*x.shape[:-1], self.heads, -1).transpose(-2, -3)
+        return x.reshape(x.shape[0], x.shape[1], self.heads, -1).transpose(1, 2)
 
     def forward(self, q, k, v, mask=None):
+        # leading dims are folded into one batch dim: the fused CPU/GPU kernels take 4-D inputs
+        lead = q.shape[:-2]
+        q, k, v = q.reshape(-1, *q.shape[-2:]), k.reshape(-1, *k.shape[-2:]), v.reshape(-1, *v.shape[-2:])
         qh, kh, vh = self._split(self.q(q)), self._split(self.k(k)), self._split(self.v(v))
         attn_mask = None
         if mask is not None:
-            attn_mask = ~mask[..., None, None, :]
+            attn_mask = ~mask.reshape(-1, mask.shape[-1])[:, None, None, :]
         out = F.scaled_dot_product_attention(qh, kh, vh, attn_mask=attn_mask)
-        return self.o(out.transpose(-2, -3).flatten(-2))
+        out = self.o(out.transpose(1, 2).flatten(-2))
+        return out.reshape(*lead, *out.shape[-2:])
 
 
 class FFN(nn.Module):
@@ -63,26 +67,32 @@ def window_attention(attn: MultiHeadAttention, x: torch.Tensor, order: torch.Ten
 
     Args:
         x: (B, K, D) tokens; order: (B, K) serialised permutation (from ``serialize``).
-        window: tokens per window; the last window is padded (and the padding masked).
+        window: tokens per window. When ``window`` does not divide K, the last window is
+            the last ``window`` tokens (it overlaps the one before; the overlapped tokens
+            keep the earlier window's output), so no padding or mask is needed and the
+            fused attention kernels apply.
         pos: optional (B, K, D) position encoding added to queries and keys.
     Returns:
         (B, K, D) in the original token order.
     """
     b, k, d = x.shape
-    idx = order[..., None].expand(b, k, d)
-    xs = x.gather(1, idx)
-    qk = xs if pos is None else xs + pos.gather(1, idx)
     w = min(window, k)
     n_win = -(-k // w)
-    pad = n_win * w - k
-    mask = torch.zeros(b, n_win * w, dtype=torch.bool, device=x.device)
-    if pad:
-        xs = F.pad(xs, (0, 0, 0, pad))
-        qk = F.pad(qk, (0, 0, 0, pad))
-        mask[:, k:] = True
-    xs, qk = xs.reshape(b, n_win, w, d), qk.reshape(b, n_win, w, d)
-    out = attn(qk, qk, xs, mask=mask.reshape(b, n_win, w)).reshape(b, n_win * w, d)[:, :k]
-    return torch.empty_like(out).scatter_(1, idx, out)
+    starts = torch.clamp(torch.arange(n_win, device=x.device) * w, max=k - w)
+    slots = (starts[:, None] + torch.arange(w, device=x.device)).reshape(-1)  # (n_win * w,) serial positions
+    tok = order[:, slots]  # (B, n_win * w) token indices
+    idx = tok[..., None].expand(-1, -1, d)
+    xs = x.gather(1, idx)
+    qk = xs if pos is None else xs + pos.gather(1, idx)
+    out = attn(qk.reshape(b, n_win, w, d), qk.reshape(b, n_win, w, d), xs.reshape(b, n_win, w, d))
+    out = out.reshape(b, n_win * w, d)
+    # each serial position is owned by the first window that holds it
+    owner = torch.ones(n_win * w, dtype=torch.bool, device=x.device)
+    if n_win * w > k:
+        tail = torch.arange(w, device=x.device) + starts[-1]
+        owner[(n_win - 1) * w:] = tail >= (n_win - 1) * w
+    keep = torch.nonzero(owner).squeeze(1)
+    return torch.empty_like(x).scatter_(1, idx[:, keep], out[:, keep])
 
 
 class DeformableSampler(nn.Module):

@@ -91,6 +91,7 @@ def sample_across_cameras(feats, points, intrinsics, cam_to_ego, image_hw) -> to
                 continue
             g = grid[bi, ni, idx].to(feats.dtype).reshape(1, 1, -1, 2)
             s = F.grid_sample(feats[bi, ni][None], g, mode="bilinear", padding_mode="zeros", align_corners=False)
-            total = total.index_add(0, idx + bi * k, s[0, :, 0].T.to(total.dtype))
+            rows = idx + bi * k  # distinct within one camera: a plain (parallel) indexed write suffices
+            total[rows] = total[rows] + s[0, :, 0].T.to(total.dtype)
     count = valid.sum(dim=1).clamp_min(1).to(feats.dtype).reshape(b * k, 1)
     return (total / count).reshape(b, k, c)

@@ -110,11 +110,13 @@ def test_window_attention_with_one_window_is_full_attention():
     order = torch.stack([torch.randperm(10, generator=g) for _ in range(2)])
     full = attn(x, x, x)
     assert torch.allclose(window_attention(attn, x, order, window=16), full, atol=1e-6)
-    # windows of 4 over 10 tokens: tokens only see their own window
+    # windows of 4 over 10 serialised tokens: [0:4], [4:8] and the last four [6:10],
+    # whose first two tokens belong to the window before
     out = window_attention(attn, x, order, window=4)
-    first = order[0, :4]
-    alone = attn(x[:1, first], x[:1, first], x[:1, first])
-    assert torch.allclose(out[0, first], alone[0], atol=1e-6)
+    for win, own in ((slice(0, 4), slice(0, 4)), (slice(4, 8), slice(0, 4)), (slice(6, 10), slice(2, 4))):
+        t = order[0, win]
+        alone = attn(x[:1, t], x[:1, t], x[:1, t])[0]
+        assert torch.allclose(out[0, t[own]], alone[own], atol=1e-6)
 
 
 def test_gaussian_head_ranges_and_centre_at_start():
