@@ -140,18 +140,31 @@ def _kernels(real_name: str, mode: str):
             s0 = start[b]
             if t < start[b + 1] - s0:
                 i = entry[s0 + t]
+                # Per-entry constants in registers: the compiler cannot hoist ndarray loads
+                # past the stores into e_buf. Along z, q is a quadratic in d2.
+                half = ti.cast(0.5, real)
+                vs = g[3]
+                m0, m1, m2 = means[i, 0], means[i, 1], means[i, 2]
+                q00, q11, q22, q01, q02, q12 = prec[i, 0], prec[i, 1], prec[i, 2], prec[i, 3], prec[i, 4], prec[i, 5]
+                z0, z1 = lo[i, 2], hi[i, 2]
                 xa, xb = _x_range(b, bv, dims, lo, hi, i)
                 for x in range(xa, xb + 1):
                     y0, y1, vb0, vb1 = _block_rows(b, bv, dims, lo, hi, i, x)
+                    d0 = g[0] + (ti.cast(x, real) + half) * vs - m0
                     for y in range(y0, y1 + 1):
-                        for z in range(lo[i, 2], hi[i, 2] + 1):
-                            v = (ti.cast(x, ti.i64) * dims[1] + y) * dims[2] + z
+                        d1 = g[1] + (ti.cast(y, real) + half) * vs - m1
+                        c0 = q00 * d0 * d0 + q11 * d1 * d1 + 2.0 * q01 * d0 * d1
+                        c1 = 2.0 * (q02 * d0 + q12 * d1)
+                        row = (ti.cast(x, ti.i64) * dims[1] + y) * dims[2]
+                        for z in range(z0, z1 + 1):
+                            v = row + z
                             if vb0 <= v and v < vb1:
-                                _, _, _, e = _offset(means, prec, g, i, x, y, z)
-                                e_buf[bw, v - vb0, t] = e
+                                d2 = g[2] + (ti.cast(z, real) + half) * vs - m2
+                                q = c0 + d2 * (c1 + q22 * d2)
+                                e_buf[bw, v - vb0, t] = ti.exp(-0.5 * q)
 
     @ti.kernel
-    def voxel_pass(weight: r1, entry: i1, start: l1, g: r1, dims: l1, b0: ti.i64, e_buf: r3, a: r3,
+    def voxel_pass(wt: r2, entry: i1, start: l1, g: r1, dims: l1, b0: ti.i64, e_buf: r3, a: r3,
                    occ: r1, tnz: r1, nzero: i1, ssum: r1):
         """Per voxel: products and sums over its row of e, and the row of A = (alpha / S) p or p.
 
@@ -169,7 +182,7 @@ def _kernels(real_name: str, mode: str):
                 s = ti.cast(0.0, real)
                 for t in range(n):
                     e = e_buf[bw, lv, t]
-                    s += weight[entry[s0 + t]] * e
+                    s += wt[bw, t] * e
                     if ti.static(prob):
                         one_m = 1.0 - e
                         if one_m != 0.0:
@@ -191,7 +204,7 @@ def _kernels(real_name: str, mode: str):
                     occ[v] = s
                 ssum[v] = s
                 for t in range(n):
-                    a[bw, lv, t] = k * weight[entry[s0 + t]] * e_buf[bw, lv, t]
+                    a[bw, lv, t] = k * wt[bw, t] * e_buf[bw, lv, t]
                 for t in range(n, a.shape[2]):
                     a[bw, lv, t] = ti.cast(0.0, real)
             else:
@@ -199,7 +212,7 @@ def _kernels(real_name: str, mode: str):
                     a[bw, lv, t] = ti.cast(0.0, real)
 
     @ti.kernel
-    def pair_grads(weight: r1, entry: i1, start: l1, g: r1, dims: l1, b0: ti.i64, e_buf: r3, da: r3,
+    def pair_grads(wt: r2, entry: i1, start: l1, g: r1, dims: l1, b0: ti.i64, e_buf: r3, da: r3,
                    extra: r3, occ: r1, gocc: r1, tnz: r1, nzero: i1, ssum: r1):
         """dA (= G . f_i per pair) -> dL/dp_i in ``da``; the alpha part of dL/de_i in ``extra``.
 
@@ -220,7 +233,7 @@ def _kernels(real_name: str, mode: str):
                     if s > g[4]:
                         k = occ[v] / s
                         for t in range(n):
-                            gm += da[bw, lv, t] * weight[entry[s0 + t]] * e_buf[bw, lv, t]
+                            gm += da[bw, lv, t] * wt[bw, t] * e_buf[bw, lv, t]
                         gm /= s
                     galpha = gocc[v] + gm
                     nz = nzero[v]
@@ -301,13 +314,18 @@ def _kernels(real_name: str, mode: str):
     return fill_e, voxel_pass, pair_grads, entry_grads
 
 
-def _waves(start: torch.Tensor, bv: int):
-    """Consecutive block ranges [b0, b1) whose padded coefficient buffer fits WAVE_ELEMENTS."""
+def _wave_budget(nvox: int, channels: int) -> int:
+    """Elements of one wave's coefficient buffer: at most WAVE_ELEMENTS, and small next to the output."""
+    return max(1 << 16, min(WAVE_ELEMENTS, nvox * channels // 16))
+
+
+def _waves(start: torch.Tensor, bv: int, budget: int = WAVE_ELEMENTS):
+    """Consecutive block ranges [b0, b1) whose padded coefficient buffer fits ``budget`` elements."""
     counts = (start[1:] - start[:-1]).tolist()
     waves, b0, widest = [], 0, 0
     for b, c in enumerate(counts):
         c = max(c, 1)
-        if b > b0 and (b - b0 + 1) * bv * max(widest, c) > WAVE_ELEMENTS:
+        if b > b0 and (b - b0 + 1) * bv * max(widest, c) > budget:
             waves.append((b0, b, widest))
             b0, widest = b, 0
         widest = max(widest, c)
@@ -340,11 +358,15 @@ class _SplatFunction(torch.autograd.Function):
         means_d, prec_d, weight_d = means.detach(), prec6.detach(), weight.detach()
         fpad = torch.cat([feats.detach(), feats.new_zeros(1, c)])
         out_b = out.view(nblk, bv, c)
-        for b0, b1, width in _waves(start, bv):
+        budget = _wave_budget(nblk * bv, c)
+        wpad = torch.cat([weight_d, weight_d.new_zeros(1)])
+        for b0, b1, width in _waves(start, bv, budget):
+            # (blocks, voxels, entries): each voxel's row is contiguous for the voxel passes.
             a = torch.zeros(b1 - b0, bv, width, **opts)
+            ids = _padded_entries(entry, start, b0, b1, width, len(feats))
             fill_e(means_d, prec_d, lo, hi, entry, start, g, dims, b0, a)
-            voxel_pass(weight_d, entry, start, g, dims, b0, a, a, occ, tnz, nzero, ssum)
-            fb = fpad[_padded_entries(entry, start, b0, b1, width, len(feats))]
+            voxel_pass(wpad[ids], entry, start, g, dims, b0, a, a, occ, tnz, nzero, ssum)
+            fb = torch.index_select(fpad, 0, ids.reshape(-1)).view(b1 - b0, width, c)
             torch.bmm(a, fb, out=out_b[b0:b1])
         ctx.mode = mode
         ctx.save_for_backward(means, prec6, weight, feats, lo, hi, entry, start, g, dims)
@@ -367,17 +389,21 @@ class _SplatFunction(torch.autograd.Function):
         gfeat = torch.zeros(k + 1, c, **opts)
         gpar = torch.empty(len(entry), 10, **opts)
         g_b = gout.view(nblk, bv, c)
-        for b0, b1, width in _waves(start, bv):
+        budget = _wave_budget(nblk * bv, c)
+        wpad = torch.cat([weight_d, weight_d.new_zeros(1)])
+        for b0, b1, width in _waves(start, bv, budget):
             e_buf = torch.zeros(b1 - b0, bv, width, **opts)
             a = torch.empty_like(e_buf)
-            fill_e(means_d, prec_d, lo, hi, entry, start, g, dims, b0, e_buf)
-            voxel_pass(weight_d, entry, start, g, dims, b0, e_buf, a, occ, tnz, nzero, ssum)
             ids = _padded_entries(entry, start, b0, b1, width, k)
+            wt = wpad[ids]
+            fill_e(means_d, prec_d, lo, hi, entry, start, g, dims, b0, e_buf)
+            voxel_pass(wt, entry, start, g, dims, b0, e_buf, a, occ, tnz, nzero, ssum)
             gblk = g_b[b0:b1]
             gfeat.index_add_(0, ids.reshape(-1), torch.bmm(a.transpose(1, 2), gblk).reshape(-1, c))
-            da = torch.bmm(gblk, fpad[ids].transpose(1, 2))
+            fb = torch.index_select(fpad, 0, ids.reshape(-1)).view(b1 - b0, width, c)
+            da = torch.bmm(gblk, fb.transpose(1, 2))
             extra = a  # A is spent: its buffer holds the alpha part of dL/de
-            pair_grads(weight_d, entry, start, g, dims, b0, e_buf, da, extra, occ, gocc, tnz, nzero, ssum)
+            pair_grads(wt, entry, start, g, dims, b0, e_buf, da, extra, occ, gocc, tnz, nzero, ssum)
             entry_grads(means_d, prec_d, weight_d, lo, hi, entry, start, g, dims, b0, e_buf, da, extra, gpar)
         gp = torch.zeros(k, 10, **opts).index_add_(0, entry.long(), gpar)
         return (gp[:, 0:3], gp[:, 3:9], gp[:, 9], gfeat[:k]) + (None,) * 7

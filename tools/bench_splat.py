@@ -1,0 +1,238 @@
+"""Benchmark voxel splatting: the Taichi backend against the torch reference, in one run.
+
+Scenes (float32, random field from ``engine.demo.random_field``: means uniform
+in the grid, scales log-uniform in [0.1, 1.5] m, random rotations, opacities
+U(0, 1), standard-normal features):
+
+- paper: K = 8192, C = 128, the Occ3D grid 200 x 200 x 16 at 0.4 m;
+- small: K = 1024, C = 32, a 100 x 100 x 8 grid at 0.4 m.
+
+Per backend: forward time (autograd on, as in training), forward+backward time
+(backward of sum(features * G) + sum(occupancy * g) with fixed random G, g),
+peak memory, and (Gaussian, voxel) pairs per second. The machine's copy
+bandwidth is measured in the same run (``dst.copy_(src)`` on preallocated
+buffers the size of the output); the bandwidth floor is the time to copy the
+output tensors once at that rate.
+
+Memory method: torch's CPU allocations are invisible to tracemalloc, so the
+peak is the process's resident high-water mark (``VmHWM``, reset through
+``/proc/self/clear_refs``) minus the resident size just before the call, with
+inputs and G, g already allocated. Reported as a ratio to the output bytes. On
+CUDA, torch.cuda.max_memory_allocated is used instead.
+
+Timings are medians over ``--repeats`` (``--ref-repeats`` for the slow torch
+reference); process CPU time is recorded too, since the 2-core machine may be
+shared. Writes JSON with ``--out``.
+
+    python tools/bench_splat.py --scale both --repeats 3 --ref-repeats 1 --out bench_splat.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+
+os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
+
+import torch  # noqa: E402
+
+import engine  # noqa: E402
+from engine import GaussianField, VoxelGrid  # noqa: E402
+from engine.demo import random_field  # noqa: E402
+from engine.splat import splat  # noqa: E402
+from engine.splat._prepare import reach_cubes  # noqa: E402
+
+SCALES = {
+    "small": dict(k=1024, c=32, grid=VoxelGrid((-20.0, -20.0, -1.0), 0.4, (100, 100, 8))),
+    "paper": dict(k=8192, c=128, grid=VoxelGrid.occ3d()),
+}
+
+
+def _proc_kb(key: str) -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(key + ":"):
+                return int(line.split()[1])
+    raise RuntimeError(f"{key} not in /proc/self/status")
+
+
+class PeakMemory:
+    """Peak bytes allocated above the level at entry (RSS high-water mark on CPU)."""
+
+    def __init__(self, device):
+        self.cuda = device.type == "cuda"
+
+    def __enter__(self):
+        if self.cuda:
+            torch.cuda.synchronize()
+            torch.cuda.reset_peak_memory_stats()
+            self.base = torch.cuda.memory_allocated()
+        else:
+            with open("/proc/self/clear_refs", "w") as f:
+                f.write("5")  # resets VmHWM to the current RSS
+            self.base = _proc_kb("VmRSS") * 1024
+        return self
+
+    def __exit__(self, *exc):
+        if self.cuda:
+            torch.cuda.synchronize()
+            self.peak = torch.cuda.max_memory_allocated() - self.base
+        else:
+            self.peak = _proc_kb("VmHWM") * 1024 - self.base
+        return False
+
+
+def copy_bandwidth(nbytes: int, device, repeats: int = 5) -> float:
+    """Bytes per second copied by dst.copy_(src) of ``nbytes`` buffers (median)."""
+    n = max(1, nbytes // 4)
+    src = torch.rand(n, device=device)
+    dst = torch.empty_like(src)
+    dst.copy_(src)  # touch the pages once
+    times = []
+    for _ in range(repeats):
+        _sync(device)
+        t0 = time.perf_counter()
+        dst.copy_(src)
+        _sync(device)
+        times.append(time.perf_counter() - t0)
+    return n * 4 / statistics.median(times)
+
+
+def _sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def count_pairs(field: GaussianField, grid: VoxelGrid) -> int:
+    keep = field.opacities != 0
+    lo, hi = reach_cubes(field.means[keep], field.scales[keep], grid, 3.0, 1)
+    return int((hi - lo + 1).prod(dim=1).sum())
+
+
+def bench_backend(field, grid, backend, repeats, gf, go):
+    params = [t.detach().clone().requires_grad_() for t in
+              (field.means, field.scales, field.rotations, field.opacities, field.features)]
+    dev = field.device
+
+    def forward():
+        return splat(GaussianField(*params), grid, backend=backend)
+
+    def fwd_bwd():
+        f, o = forward()
+        torch.autograd.backward((f, o), (gf, go))
+        for p in params:
+            p.grad = None
+
+    res = {}
+    for name, fn in (("forward", forward), ("forward_backward", fwd_bwd)):
+        walls, cpus = [], []
+        for r in range(repeats):
+            with PeakMemory(dev) as mem:
+                _sync(dev)
+                t0, c0 = time.perf_counter(), time.process_time()
+                out = fn()
+                _sync(dev)
+                walls.append(time.perf_counter() - t0)
+                cpus.append(time.process_time() - c0)
+                del out
+            res.setdefault(f"{name}_peak_bytes", 0)
+            res[f"{name}_peak_bytes"] = max(res[f"{name}_peak_bytes"], mem.peak)
+            print(f"  {backend:6s} {name:16s} run {r + 1}/{repeats}: {walls[-1]:.3f} s wall, "
+                  f"{cpus[-1]:.3f} s CPU, peak +{mem.peak / 2**20:.0f} MiB", flush=True)
+        res[f"{name}_s"] = statistics.median(walls)
+        res[f"{name}_cpu_s"] = statistics.median(cpus)
+        res[f"{name}_all_s"] = walls
+    return res
+
+
+def bench_scale(name, arch, repeats, ref_repeats, seed):
+    cfg = SCALES[name]
+    grid, k, c = cfg["grid"], cfg["k"], cfg["c"]
+    dev = torch.device("cuda" if arch == "cuda" else "cpu")
+    gen = torch.Generator().manual_seed(seed)
+    field = random_field(grid, k, c, gen, device=dev)
+    gf = torch.randn(*grid.shape, c, generator=gen).to(dev)
+    go = torch.randn(*grid.shape, generator=gen).to(dev)
+    out_bytes = grid.num_voxels * (c + 1) * 4
+    pairs = count_pairs(field, grid)
+    print(f"[{name}] K={k} C={c} grid={grid.shape}: {pairs} (Gaussian, voxel) pairs, "
+          f"output {out_bytes / 2**20:.0f} MiB", flush=True)
+    # Warm-up: compiles (or loads from the offline cache) the Taichi kernels.
+    params = [t.detach().clone().requires_grad_() for t in
+              (field.means, field.scales, field.rotations, field.opacities, field.features)]
+    f, o = splat(GaussianField(*params), grid)
+    torch.autograd.backward((f, o), (gf, go))
+    del f, o, params
+    bw = copy_bandwidth(out_bytes, dev)
+    floor = out_bytes / bw
+    row = {"K": k, "C": c, "grid_shape": list(grid.shape), "pairs": pairs, "output_bytes": out_bytes,
+           "copy_bandwidth_Bps": bw, "bandwidth_floor_s": floor}
+    row["taichi"] = bench_backend(field, grid, "taichi", repeats, gf, go)
+    row["torch"] = bench_backend(field, grid, "torch", ref_repeats, gf, go)
+    for b in ("taichi", "torch"):
+        r = row[b]
+        r["forward_pairs_per_s"] = pairs / r["forward_s"]
+        r["forward_backward_pairs_per_s"] = pairs / r["forward_backward_s"]
+        r["forward_peak_over_output"] = r["forward_peak_bytes"] / out_bytes
+        r["forward_backward_peak_over_output"] = r["forward_backward_peak_bytes"] / out_bytes
+    t, ref = row["taichi"], row["torch"]
+    row["ratios"] = {
+        "forward_speedup_vs_torch": ref["forward_s"] / t["forward_s"],
+        "forward_backward_speedup_vs_torch": ref["forward_backward_s"] / t["forward_backward_s"],
+        "taichi_forward_over_bandwidth_floor": t["forward_s"] / floor,
+        "taichi_forward_peak_over_output": t["forward_peak_over_output"],
+        "taichi_forward_backward_peak_over_output": t["forward_backward_peak_over_output"],
+    }
+    return row
+
+
+def print_table(results):
+    print()
+    hdr = (f"{'scale':6s} {'backend':7s} {'fwd s':>8s} {'fwd+bwd s':>10s} {'fwd peak/out':>13s} "
+           f"{'f+b peak/out':>13s} {'Mpairs/s fwd':>13s} {'Mpairs/s f+b':>13s}")
+    print(hdr)
+    print("-" * len(hdr))
+    for name, row in results.items():
+        for b in ("taichi", "torch"):
+            r = row[b]
+            print(f"{name:6s} {b:7s} {r['forward_s']:8.3f} {r['forward_backward_s']:10.3f} "
+                  f"{r['forward_peak_over_output']:13.2f} {r['forward_backward_peak_over_output']:13.2f} "
+                  f"{r['forward_pairs_per_s'] / 1e6:13.1f} {r['forward_backward_pairs_per_s'] / 1e6:13.1f}")
+        q = row["ratios"]
+        print(f"{name:6s} ratios : fwd speed-up {q['forward_speedup_vs_torch']:.1f}x, fwd+bwd speed-up "
+              f"{q['forward_backward_speedup_vs_torch']:.1f}x (target >= 10), fwd / bandwidth floor "
+              f"{q['taichi_forward_over_bandwidth_floor']:.1f}x (target <= 5; floor {row['bandwidth_floor_s']:.3f} s "
+              f"at {row['copy_bandwidth_Bps'] / 1e9:.1f} GB/s), peak/output fwd "
+              f"{q['taichi_forward_peak_over_output']:.2f} f+b {q['taichi_forward_backward_peak_over_output']:.2f} "
+              f"(target <= 1.5)")
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description="Benchmark engine.splat: Taichi vs the torch reference.")
+    p.add_argument("--arch", default="cpu", choices=("cpu", "cuda", "auto"))
+    p.add_argument("--scale", default="both", choices=("small", "paper", "both"))
+    p.add_argument("--repeats", type=int, default=3, help="timed runs of the Taichi backend")
+    p.add_argument("--ref-repeats", type=int, default=1, help="timed runs of the torch reference (slow)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=None, help="write the results as JSON here")
+    args = p.parse_args(argv)
+    arch = engine.init(args.arch)
+    names = ["small", "paper"] if args.scale == "both" else [args.scale]
+    results = {n: bench_scale(n, arch, args.repeats, args.ref_repeats, args.seed) for n in names}
+    print_table(results)
+    meta = {"arch": arch, "torch": torch.__version__, "threads": torch.get_num_threads(),
+            "cpu_count": os.cpu_count(), "platform": platform.platform(),
+            "loadavg_at_end": os.getloadavg(), "argv": sys.argv[1:] if argv is None else list(argv)}
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump({"meta": meta, "results": results}, f, indent=2)
+        print(f"\nwrote {args.out}")
+    return results
+
+
+if __name__ == "__main__":
+    main()
