@@ -92,7 +92,7 @@ def window_attention(attn: MultiHeadAttention, x: torch.Tensor, order: torch.Ten
         tail = torch.arange(w, device=x.device) + starts[-1]
         owner[(n_win - 1) * w:] = tail >= (n_win - 1) * w
     keep = torch.nonzero(owner).squeeze(1)
-    return torch.empty_like(x).scatter_(1, idx[:, keep], out[:, keep])
+    return out.new_empty(b, k, d).scatter_(1, idx[:, keep], out[:, keep])
 
 
 class DeformableSampler(nn.Module):
