@@ -16,6 +16,7 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 
@@ -39,6 +40,9 @@ def parse_args(argv=None):
     ap.add_argument("--version", default="v1.0-trainval", help="nuScenes version folder name")
     ap.add_argument("--jpeg-quality", type=int, default=92)
     ap.add_argument("--arch", default="cpu", choices=["cpu", "cuda", "auto"], help="Taichi arch for ray casting")
+    ap.add_argument("--write-info", action="store_true",
+                    help="nuScenes: also write <out>/sgetaichi_infos_{split}.json with the devkit, so that readers "
+                         "need no devkit (build_dataset(..., info_file=...))")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     return ap.parse_args(argv)
 
@@ -74,6 +78,9 @@ def main(argv=None) -> dict:
         bar.set_postfix_str(f"{split} {scene.name}")
     writer.close()
     bar.close()
+    if args.write_info and args.format == "nuscenes":
+        from prepare_nuscenes import prepare
+        prepare(args.out, args.version, os.path.join(args.out, "sgetaichi_infos_{split}.json"), quiet=True)
     meta = {"preset": dataclasses.asdict(preset), "format": args.format, "seed": args.seed,
             "scenes": counts, "frames_per_scene": preset.frames, "seconds": round(time.time() - t0, 2),
             "bytes": disk_size(args.out)}

@@ -26,7 +26,7 @@ def nus(tmp_path_factory):
     """(root, records) of the test preset: written by the CLI, regenerated in-process to compare."""
     root = str(tmp_path_factory.mktemp("synth") / "nus")
     meta = make_synthetic.main(["--preset", "test", "--format", "nuscenes", "--out", root, "--seed", str(SEED),
-                                "--version", "v1.0-mini", "--quiet", "--arch", "auto"])
+                                "--version", "v1.0-mini", "--quiet", "--arch", "auto", "--write-info"])
     assert meta["scenes"] == {"train": 1, "val": 1}
     records = list(synthetic.generate(synthetic.get_preset("test", dataset="nuscenes"), SEED))
     return root, records
@@ -40,6 +40,9 @@ def test_nuscenes_round_trip_through_devkit(nus):
         reader = Occ3DNuScenes(root, split, version="v1.0-mini", nusc=nusc)
         assert [f.scene for f in reader.frames] == [rec.name] * len(rec.frames)
         ds = build_dataset("nuscenes", root, split, version="v1.0-mini", lidar_depth=False)
+        no_devkit = build_dataset("nuscenes", root, split, info_file=os.path.join(root, f"sgetaichi_infos_{split}.json"),
+                                  lidar_depth=False)
+        assert [f.token for f in no_devkit.frames] == [f.token for f in ds.frames]
         total = np.eye(4)
         for i, fr in enumerate(rec.frames):
             lab = reader.load_labels(reader.frames[i])
