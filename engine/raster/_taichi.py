@@ -7,9 +7,9 @@ that would take the transmittance to ``T (1 - alpha) <= 1e-4``. Outputs
 ``depth = sum w z`` and ``alpha = sum w`` with ``w = alpha T``.
 
 The kernels read one row of 7 values per (tile, Gaussian) pair, gathered in list
-order before the call (mean x, y, conic a, b, c, opacity, depth): each tile's list
-is then contiguous in memory, and the gradient of that gather (a sum per Gaussian)
-is left to torch autograd.
+order before the call (mean x, y, conic a, b, c, opacity, depth), so each tile's
+list is contiguous in memory; the backward sums the pair gradients per Gaussian
+with ``index_add_``.
 
 The backward walks each pixel's list back to front from the last Gaussian used,
 recovering ``T_i = T_{i+1} / (1 - alpha_i)`` from the final transmittance (as 3DGS
@@ -168,34 +168,38 @@ def _dtype_name(dtype: torch.dtype) -> str:
 
 
 class _Composite(torch.autograd.Function):
-    """Pair rows (M, 7) in tile-list order -> depth, alpha (N, H, W)."""
+    """Per-Gaussian rows (G, 7), gathered by ``ids`` (M,) into tile-list order -> depth, alpha (N, H, W)."""
 
     @staticmethod
-    def forward(ctx, pairs, offsets, n_cam: int, width: int, height: int, cap: float, layout: str):
-        fwd, _ = _kernels(_dtype_name(pairs.dtype), layout)
+    def forward(ctx, rows, ids, offsets, n_cam: int, width: int, height: int, cap: float, layout: str):
+        fwd, _ = _kernels(_dtype_name(rows.dtype), layout)
+        # detached: Taichi would otherwise inspect .grad and recompile per requires_grad
+        pairs = rows.detach()[ids.long()].contiguous()
         opts = dict(dtype=pairs.dtype, device=pairs.device)
         depth = torch.zeros(n_cam, height, width, **opts)
         alpha = torch.zeros(n_cam, height, width, **opts)
         trans = torch.ones(n_cam, height, width, **opts)
         last = torch.zeros(n_cam, height, width, dtype=torch.int32, device=pairs.device)
-        pairs = pairs.detach()  # Taichi would otherwise inspect .grad and recompile per requires_grad
         if depth.numel():
             fwd(pairs, offsets, cap, depth, alpha, trans, last)
-        ctx.save_for_backward(pairs, offsets, trans, last)
-        ctx.cap, ctx.layout = cap, layout
+        ctx.save_for_backward(pairs, ids, offsets, trans, last)
+        ctx.cap, ctx.layout, ctx.n_rows = cap, layout, rows.shape[0]
         return depth, alpha
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_depth, grad_alpha):
-        pairs, offsets, trans, last = ctx.saved_tensors
+        pairs, ids, offsets, trans, last = ctx.saved_tensors
         _, bwd = _kernels(_dtype_name(pairs.dtype), ctx.layout)
         grad_depth = torch.zeros_like(trans) if grad_depth is None else grad_depth.detach().contiguous()
         grad_alpha = torch.zeros_like(trans) if grad_alpha is None else grad_alpha.detach().contiguous()
         g_pairs = torch.zeros_like(pairs)
         if trans.numel():
             bwd(pairs, offsets, ctx.cap, trans, last, grad_depth, grad_alpha, g_pairs)
-        return g_pairs, None, None, None, None, None, None
+        # the gather's gradient; index_add_ is several times faster than autograd's index backward
+        g_rows = torch.zeros(ctx.n_rows, 7, dtype=pairs.dtype, device=pairs.device)
+        g_rows.index_add_(0, ids.long(), g_pairs)
+        return g_rows, None, None, None, None, None, None, None
 
 
 def default_layout() -> str:
@@ -222,7 +226,9 @@ def composite(means2d, conics, opacities, depths, bins: Bins, width: int, height
         raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
     n = depths.shape[0]
     rows = torch.cat([means2d, conics, opacities[..., None], depths[..., None]], dim=-1).reshape(-1, 7)
-    pairs = rows[bins.ids.long()]
-    if pairs.shape[0] == 0:  # Taichi wants non-empty arrays; offsets are all 0, so nothing is read
-        pairs = torch.zeros(1, 7, dtype=rows.dtype, device=rows.device) + 0 * rows.sum()
-    return _Composite.apply(pairs.contiguous(), bins.offsets.contiguous(), n, width, height, float(cap), layout)
+    ids = bins.ids
+    if ids.numel() == 0:  # Taichi wants non-empty arrays; offsets are all 0, so nothing is read
+        rows = torch.cat([rows, torch.zeros(1, 7, dtype=rows.dtype, device=rows.device)])
+        ids = torch.full((1,), rows.shape[0] - 1, dtype=torch.int32, device=rows.device)
+    return _Composite.apply(rows.contiguous(), ids.contiguous(), bins.offsets.contiguous(), n, width, height,
+                            float(cap), layout)

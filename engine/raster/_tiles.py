@@ -4,9 +4,10 @@ A Gaussian can only change a pixel where its alpha reaches 1/255, i.e. where
 ``o exp(-q / 2) >= 1/255`` with ``q = d^T Sigma2D^-1 d``, so ``q <= 2 ln(255 o)``.
 The bounding box of that ellipse has half-widths ``sqrt(2 ln(255 o)) sqrt(Sigma_xx)``
 and ``... sqrt(Sigma_yy)``: the per-axis box gsplat uses, with its fixed 3.33
-(= sqrt(2 ln 255)) replaced by the opacity-aware factor, which is never larger.
-A Gaussian with ``o < 1/255`` reaches no pixel and is dropped. The factor is
-widened slightly so that float32 rounding of alpha near the threshold stays inside.
+(= sqrt(2 ln 255)) replaced by the opacity-aware factor. A Gaussian with
+``o < 1/255`` reaches no pixel and is dropped. The factor is widened by 1% (+0.01)
+so that float32 rounding of alpha near the threshold stays inside; it is then
+smaller than gsplat's for o < 0.87 and at most 1.3% larger above.
 Because the box contains every pixel the compositor would accept, the image does
 not depend on where the tile boundaries fall.
 """
