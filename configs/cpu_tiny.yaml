@@ -27,7 +27,7 @@ model:
   loss: {num_points: 4096}
 train:
   batch_size: 1
-  num_workers: 1
+  num_workers: 0              # loading a frame costs ~0.03 s CPU: no worker process
   optimizer: {lr: 2.0e-3, backbone_lr: 2.0e-3, weight_decay: 0.01}   # a from-scratch backbone: one rate
   schedule: {warmup_iters: 20, warmup_ratio: 0.01, min_lr_ratio: 0.01}
   ema: {enabled: false}
