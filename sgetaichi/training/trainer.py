@@ -134,9 +134,13 @@ class Trainer:
 
         self.position = {"stage_index": 0, "iteration": 0, "global_step": 0, "done": False}
         if ckpt is not None:
-            self.model.load_state_dict(ckpt["model"])
-            if self.ema is not None and ckpt.get("ema") is not None:
-                self.ema.load_state_dict(ckpt["ema"])
+            try:
+                self.model.load_state_dict(ckpt["model"])
+                if self.ema is not None and ckpt.get("ema") is not None:
+                    self.ema.load_state_dict(ckpt["ema"])
+            except RuntimeError as e:
+                raise ckpt_mod.CheckpointError(
+                    f"checkpoint {self.resumed_from} does not fit the model of this config: {e}") from None
             self.position = dict(ckpt["position"])
             states = ckpt["rng"]
             ckpt_mod.set_rng_state(states[self.ctx.rank % len(states)], self.model)

@@ -53,3 +53,11 @@ def test_finished_run_resumes_to_nothing(uninterrupted, tmp_path):
     Trainer(cfg, tmp_path, d.COMPONENTS).run()
     assert Trainer(cfg, tmp_path, d.COMPONENTS, resume=True).run() == []
     assert (tmp_path / "model_final.pth").is_file()
+
+
+def test_resume_with_another_model_names_the_checkpoint(uninterrupted, tmp_path):
+    cfg, _, _ = uninterrupted
+    Trainer(cfg, tmp_path, d.COMPONENTS).run(stop_after=4)
+    other = {**cfg, "model": {**cfg["model"], "hidden": cfg["model"]["hidden"] + 1}}
+    with pytest.raises(ck.CheckpointError, match="iter_0000004.pth does not fit the model"):
+        Trainer(other, tmp_path, d.COMPONENTS, resume=True)
