@@ -14,7 +14,6 @@ from torch import nn
 import engine
 
 from .backbones import build_backbone
-from .camera_geometry import feature_pixel_centres  # noqa: F401  (re-exported helper for users)
 from .gaussian_encoder import FrameInputs, build_encoder
 from .labels import LabelSpace
 from .lifting import Lifting, depth_loss

@@ -7,7 +7,6 @@ import math
 import torch
 
 from sgetaichi.classes import OCC3D_NUSCENES
-from sgetaichi.models import CPU_TINY
 
 TABLE = OCC3D_NUSCENES
 

@@ -7,7 +7,6 @@ feature maps (C4, C5) that the FPN neck consumes.
 """
 from __future__ import annotations
 
-import torch
 from torch import nn
 
 from .checkpoint import load_state_dict_file
