@@ -45,49 +45,62 @@ def _rank_key_kernel():
     f64 = ti.types.ndarray(dtype=ti.f64, ndim=1)
 
     @ti.kernel
-    def rank_keys(order_a: i64, order_b: i64, u: f64, with_keys: ti.i32,
-                  rank_a: i64, rank_b: i64, hybrid: i64, keys: f64):
-        for j in range(order_a.shape[0]):
+    def rank_keys(order_a: i64, order_b: i64, n: ti.i32, elig: ti.types.ndarray(dtype=ti.u8, ndim=1), u: f64,
+                  with_keys: ti.i32, rank_a: i64, rank_b: i64, hybrid: i64, keys: f64):
+        # order_* sort all K slots with the ineligible ones pushed last, so the first n entries
+        # are the eligible slots in stable ascending order: rank = position + 1
+        for j in range(n):
             rank_a[order_a[j]] = j + 1
-        for j in range(order_b.shape[0]):
+        for j in range(n):
             rank_b[order_b[j]] = j + 1
-        for j in range(order_a.shape[0]):
-            r = ti.max(rank_a[j], rank_b[j])
-            hybrid[j] = r
-            if with_keys:
-                keys[j] = ti.log(ti.cast(r, ti.f64)) - ti.log(-ti.log(1.0 - u[j]))
+        for s in range(elig.shape[0]):
+            r = ti.cast(-1, ti.i64)
+            k = ti.cast(-ti.math.inf, ti.f64)
+            if elig[s]:
+                r = ti.max(rank_a[s], rank_b[s])
+                if with_keys:
+                    k = ti.log(ti.cast(r, ti.f64)) - ti.log(-ti.log(1.0 - u[s]))
+            hybrid[s] = r
+            keys[s] = k
 
     return rank_keys
 
 
 def select_from_eligible(eligible: torch.Tensor, rho: torch.Tensor, opacities: torch.Tensor, budget: int,
                          policy: str, generator: torch.Generator, score=None, backend: str = "taichi"):
-    """:func:`select_survivors` given the eligibility mask (K,) bool already computed (checks skipped)."""
-    idx = torch.nonzero(eligible).flatten()
-    n = idx.shape[0]
+    """:func:`select_survivors` given the eligibility mask (K,) bool already computed (checks skipped).
+
+    Random numbers: one uniform per slot (K of them, float64), whatever the backend.
+    """
+    k, device = eligible.shape[0], eligible.device
+    n = int(eligible.sum())
     if n <= budget:
-        return idx
+        return torch.nonzero(eligible).flatten()
     a, b = {"multinomial": (rho, opacities), "topk": (rho, opacities),
             "opacity": (opacities, opacities), "score": (score, score)}[policy]
-    same = a is b
-    a = a[idx]
-    b = a if same else b[idx]
     sampled = policy != "topk"
-    u = torch.rand(n, generator=generator, dtype=torch.float64, device=rho.device) if sampled else None
+    u = torch.rand(k, generator=generator, dtype=torch.float64, device=device) if sampled else None
     if backend == "torch":
-        hybrid = torch.maximum(ranks(a), ranks(b))
-        keys = _gumbel_keys(hybrid, u) if sampled else None
-    else:
-        order_a = torch.sort(a, stable=True).indices
-        order_b = order_a if b is a else torch.sort(b, stable=True).indices
-        rank_a, rank_b, hybrid = (torch.empty(n, dtype=torch.int64, device=rho.device) for _ in range(3))
-        keys = torch.empty(n, dtype=torch.float64, device=rho.device)
-        _rank_key_kernel()(order_a, order_b, u if sampled else keys, int(sampled), rank_a, rank_b, hybrid, keys)
+        idx = torch.nonzero(eligible).flatten()
+        hybrid = torch.maximum(ranks(a[idx]), ranks(b[idx]))
+        if sampled:
+            pick = torch.topk(_gumbel_keys(hybrid, u[idx]), budget, sorted=False).indices
+        else:
+            pick = torch.sort(hybrid, descending=True, stable=True).indices[:budget]
+        return torch.sort(idx[pick]).values
+    # Taichi: no gathers; sort all K with the ineligible slots moved to the end (values are finite)
+    inf = torch.tensor(float("inf"), dtype=a.dtype, device=device)
+    order_a = torch.sort(torch.where(eligible, a, inf), stable=True).indices
+    order_b = order_a if b is a else torch.sort(torch.where(eligible, b, inf.to(b.dtype)), stable=True).indices
+    rank_a, rank_b, hybrid = (torch.empty(k, dtype=torch.int64, device=device) for _ in range(3))
+    keys = torch.empty(k, dtype=torch.float64, device=device)
+    _rank_key_kernel()(order_a, order_b, n, eligible.view(torch.uint8), u if sampled else keys, int(sampled),
+                       rank_a, rank_b, hybrid, keys)
     if sampled:
         pick = torch.topk(keys, budget, sorted=False).indices
-    else:
+    else:  # ineligible slots have hybrid -1; equal ranks keep the lower slot index
         pick = torch.sort(hybrid, descending=True, stable=True).indices[:budget]
-    return torch.sort(idx[pick]).values
+    return torch.sort(pick).values
 
 
 def select_survivors(rho: torch.Tensor, opacities: torch.Tensor, positions: torch.Tensor, region, budget: int,
