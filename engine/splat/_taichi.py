@@ -45,8 +45,8 @@ from ._prepare import precision_and_weight, reach_cubes, sym6
 S_MIN = 1e-9
 # Voxels per block: a 512 x C slab; blocks of one wave share one batched GEMM.
 BLOCK_VOXELS = 512
-# Elements of the per-wave (blocks, BV, entries) coefficient buffer (32 MB of float32).
-WAVE_ELEMENTS = 1 << 23
+# Elements of the per-wave (blocks, BV, entries) coefficient buffer (16 MB of float32).
+WAVE_ELEMENTS = 1 << 22
 
 
 def bin_gaussians(lo: torch.Tensor, hi: torch.Tensor, grid_shape, bv: int):
@@ -71,15 +71,19 @@ def bin_gaussians(lo: torch.Tensor, hi: torch.Tensor, grid_shape, bv: int):
     xs = lo[g1, 0] + torch.arange(len(g1), device=dev) - first[g1]
     b_lo = ((xs * y_n + lo[g1, 1]) * z_n + lo[g1, 2]) // bv
     b_hi = ((xs * y_n + hi[g1, 1]) * z_n + hi[g1, 2]) // bv
-    cnt = b_hi - b_lo + 1
+    # Rows of one Gaussian have non-decreasing block ranges; a block spanning two x slices
+    # would be entered twice, so each row starts after the previous row's last block.
+    prev = torch.cat([b_hi.new_full((1,), -1), b_hi[:-1]])
+    same = torch.cat([torch.zeros(1, dtype=torch.bool, device=dev), g1[1:] == g1[:-1]])
+    b_lo = torch.where(same, torch.maximum(b_lo, prev + 1), b_lo)
+    cnt = (b_hi - b_lo + 1).clamp(min=0)
     g2 = torch.repeat_interleave(g1, cnt)
     first2 = torch.cumsum(cnt, 0) - cnt
     rep = torch.repeat_interleave(torch.arange(len(g1), device=dev), cnt)
-    blocks = b_lo[rep] + torch.arange(len(g2), device=dev) - first2[rep]
-    # A block spanning two x slices sees a Gaussian twice: keep one entry.
-    key = torch.unique(blocks * max(k, 1) + g2)
-    entry = (key % max(k, 1)).to(torch.int32).contiguous()
-    blk = key // max(k, 1)
+    blk = b_lo[rep] + torch.arange(len(g2), device=dev) - first2[rep]
+    # Stable: within a block, entries keep ascending Gaussian order (deterministic sums).
+    order = torch.sort(blk.to(torch.int32), stable=True).indices
+    entry = g2[order].to(torch.int32).contiguous()
     start = torch.zeros(nblk + 1, dtype=torch.int64, device=dev)
     start[1:] = torch.cumsum(torch.bincount(blk, minlength=nblk), 0)
     return entry, start
@@ -316,7 +320,7 @@ def _kernels(real_name: str, mode: str):
 
 def _wave_budget(nvox: int, channels: int) -> int:
     """Elements of one wave's coefficient buffer: at most WAVE_ELEMENTS, and small next to the output."""
-    return max(1 << 16, min(WAVE_ELEMENTS, nvox * channels // 16))
+    return max(1 << 20, min(WAVE_ELEMENTS, nvox * channels // 16))
 
 
 def _waves(start: torch.Tensor, bv: int, budget: int = WAVE_ELEMENTS):
@@ -431,4 +435,6 @@ def splat_taichi(field, grid, mode: str, scale_multiplier: float, min_radius: in
         lo.to(torch.int32).contiguous(), hi.to(torch.int32).contiguous(), entry, start, g, dims, mode)
     x, y, z = grid.shape
     nvox = grid.num_voxels
-    return out[:nvox].reshape(x, y, z, c), occ[:nvox].reshape(x, y, z)
+    if out.shape[0] != nvox:  # slicing costs an output-sized zero-padded gradient in the backward
+        out, occ = out[:nvox], occ[:nvox]
+    return out.reshape(x, y, z, c), occ.reshape(x, y, z)

@@ -13,8 +13,9 @@ from torch.utils.checkpoint import checkpoint
 
 from ._prepare import precision_and_weight, reach_cubes
 
-# Pair x channel values held by one chunk (about 128 MB of float32 per tensor).
-PAIR_BUDGET = 1 << 25
+# Pair x channel values held by one chunk (512 MB per tensor in float32): few chunks, since
+# each one re-allocates and adds a full (V, C) partial sum.
+PAIR_BUDGET = 1 << 27
 
 
 def _cube_pairs(lo: torch.Tensor, hi: torch.Tensor):

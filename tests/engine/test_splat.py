@@ -219,3 +219,26 @@ def test_cuda_gradients_match_reference(mode, gen):
         grads[backend] = torch.autograd.grad(f.square().sum() + o.sum(), params)
     for name, a, b in zip(NAMES, grads["taichi"], grads["torch"]):
         torch.testing.assert_close(a, b, rtol=1e-8, atol=1e-10, msg=name)
+
+
+def test_bins_hold_each_touched_block_once(gen):
+    """Every (block, Gaussian) whose cube meets the block appears exactly once, in Gaussian order.
+
+    (Blocks of 7 voxels on a 5-deep z axis always meet a cube row, so here the bins are exact;
+    in general they may also hold a block touched only between two rows, which costs zeros.)
+    """
+    from engine.splat._prepare import reach_cubes
+    from engine.splat._taichi import bin_gaussians
+
+    means, scales, *_ = random_field(gen, k=30)
+    lo, hi = reach_cubes(means, scales, GRID, 3.0, 1)
+    bv = 7  # blocks that straddle x slices and y rows
+    entry, start = bin_gaussians(lo, hi, GRID.shape, bv)
+    ii = torch.stack(torch.meshgrid(*[torch.arange(n) for n in GRID.shape], indexing="ij"), -1).reshape(-1, 3)
+    want = []
+    for b in range(len(start) - 1):
+        vox = ii[b * bv:(b + 1) * bv]
+        inside = ((vox[None] >= lo[:, None]) & (vox[None] <= hi[:, None])).all(-1).any(1)
+        want.append(torch.nonzero(inside).squeeze(1).tolist())
+    got = [entry[start[b]:start[b + 1]].tolist() for b in range(len(start) - 1)]
+    assert got == want
