@@ -5,9 +5,10 @@ sequential sampling without replacement, done by rejection: i.i.d. draws from th
 categorical distribution of w (inverse CDF on a float64 prefix sum), keeping each
 voxel the first time it comes up. Given the voxels taken so far, the next new voxel
 is distributed as w restricted to the others, which is the sequential scheme's law,
-so the result is exact. Draws come in runs of 2 * (n still needed) + 16; when a run
-ends short (more than half of it repeats), the prefix sum is rebuilt without the
-voxels taken, so heavy voxels cannot stall the draw. This needs O(n) random numbers
+so the result is exact. Draws come in runs of about 1.06 * (n still needed) + 16;
+when a run ends short with more than half of it repeats, the prefix sum is rebuilt
+without the voxels taken, so heavy voxels cannot stall the draw (a rule on integer
+counts, the same for both backends). This needs O(n) random numbers
 instead of one per voxel (640 000 on the Occ3D grid, where torch's CPU generator
 alone would take about 5 ms). Once every voxel of positive weight is taken, the rest
 are drawn uniformly among the others the same way.
@@ -28,7 +29,7 @@ from ._common import check_backend, check_count, check_generator, check_real, ti
 
 
 @functools.cache
-def _kernels(real):
+def _kernels(real, serial_search: bool):
     arr = ti.types.ndarray(dtype=real, ndim=1)
     f64 = ti.types.ndarray(dtype=ti.f64, ndim=1)
     i64 = ti.types.ndarray(dtype=ti.i64, ndim=1)
@@ -68,6 +69,8 @@ def _kernels(real):
     @ti.kernel
     def draw(cdf: f64, total: ti.f64, last: ti.i64, u: f64, hit: i64, taken: u8, out: i64,
              filled: ti.i64, state: i64):
+        # a few thousand searches: on the CPU one thread beats waking the thread pool
+        ti.loop_config(serialize=serial_search)
         for j in range(u.shape[0]):  # inverse CDF: first i with cdf[i] > u * total
             n = cdf.shape[0]
             x = u[j] * total
@@ -92,6 +95,23 @@ def _kernels(real):
             state[0], state[1] = c, new
 
     return scan, draw
+
+
+_SCRATCH = {}
+
+
+def _scratch(size: int, device: torch.device):
+    """Reused (taken (size,) bool, cdf (size,) float64) buffers: fresh 5 MB per call costs page faults.
+
+    Safe because Taichi calls stay on one thread; only the result tensor leaves sample_new.
+    """
+    key = (size, str(device))
+    if key not in _SCRATCH:
+        if len(_SCRATCH) > 4:
+            _SCRATCH.clear()
+        _SCRATCH[key] = (torch.empty(size, dtype=torch.bool, device=device),
+                         torch.empty(size, dtype=torch.float64, device=device))
+    return _SCRATCH[key]
 
 
 def _scan_torch(w, taken, uniform):
@@ -153,13 +173,15 @@ def sample_new(priority: torch.Tensor, n: int, generator: torch.Generator, densi
     prio = priority.reshape(-1).contiguous()
     dens = density.reshape(-1).contiguous() if density is not None else prio
     fused_scan = backend == "taichi" and device.type != "cuda"
-    taken = (torch.empty if fused_scan else torch.zeros)(size, dtype=torch.bool, device=device)
+    if fused_scan:
+        taken, cdf = _scratch(size, device)  # the first scan clears ``taken``
+    else:
+        taken = torch.zeros(size, dtype=torch.bool, device=device)
     out = torch.empty(n, dtype=torch.int64, device=device)
-    scan_k, draw_k = _kernels(ti_real(priority.dtype)) if backend == "taichi" else (None, None)
+    scan_k, draw_k = _kernels(ti_real(priority.dtype), device.type == "cpu") if backend == "taichi" else (None, None)
     taken_u8 = taken.view(torch.uint8)
     state = torch.empty(2, dtype=torch.int64, device=device)
     if fused_scan:
-        cdf = torch.empty(size, dtype=torch.float64, device=device)
         stats = torch.empty(4, dtype=torch.float64, device=device)
 
         calls = [0]
@@ -190,7 +212,7 @@ def sample_new(priority: torch.Tensor, n: int, generator: torch.Generator, densi
             uniform = True
             total, last, count, _ = rescan(uniform)
         need = n - filled
-        length = 2 * need + 16
+        length = need + need // 16 + 16  # a few repeats are expected; more runs are cheap
         u = torch.rand(length, generator=generator, dtype=torch.float64, device=device)
         if backend == "taichi":
             hit = torch.empty(length, dtype=torch.int64, device=device)
@@ -198,6 +220,6 @@ def sample_new(priority: torch.Tensor, n: int, generator: torch.Generator, densi
             filled, new = state.tolist()
         else:
             filled, new = _draw_torch(cdf, total, last, u, taken, out, filled)
-        if filled < n:  # more than half the draws were repeats: rebuild the CDF without the taken voxels
+        if filled < n and 2 * new < length:  # mostly repeats: rebuild the CDF without the taken voxels
             total, last, count, _ = rescan(uniform)
     return out
