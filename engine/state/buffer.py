@@ -89,7 +89,7 @@ class Refresh(NamedTuple):
 
 
 @functools.cache
-def _assemble_kernel(real):
+def _assemble_kernel(real, serial: bool):
     r1, r2 = ti.types.ndarray(dtype=real, ndim=1), ti.types.ndarray(dtype=real, ndim=2)
     i1 = ti.types.ndarray(dtype=ti.i64, ndim=1)
 
@@ -97,12 +97,14 @@ def _assemble_kernel(real):
     def assemble(keep: i1, voxels: i1, ref: r2, means: r2, opac: r1, cls: i1, rho: r1, age: i1, ids: i1,
                  grid: r1, ny: ti.i64, nz: ti.i64, next_id: ti.i64,
                  o_ref: r2, o_means: r2, o_opac: r1, o_cls: i1, o_rho: r1, o_age: i1, o_ids: i1):
+        ti.loop_config(serialize=serial)
         for j in range(keep.shape[0]):
             s = keep[j]
             for c in ti.static(range(3)):
                 o_ref[j, c], o_means[j, c] = ref[s, c], means[s, c]
             o_opac[j], o_cls[j], o_rho[j] = opac[s], cls[s], rho[s]
             o_age[j], o_ids[j] = age[s] + 1, ids[s]
+        ti.loop_config(serialize=serial)
         for j in range(voxels.shape[0]):
             d = keep.shape[0] + j
             v = voxels[j]
@@ -258,7 +260,7 @@ class GaussianState:
                    torch.empty(k, dtype=torch.int64, device=device))
             g = torch.tensor([*grid.origin, grid.voxel_size], dtype=dtype, device=device)
             srcs = [t.contiguous() for t in (ref, means, opac, classes.to(torch.int64), rho, age, ids)]
-            _assemble_kernel(ti_real(dtype))(keep, voxels, *srcs, g, grid.shape[1], grid.shape[2], next_id, *out)
+            _assemble_kernel(ti_real(dtype), device.type == "cpu")(keep, voxels, *srcs, g, grid.shape[1], grid.shape[2], next_id, *out)
         return cls(grid, config, *out, next_id + m)
 
 

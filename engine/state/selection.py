@@ -40,7 +40,7 @@ def _gumbel_keys(weights: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
 
 
 @functools.cache
-def _rank_key_kernel():
+def _rank_key_kernel(serial: bool):
     i64 = ti.types.ndarray(dtype=ti.i64, ndim=1)
     f64 = ti.types.ndarray(dtype=ti.f64, ndim=1)
 
@@ -49,10 +49,13 @@ def _rank_key_kernel():
                   with_keys: ti.i32, rank_a: i64, rank_b: i64, hybrid: i64, keys: f64):
         # order_* sort all K slots with the ineligible ones pushed last, so the first n entries
         # are the eligible slots in stable ascending order: rank = position + 1
+        ti.loop_config(serialize=serial)
         for j in range(n):
             rank_a[order_a[j]] = j + 1
+        ti.loop_config(serialize=serial)
         for j in range(n):
             rank_b[order_b[j]] = j + 1
+        ti.loop_config(serialize=serial)
         for s in range(elig.shape[0]):
             r = ti.cast(-1, ti.i64)
             k = ti.cast(-ti.math.inf, ti.f64)
@@ -94,7 +97,7 @@ def select_from_eligible(eligible: torch.Tensor, rho: torch.Tensor, opacities: t
     order_b = order_a if b is a else torch.sort(torch.where(eligible, b, inf.to(b.dtype)), stable=True).indices
     rank_a, rank_b, hybrid = (torch.empty(k, dtype=torch.int64, device=device) for _ in range(3))
     keys = torch.empty(k, dtype=torch.float64, device=device)
-    _rank_key_kernel()(order_a, order_b, n, eligible.view(torch.uint8), u if sampled else keys, int(sampled),
+    _rank_key_kernel(device.type == "cpu")(order_a, order_b, n, eligible.view(torch.uint8), u if sampled else keys, int(sampled),
                        rank_a, rank_b, hybrid, keys)
     if sampled:
         pick = torch.topk(keys, budget, sorted=False).indices
