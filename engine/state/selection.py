@@ -11,9 +11,10 @@ than ``budget`` eligible, the policy keeps ``budget`` of them:
 - "score": sampling without replacement proportional to rank(score).
 
 Sampling is exact: Gumbel-top-k keys log(r) - log(E), E = -log(1 - u) ~ Exp(1) with
-u from the caller's torch.Generator (float64), whose order is that of sequential
-sampling without replacement. The Taichi kernel scatters both ranks and forms the
-keys in one launch; the sorts and the top-k stay in torch.
+one float64 uniform u per slot from the caller's torch.Generator; the keys' order is
+that of sequential sampling without replacement. The Taichi kernel scatters both ranks
+(from stable sorts of all K slots with the ineligible ones moved last, so nothing is
+gathered) and forms the keys in one launch; the sorts and the top-k stay in torch.
 """
 import functools
 
