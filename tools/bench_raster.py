@@ -9,6 +9,7 @@ both backends in the same run; prints a table and writes JSON.
 
 The brute-force reference costs O(K H W); by default it runs only at the quarter
 resolution (``--ref-full`` adds it at full resolution: many minutes on 2 cores).
+OpenMP's wait policy is set to PASSIVE for both backends (see below).
 
     python tools/bench_raster.py --out bench_raster.json
 """
@@ -20,9 +21,15 @@ import math
 import os
 import platform
 import statistics
+import sys
 import time
 
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
+# torch's OpenMP workers spin-wait after each op and take the cores from the Taichi threads that
+# run next; on 2 cores this alone made quarter-res forward+backward 2-6x slower and noisy. Must be
+# set before torch loads; --omp-active keeps the default policy.
+if "--omp-active" not in sys.argv:
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import torch  # noqa: E402
 
@@ -118,6 +125,7 @@ def main(argv=None):
     ap.add_argument("--ref-full", action="store_true", help="also run the reference at full resolution (slow)")
     ap.add_argument("--arch", default="cpu", choices=("cpu", "cuda"))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--omp-active", action="store_true", help="keep OpenMP's default (spinning) wait policy")
     ap.add_argument("--out", default="bench_raster.json", help="JSON output path")
     args = ap.parse_args(argv)
 
@@ -143,7 +151,8 @@ def main(argv=None):
             row["max_abs_diff_alpha"] = float((a_t - a_r).abs().max())
         rows.append(row)
 
-    print(f"\nrender_depth, K={args.k}, 6 cameras, float32, {args.arch}, torch threads {torch.get_num_threads()}; "
+    print(f"\nrender_depth, K={args.k}, 6 cameras, float32, {args.arch}, torch threads {torch.get_num_threads()}, "
+          f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'default')}; "
           "wall seconds (median), ratios = torch / taichi (CPU-time ratios in the JSON)")
     print(f"{'res':>8} {'pairs':>8} {'per tile':>8} | {'taichi fwd':>10} {'fwd+bwd':>9} | "
           f"{'torch fwd':>9} {'fwd+bwd':>9} | {'x fwd':>7} {'x f+b':>7} | {'max|dD|':>8}")
@@ -156,6 +165,7 @@ def main(argv=None):
               f"{t['forward_backward_s']:9.4f} | {tail}")
     result = {"benchmark": "render_depth", "arch": args.arch, "dtype": "float32", "seed": args.seed,
               "torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count(),
+              "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default"),
               "platform": platform.platform(), "rows": rows}
     with open(args.out, "w") as fh:
         json.dump(result, fh, indent=2)
