@@ -57,6 +57,7 @@ TRAIN_DEFAULTS: dict = {
     "seed": 0,
     "batch_size": 1,            # per rank
     "num_workers": 0,
+    "num_threads": None,        # torch CPU threads (train and test tools); None: torch's default
     "optimizer": {"lr": 2e-4, "backbone_lr": 2e-5, "weight_decay": 0.01, "betas": [0.9, 0.999]},
     "schedule": {
         "warmup_iters": 500,        # linear warm-up from warmup_ratio * lr to lr

@@ -58,7 +58,7 @@ def main(argv=None, components=None) -> int:
     from sgetaichi.training.checkpoint import CheckpointError, load_checkpoint
     from sgetaichi.training.components import class_table_for
     from sgetaichi.training.evaluate import build_metrics, evaluate
-    from sgetaichi.training.trainer import autocast_context
+    from sgetaichi.training.trainer import autocast_context, set_threads
 
     components = components or Components.default()
     try:
@@ -68,6 +68,7 @@ def main(argv=None, components=None) -> int:
     except (config_mod.ConfigError, CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    set_threads(cfg["train"]["num_threads"])
     kwargs = config_mod.data_kwargs(cfg, "val")
     if "clip_len" in config_mod.data_schema(components.build_dataset):
         kwargs["clip_len"] = None

@@ -50,6 +50,18 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+def set_threads(num_threads) -> None:
+    """``torch.set_num_threads`` when a count is given.
+
+    On a small shared CPU, one thread per process is often several times faster in
+    wall time than oversubscribed OpenMP threads that spin while waiting.
+    """
+    if num_threads:
+        if int(num_threads) < 1:
+            raise ValueError(f"train.num_threads must be >= 1 or null, got {num_threads}")
+        torch.set_num_threads(int(num_threads))
+
+
 def autocast_context(device: torch.device, amp: str):
     """bf16 autocast on CUDA for ``amp="auto"`` / ``"bf16"``; ``"bf16"`` also on CPU; else nothing."""
     if amp not in ("auto", "bf16", "none"):
@@ -106,6 +118,7 @@ class Trainer:
         self.ctx = ctx or dist_mod.DistContext()
         self.device = self.ctx.device
         self.seed = int(self.tcfg["seed"])
+        set_threads(self.tcfg["num_threads"])
         self.stages = [s for s in STAGES if self.tcfg[s]["enabled"]]
         if not self.stages:
             raise ValueError("train.single.enabled and train.multi.enabled are both false: nothing to train")
