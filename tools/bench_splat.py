@@ -22,7 +22,7 @@ CUDA, torch.cuda.max_memory_allocated is used instead.
 
 Timings are medians over ``--repeats`` (``--ref-repeats`` for the slow torch
 reference); process CPU time is recorded too, since the 2-core machine may be
-shared. Writes JSON with ``--out``.
+shared. ``OMP_WAIT_POLICY=PASSIVE`` is set unless given (see below). Writes JSON with ``--out``.
 
     python tools/bench_splat.py --scale both --repeats 3 --ref-repeats 1 --out bench_splat.json
 """
@@ -37,6 +37,9 @@ import sys
 import time
 
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
+# Idle OpenMP workers of torch spin by default and starve Taichi's threads between the
+# GEMMs and the kernels of one splat (measured: ~1.5x CPU time); must be set before torch loads.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import torch  # noqa: E402
 
@@ -224,7 +227,7 @@ def main(argv=None):
     names = ["small", "paper"] if args.scale == "both" else [args.scale]
     results = {n: bench_scale(n, arch, args.repeats, args.ref_repeats, args.seed) for n in names}
     print_table(results)
-    meta = {"arch": arch, "torch": torch.__version__, "threads": torch.get_num_threads(),
+    meta = {"arch": arch, "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"), "torch": torch.__version__, "threads": torch.get_num_threads(),
             "cpu_count": os.cpu_count(), "platform": platform.platform(),
             "loadavg_at_end": os.getloadavg(), "argv": sys.argv[1:] if argv is None else list(argv)}
     if args.out:

@@ -24,6 +24,9 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
+# Idle OpenMP workers of torch spin by default and starve Taichi's threads between the
+# GEMMs and the kernels of one splat (measured: ~1.5x CPU time); must be set before torch loads.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
