@@ -91,6 +91,16 @@ FAST_MODEL = {  # configs/cpu_tiny.yaml shrunk further so that the test takes se
 }
 
 
+@pytest.fixture(autouse=True)
+def keep_torch_threads():
+    """cpu_tiny sets train.num_threads=1; give the later tests of the session their threads back."""
+    import torch
+
+    n = torch.get_num_threads()
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="module")
 def test_world(tmp_path_factory):
     out = tmp_path_factory.mktemp("world") / "synthetic_test"
