@@ -32,10 +32,10 @@ train:
   optimizer: {lr: 2.0e-3, backbone_lr: 2.0e-3, weight_decay: 0.01}   # a from-scratch backbone: one rate
   schedule: {warmup_iters: 20, warmup_ratio: 0.01, min_lr_ratio: 0.01}
   ema: {enabled: false}
-  single: {epochs: 1, max_iters: 300, augment: {flip_prob: 0.5, max_rotation_deg: 5.0}}
-  multi: {epochs: 1, max_iters: 40, clip_len: 2}
+  single: {epochs: 1, max_iters: 850, augment: {flip_prob: 0.5, max_rotation_deg: 5.0}}
+  multi: {epochs: 1, max_iters: 100, clip_len: 2}
   log_interval: 5
-  checkpoint_interval: 50
+  checkpoint_interval: 100
   keep_checkpoints: 2
 eval:
   protocol: lags

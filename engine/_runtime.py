@@ -11,6 +11,10 @@ import os
 # Set before taichi is imported anywhere: otherwise each ti.init starts a thread
 # that reaches for the network to check the version.
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
+# torch's idle OpenMP workers spin by default and take the cores from Taichi's threads
+# between a torch op and a kernel (measured 1.5-6x slower splats and rasterization on
+# 2 cores). Only effective if set before torch is first imported: import engine first.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import taichi as ti  # noqa: E402
 

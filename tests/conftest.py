@@ -2,6 +2,7 @@
 import os
 
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # see engine/_runtime.py
 
 import pytest  # noqa: E402
 import torch  # noqa: E402

@@ -1,129 +1,151 @@
-"""The main job for now: an engine demo.
+#!/usr/bin/env python
+"""The main job on its embedded default: the synthetic world, the shipped model, a short training, pictures.
 
-Builds a random Gaussian field on the Occ3D grid (200 x 200 x 16, 0.4 m), splats
-it into a voxel feature volume (timed), and writes for inspection:
+    python tools/quickstart.py                       # everything, into out/quickstart
+    python tools/quickstart.py --train-iters 0       # skip the short training
+    python tools/quickstart.py --preset test --checkpoint none --out /tmp/qs   # seconds (no shipped model)
 
-- ``voxels.ply``: voxels with occupancy above a threshold, coloured by a PCA of
-  their features (open3d);
-- ``gaussians.ply``: the Gaussian centres; ``ellipsoids.ply``: 2-sigma meshes of
-  a subset (open3d);
-- ``bev.png``: a bird's-eye picture (x up, y left, as seen from above), PCA colour
-  of the features at the highest occupied voxel of each column (opencv);
-- ``summary.json``: sizes and timings.
+Steps, each printed with its progress:
 
-    python tools/quickstart.py                 # into out/quickstart
-    python tools/quickstart.py --small --out /tmp/qs
+1. generate the synthetic "tiny" world (8 train + 2 held-out val scenes in the
+   nuScenes / Occ3D layout) into ``--data``, unless it is already there;
+2. evaluate the shipped checkpoint (``checkpoints/cpu_tiny.pth``, trained by
+   ``python tools/train.py configs/cpu_tiny.yaml``) on the val scenes, streaming
+   each scene in order: the paper-style table (STQ, AQ, STQ_1, AQ_1, mIoU, IoU),
+   ``results.json`` and the predictions;
+3. train briefly from scratch (``--train-iters`` single-frame iterations, then a
+   few clip iterations) into ``<out>/train``, to show the training loop, its
+   checkpoints and its log (``--resume`` continues it exactly);
+4. write pictures: predicted against GT bird's-eye views for a few val frames
+   (``<out>/pictures``), and the predicted occupancy of one frame as a .ply.
+
+Every step runs the project's own tools as subprocesses (``make_synthetic.py``,
+``test.py``, ``train.py``, ``show_predictions.py``): what this script does, a user
+can do by hand.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import subprocess
 import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
-# Idle OpenMP workers of torch spin by default and starve Taichi's threads between the
-# GEMMs and the kernels of one splat (measured: ~1.5x CPU time); must be set before torch loads.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-
-import engine  # noqa: E402
-from engine import VoxelGrid  # noqa: E402
-from engine.demo import random_field  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "configs" / "cpu_tiny.yaml"
+CHECKPOINT = ROOT / "checkpoints" / "cpu_tiny.pth"
 
 
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", default="out/quickstart", help="output folder (default: out/quickstart)")
-    p.add_argument("--gaussians", type=int, default=4096, help="number of Gaussians K (default 4096)")
-    p.add_argument("--channels", type=int, default=32, help="feature channels C (default 32)")
-    p.add_argument("--mode", default="probabilistic", choices=("probabilistic", "sum"))
-    p.add_argument("--threshold", type=float, default=0.5, help="occupancy threshold for voxels.ply")
-    p.add_argument("--ellipsoids", type=int, default=300, help="how many Gaussians get ellipsoid meshes")
-    p.add_argument("--arch", default="cpu", choices=("cpu", "cuda", "auto"))
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--small", action="store_true", help="a 50 x 50 x 8 grid and 256 Gaussians (for tests)")
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="out/quickstart", help="output folder (default out/quickstart)")
+    p.add_argument("--data", default=None, help="dataset root (default data/synthetic_<preset>)")
+    p.add_argument("--preset", default="tiny", choices=("test", "tiny"), help="synthetic preset to generate")
+    p.add_argument("--checkpoint", default=str(CHECKPOINT),
+                   help="model to evaluate ('none': evaluate the briefly trained one instead)")
+    p.add_argument("--config", default=str(CONFIG))
+    p.add_argument("--train-iters", type=int, default=20, help="single-frame iterations of the short training")
+    p.add_argument("--eval-scenes", type=int, default=None, help="evaluate only the first N val scenes")
+    p.add_argument("--ti-arch", default="cpu", choices=("cpu", "cuda", "auto"))
     return p.parse_args(argv)
 
 
-def bev_image(features: torch.Tensor, occupancy: torch.Tensor, threshold: float) -> np.ndarray:
-    """(X, Y, 3) uint8 BGR: PCA colour of the highest voxel above ``threshold`` per column, black where none."""
-    from engine.export import pca_colors
-
-    occ = occupancy.detach().cpu()
-    above = occ > threshold
-    z = torch.arange(occ.shape[2])
-    top = torch.where(above, z, -1).max(dim=2).values  # (X, Y)
-    has = top >= 0
-    img = np.zeros((*occ.shape[:2], 3), dtype=np.uint8)
-    if has.any():
-        f = features.detach().cpu()[has.nonzero(as_tuple=True) + (top[has],)]
-        shade = 0.4 + 0.6 * (top[has].float() + 1) / occ.shape[2]  # higher columns brighter
-        rgb = pca_colors(f.double()) * shade[:, None].numpy()
-        img[has.numpy()] = (rgb[:, ::-1] * 255).astype(np.uint8)
-    # Seen from above with x forward up the picture and y left to the left: rows -x, columns -y.
-    return img[::-1, ::-1].copy()
+def run(step: str, args: list[str]) -> None:
+    """Run one of the project's tools; stop with its exit status if it fails."""
+    print(f"\n[quickstart] {step}\n[quickstart] $ python {' '.join(args)}", flush=True)
+    t0 = time.perf_counter()
+    env = {**os.environ, "TI_SKIP_VERSION_CHECK": "ON", "OMP_WAIT_POLICY": "PASSIVE"}
+    r = subprocess.run([sys.executable, *args], cwd=ROOT, env=env)
+    if r.returncode:
+        raise SystemExit(f"[quickstart] step failed ({step}): exit status {r.returncode}")
+    print(f"[quickstart] {step}: done in {time.perf_counter() - t0:.0f} s", flush=True)
 
 
-def main(argv=None) -> dict:
+def export_occupancy(pred_file: Path, data_root: Path, out: Path) -> Path:
+    """The predicted occupancy of one frame as coloured voxel cubes (.ply, open3d)."""
+    import numpy as np
+
+    os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
+    from engine import VoxelGrid
+    from engine.export import export_voxels
+    from sgetaichi.classes import OCC3D_NUSCENES as table
+    from sgetaichi.metrics.predictions import load_prediction
+
+    preset = json.loads((data_root / "synthetic_meta.json").read_text())["preset"]
+    grid = VoxelGrid.from_range(preset["grid_range"], preset["voxel_size"])
+    sem, _ = load_prediction(pred_file)
+    if not (sem != table.free_class).any():
+        print(f"[quickstart] {pred_file} predicts no occupied voxel: no .ply written")
+        return None
+    n = export_voxels(out, grid, labels=np.asarray(sem, np.int64), palette=table.colors,
+                      free_label=table.free_class, cubes=True)
+    print(f"[quickstart] {n} occupied voxels")
+    return out
+
+
+def main(argv=None) -> int:
     args = parse_args(argv)
-    out = Path(args.out)
+    out = (ROOT / args.out) if not os.path.isabs(args.out) else Path(args.out)
+    data = Path(args.data) if args.data else ROOT / "data" / f"synthetic_{args.preset}"
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
-    arch = engine.init(args.arch)
-    if args.small:
-        grid = VoxelGrid((-10.0, -10.0, -1.0), 0.4, (50, 50, 8))
-        k = min(args.gaussians, 256)
+    data_over = [f"data.root={data}"]
+
+    if (data / "synthetic_meta.json").is_file():
+        print(f"[quickstart] using the synthetic world already in {data}")
     else:
-        grid, k = VoxelGrid.occ3d(), args.gaussians
-    device = torch.device("cuda" if arch == "cuda" else "cpu")
-    print(f"[quickstart] engine on {arch}; grid {grid.shape} at {grid.voxel_size} m; "
-          f"{k} Gaussians x {args.channels} channels, mode {args.mode}", flush=True)
-    field = random_field(grid, k, args.channels, torch.Generator().manual_seed(args.seed), device=device)
+        if data.exists() and any(data.iterdir()):
+            raise SystemExit(f"[quickstart] {data} exists but holds no finished synthetic world "
+                             "(no synthetic_meta.json): remove it or pass --data")
+        run(f"1/4 generate the synthetic '{args.preset}' world", [
+            "tools/make_synthetic.py", "--preset", args.preset, "--format", "nuscenes", "--out", str(data),
+            "--seed", "0", "--write-info"])
 
-    print("[quickstart] splatting (the first call compiles the kernels; cached on disk afterwards) ...", flush=True)
-    t0 = time.perf_counter()
-    feats, occ = field.splat(grid, mode=args.mode)
-    t_first = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    feats, occ = field.splat(grid, mode=args.mode)
-    t_splat = time.perf_counter() - t0
-    print(f"[quickstart] splat: first call {t_first:.2f} s, second call {t_splat:.3f} s; "
-          f"features {tuple(feats.shape)}, occupancy in [{occ.min():.3f}, {occ.max():.3f}]", flush=True)
+    eval_over = data_over + ([f"eval.max_scenes={args.eval_scenes}"] if args.eval_scenes else [])
+    train_dir = out / "train"
+    if args.train_iters > 0:
+        run(f"2/4 train briefly ({args.train_iters} iterations) into {train_dir}", [
+            "tools/train.py", args.config, "--ti-arch", args.ti_arch, "--work-dir", str(train_dir),
+            *data_over, f"train.single.max_iters={args.train_iters}",
+            f"train.multi.max_iters={max(1, args.train_iters // 10)}", "train.log_interval=5",
+            f"train.checkpoint_interval={max(1, args.train_iters // 2)}"])
 
-    from engine.export import export_field, export_voxels
+    ckpt = args.checkpoint
+    if ckpt == "none":
+        ckpt = str(train_dir / "model_final.pth")
+        if not Path(ckpt).is_file():
+            raise SystemExit("[quickstart] --checkpoint none needs the short training (--train-iters > 0)")
+    elif not Path(ckpt).is_file():
+        raise SystemExit(f"[quickstart] checkpoint {ckpt} not found (train one with "
+                         f"`python tools/train.py {args.config}`, or pass --checkpoint none)")
+    preds, results = out / "preds", out / "results.json"
+    run(f"3/4 evaluate {Path(ckpt).name} on the held-out val scenes", [
+        "tools/test.py", args.config, ckpt, "--ti-arch", args.ti_arch, "--save-preds", str(preds),
+        "--out", str(results), *eval_over])
 
-    import cv2
+    pictures = out / "pictures"
+    run("4/4 pictures: predicted against GT bird's-eye views", [
+        "tools/show_predictions.py", "--format", "nuscenes", "--root", str(data), "--split", "val",
+        "--pred-dir", str(preds), "--out", str(pictures), "--every", "10", "--max-pictures", "6"])
+    first = sorted(preds.glob("*/*.npz"))[0]
+    try:
+        ply = export_occupancy(first, data, out / "occupancy.ply")
+        if ply:
+            print(f"[quickstart] predicted occupancy of {first.parent.name}/{first.stem} -> {ply}")
+    except ImportError as e:  # open3d is the optional export extra
+        print(f"[quickstart] skipped the .ply export: {e}")
 
-    print("[quickstart] writing exports ...", flush=True)
-    paths = {"voxels": out / "voxels.ply", "gaussians": out / "gaussians.ply",
-             "ellipsoids": out / "ellipsoids.ply", "bev": out / "bev.png", "summary": out / "summary.json"}
-    n_vox = export_voxels(paths["voxels"], grid, occupancy=occ, features=feats, threshold=args.threshold)
-    export_field(paths["gaussians"], field)
-    n_ell = min(args.ellipsoids, k)
-    sub = torch.randperm(k, generator=torch.Generator().manual_seed(args.seed + 1))[:n_ell]
-    from engine.export import export_gaussians
-
-    export_gaussians(paths["ellipsoids"], field.means[sub], field.scales[sub], field.rotations[sub],
-                     features=field.features[sub], ellipsoids=True)
-    img = bev_image(feats, occ, args.threshold)
-    scale = max(1, 600 // max(img.shape[:2]))
-    img = cv2.resize(img, (img.shape[1] * scale, img.shape[0] * scale), interpolation=cv2.INTER_NEAREST)
-    if not cv2.imwrite(str(paths["bev"]), img):
-        raise OSError(f"could not write {paths['bev']}")
-    summary = {"arch": arch, "grid_shape": list(grid.shape), "voxel_size": grid.voxel_size, "gaussians": k,
-               "channels": args.channels, "mode": args.mode, "splat_first_s": t_first, "splat_s": t_splat,
-               "voxels_above_threshold": n_vox, "ellipsoids": n_ell, "total_s": time.perf_counter() - t_start}
-    paths["summary"].write_text(json.dumps(summary, indent=2))
-    for name, p in paths.items():
-        print(f"[quickstart] {name:10s} -> {p}")
-    print(f"[quickstart] done in {summary['total_s']:.1f} s", flush=True)
-    return {"paths": paths, "summary": summary}
+    res = json.loads(results.read_text())
+    print(f"\n[quickstart] finished in {time.perf_counter() - t_start:.0f} s")
+    print("[quickstart] val: " + "  ".join(f"{k} {100 * res[k]:.1f}" for k in
+                                         ("STQ", "AQ", "STQ_1", "AQ_1", "mIoU", "IoU") if k in res))
+    print(f"[quickstart] results {results}\n[quickstart] pictures {pictures}/\n"
+          f"[quickstart] short training run {train_dir}/ (log.csv, checkpoints/)")
+    return 0
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    sys.exit(main())

@@ -37,6 +37,7 @@ def parse_args(argv=None):
 def main(argv=None, components=None) -> int:
     args = parse_args(argv)
     os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # see engine/_runtime.py
     from sgetaichi.training import launch
 
     ctx = launch.start(args.ti_arch)

@@ -52,6 +52,8 @@ def bev_semantics(semantics: np.ndarray, colors, free_class: int, mask: np.ndarr
 
 def instance_color(ids: np.ndarray) -> np.ndarray:
     """(...) instance ids -> (..., 3) uint8 distinct saturated colours (golden-ratio hues)."""
+    if ids.size == 0:  # cv2 rejects empty images
+        return np.zeros(ids.shape + (3,), np.uint8)
     h = ((ids.astype(np.float64) * 0.618033988749895) % 1.0 * 179).astype(np.uint8)
     hsv = np.stack([h, np.full_like(h, 220), np.full_like(h, 255)], -1)
     return cv2.cvtColor(hsv.reshape(-1, 1, 3), cv2.COLOR_HSV2RGB).reshape(ids.shape + (3,))

@@ -1,0 +1,35 @@
+"""tools/engine_demo.py at small scale: every file is written and readable."""
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _load():
+    spec = importlib.util.spec_from_file_location("engine_demo", ROOT / "tools" / "engine_demo.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_engine_demo_small(tmp_path):
+    o3d = pytest.importorskip("open3d", reason="open3d (the export extra) is not installed")
+    import cv2
+
+    res = _load().main(["--small", "--out", str(tmp_path), "--channels", "8", "--ellipsoids", "20",
+                        "--threshold", "0.3"])
+    paths, summary = res["paths"], res["summary"]
+    assert all(Path(p).is_file() for p in paths.values())
+    assert json.loads(Path(paths["summary"]).read_text())["gaussians"] == 256
+    assert summary["voxels_above_threshold"] > 0
+    pc = o3d.io.read_point_cloud(str(paths["voxels"]))
+    assert len(pc.points) == summary["voxels_above_threshold"]
+    assert len(o3d.io.read_point_cloud(str(paths["gaussians"])).points) == 256
+    assert len(o3d.io.read_triangle_mesh(str(paths["ellipsoids"])).vertices) > 20
+    img = cv2.imread(str(paths["bev"]))
+    assert img is not None and img.shape[2] == 3 and img.shape[0] >= 50
+    assert (img.reshape(-1, 3).max(axis=1) > 0).mean() > 0.05  # something is drawn
