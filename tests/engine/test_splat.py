@@ -90,6 +90,23 @@ def test_gradients_match_torch_reference(mode, gen):
         torch.testing.assert_close(a, b, rtol=1e-8, atol=1e-10, msg=name)
 
 
+@pytest.mark.parametrize("shape", [(8, 8, 5), (5, 4, 20)], ids=["blocks-tile-grid", "z-deeper-than-block"])
+def test_block_layouts_match_torch_reference(shape, gen):
+    """Grids the 4 x 4 x 16 blocks tile exactly (no padding), and grids needing several
+    blocks along z with partial ones: values and gradients as the reference."""
+    grid = VoxelGrid((-1.0, -2.0, 0.5), 0.5, shape)
+    params = [t.requires_grad_() for t in random_field(gen, k=10, c=3, grid=grid)]
+    wf = torch.randn(*shape, 3, generator=gen, dtype=torch.float64)
+    wo = torch.randn(*shape, generator=gen, dtype=torch.float64)
+    got = {}
+    for backend in ("taichi", "torch"):
+        f, o = splat(GaussianField(*params), grid, backend=backend)
+        got[backend] = (f, o) + torch.autograd.grad((f * wf).sum() + (o * wo).sum(), params)
+    assert got["torch"][1].abs().max() > 0.1
+    for a, b in zip(got["taichi"], got["torch"]):
+        torch.testing.assert_close(a, b, rtol=1e-8, atol=1e-10)
+
+
 def test_truncation_and_min_radius_hand_made():
     """One isotropic Gaussian on a 1D row of voxels: known values, exact zeros past the cube."""
     grid = VoxelGrid((0.0, 0.0, 0.0), 1.0, (11, 1, 1))
@@ -222,23 +239,32 @@ def test_cuda_gradients_match_reference(mode, gen):
 
 
 def test_bins_hold_each_touched_block_once(gen):
-    """Every (block, Gaussian) whose cube meets the block appears exactly once, in Gaussian order.
-
-    (Blocks of 7 voxels on a 5-deep z axis always meet a cube row, so here the bins are exact;
-    in general they may also hold a block touched only between two rows, which costs zeros.)
-    """
+    """Every (block, Gaussian) whose cube meets the 3D block appears exactly once, in Gaussian order;
+    the block-major slot index maps back and forth to flat voxels, -1 on padding."""
     from engine.splat._prepare import reach_cubes
-    from engine.splat._taichi import bin_gaussians
+    from engine.splat._taichi import bin_gaussians, block_counts, block_voxel_index
 
     means, scales, *_ = random_field(gen, k=30)
     lo, hi = reach_cubes(means, scales, GRID, 3.0, 1)
-    bv = 7  # blocks that straddle x slices and y rows
-    entry, start = bin_gaussians(lo, hi, GRID.shape, bv)
+    block = (2, 4, 3)  # partial blocks on every axis of the 7 x 6 x 5 grid
+    entry, start = bin_gaussians(lo, hi, GRID.shape, block)
+    rows, inv = block_voxel_index(GRID.shape, block, "cpu")
+    nbx, nby, nbz = block_counts(GRID.shape, block)
+    assert len(start) - 1 == nbx * nby * nbz == 4 * 2 * 2
     ii = torch.stack(torch.meshgrid(*[torch.arange(n) for n in GRID.shape], indexing="ij"), -1).reshape(-1, 3)
+    bv = block[0] * block[1] * block[2]
     want = []
     for b in range(len(start) - 1):
-        vox = ii[b * bv:(b + 1) * bv]
-        inside = ((vox[None] >= lo[:, None]) & (vox[None] <= hi[:, None])).all(-1).any(1)
-        want.append(torch.nonzero(inside).squeeze(1).tolist())
+        bi, bj, bk = b // (nby * nbz), (b // nbz) % nby, b % nbz
+        b_lo = torch.tensor([bi * block[0], bj * block[1], bk * block[2]])
+        b_hi = b_lo + torch.tensor(block) - 1
+        meets = ((lo <= b_hi) & (hi >= b_lo)).all(1)
+        want.append(torch.nonzero(meets).squeeze(1).tolist())
+        # The block's valid slots hold exactly its voxels, in (lx, ly, lz) order.
+        r = rows[b * bv:(b + 1) * bv]
+        vox = ii[r[r >= 0]]
+        assert ((vox >= b_lo) & (vox <= b_hi)).all()
+        assert len(vox) == int((torch.minimum(b_hi + 1, torch.tensor(GRID.shape)) - b_lo).prod())
     got = [entry[start[b]:start[b + 1]].tolist() for b in range(len(start) - 1)]
     assert got == want
+    assert torch.equal(rows[inv], torch.arange(GRID.num_voxels))
