@@ -15,7 +15,8 @@ Steps, each printed with its progress:
    ``results.json`` and the predictions;
 3. train briefly from scratch (``--train-iters`` single-frame iterations, then a
    few clip iterations) into ``<out>/train``, to show the training loop, its
-   checkpoints and its log (``--resume`` continues it exactly);
+   checkpoints and its log (``tools/train.py --resume`` continues it exactly);
+   with ``--checkpoint none`` this model is the one evaluated, after training;
 4. write pictures: predicted against GT bird's-eye views for a few val frames
    (``<out>/pictures``), and the predicted occupancy of one frame as a .ply.
 
@@ -100,34 +101,39 @@ def main(argv=None) -> int:
         if data.exists() and any(data.iterdir()):
             raise SystemExit(f"[quickstart] {data} exists but holds no finished synthetic world "
                              "(no synthetic_meta.json): remove it or pass --data")
-        run(f"1/4 generate the synthetic '{args.preset}' world", [
+        run(f"generate the synthetic '{args.preset}' world", [
             "tools/make_synthetic.py", "--preset", args.preset, "--format", "nuscenes", "--out", str(data),
             "--seed", "0", "--write-info"])
 
     eval_over = data_over + ([f"eval.max_scenes={args.eval_scenes}"] if args.eval_scenes else [])
     train_dir = out / "train"
+    preds, results = out / "preds", out / "results.json"
+    use_trained = args.checkpoint == "none"
+    ckpt = str(train_dir / "model_final.pth") if use_trained else args.checkpoint
+    if use_trained and args.train_iters <= 0:
+        raise SystemExit("[quickstart] --checkpoint none needs the short training (--train-iters > 0)")
+    if not use_trained and not Path(ckpt).is_file():
+        raise SystemExit(f"[quickstart] checkpoint {ckpt} not found (train one with "
+                         f"`python tools/train.py {args.config}`, or pass --checkpoint none)")
+
+    def evaluate():
+        run(f"evaluate {Path(ckpt).name} on the held-out val scenes", [
+            "tools/test.py", args.config, ckpt, "--ti-arch", args.ti_arch, "--save-preds", str(preds),
+            "--out", str(results), *eval_over])
+
+    if not use_trained:
+        evaluate()
     if args.train_iters > 0:
-        run(f"2/4 train briefly ({args.train_iters} iterations) into {train_dir}", [
+        run(f"train briefly from scratch ({args.train_iters} iterations) into {train_dir}", [
             "tools/train.py", args.config, "--ti-arch", args.ti_arch, "--work-dir", str(train_dir),
             *data_over, f"train.single.max_iters={args.train_iters}",
             f"train.multi.max_iters={max(1, args.train_iters // 10)}", "train.log_interval=5",
             f"train.checkpoint_interval={max(1, args.train_iters // 2)}"])
-
-    ckpt = args.checkpoint
-    if ckpt == "none":
-        ckpt = str(train_dir / "model_final.pth")
-        if not Path(ckpt).is_file():
-            raise SystemExit("[quickstart] --checkpoint none needs the short training (--train-iters > 0)")
-    elif not Path(ckpt).is_file():
-        raise SystemExit(f"[quickstart] checkpoint {ckpt} not found (train one with "
-                         f"`python tools/train.py {args.config}`, or pass --checkpoint none)")
-    preds, results = out / "preds", out / "results.json"
-    run(f"3/4 evaluate {Path(ckpt).name} on the held-out val scenes", [
-        "tools/test.py", args.config, ckpt, "--ti-arch", args.ti_arch, "--save-preds", str(preds),
-        "--out", str(results), *eval_over])
+    if use_trained:
+        evaluate()
 
     pictures = out / "pictures"
-    run("4/4 pictures: predicted against GT bird's-eye views", [
+    run("pictures: predicted against GT bird's-eye views", [
         "tools/show_predictions.py", "--format", "nuscenes", "--root", str(data), "--split", "val",
         "--pred-dir", str(preds), "--out", str(pictures), "--every", "10", "--max-pictures", "6"])
     first = sorted(preds.glob("*/*.npz"))[0]
