@@ -1,0 +1,30 @@
+"""Every benchmark script runs end to end at a tiny size and writes its JSON (timings are never asserted)."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+CASES = {
+    "bench_splat": ["--scale", "small", "--repeats", "1", "--ref-repeats", "1", "--out"],
+    "bench_raster": ["--k", "64", "--repeat", "1", "--ref-repeat", "1", "--out"],
+    "bench_state": ["--slots", "512", "--new", "128", "--repeat", "2", "--out"],
+    "bench_metrics": ["--frames", "2", "--repeats", "1", "--out"],
+    "bench_model": ["--skip-paper", "--repeats", "1", "--threads", "1", "--json"],
+    "bench_synthetic": ["--presets", "test", "--full-frames", "0", "--json"],
+}
+
+
+@pytest.mark.parametrize("tool", sorted(CASES))
+def test_benchmark_runs_and_writes_json(tool, tmp_path):
+    out = tmp_path / f"{tool}.json"
+    env = {**os.environ, "TI_SKIP_VERSION_CHECK": "ON", "OMP_WAIT_POLICY": "PASSIVE"}
+    r = subprocess.run([sys.executable, str(ROOT / "tools" / f"{tool}.py"), *CASES[tool], str(out)],
+                       cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    data = json.loads(out.read_text())
+    assert data, f"{tool} wrote an empty JSON"
