@@ -18,8 +18,6 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
-
 
 def disk_size(root: str) -> int:
     """Bytes of all files under ``root``."""

@@ -58,8 +58,7 @@ def run(step: str, args: list[str]) -> None:
     """Run one of the project's tools; stop with its exit status if it fails."""
     print(f"\n[quickstart] {step}\n[quickstart] $ python {' '.join(args)}", flush=True)
     t0 = time.perf_counter()
-    env = {**os.environ, "TI_SKIP_VERSION_CHECK": "ON", "OMP_WAIT_POLICY": "PASSIVE"}
-    r = subprocess.run([sys.executable, *args], cwd=ROOT, env=env)
+    r = subprocess.run([sys.executable, *args], cwd=ROOT)
     if r.returncode:
         raise SystemExit(f"[quickstart] step failed ({step}): exit status {r.returncode}")
     print(f"[quickstart] {step}: done in {time.perf_counter() - t0:.0f} s", flush=True)
@@ -69,7 +68,6 @@ def export_occupancy(pred_file: Path, data_root: Path, out: Path) -> Path:
     """The predicted occupancy of one frame as coloured voxel cubes (.ply, open3d)."""
     import numpy as np
 
-    os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
     from engine import VoxelGrid
     from engine.export import export_voxels
     from sgetaichi.classes import OCC3D_NUSCENES as table

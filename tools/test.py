@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -47,8 +46,6 @@ def load_weights(model, ckpt: dict, path, use_ema: bool) -> str:
 
 def main(argv=None, components=None) -> int:
     args = parse_args(argv)
-    os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # see engine/_runtime.py
     from sgetaichi.training import launch
 
     ctx = launch.start(args.ti_arch)

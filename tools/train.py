@@ -14,7 +14,6 @@ checkpoint in the work dir.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 from pathlib import Path
@@ -36,8 +35,6 @@ def parse_args(argv=None):
 
 def main(argv=None, components=None) -> int:
     args = parse_args(argv)
-    os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # see engine/_runtime.py
     from sgetaichi.training import launch
 
     ctx = launch.start(args.ti_arch)
