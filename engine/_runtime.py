@@ -15,6 +15,11 @@ os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 # between a torch op and a kernel (measured 1.5-6x slower splats and rasterization on
 # 2 cores). Only effective if set before torch is first imported: import engine first.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# torch's CPU allocator backs tensors of 2 MB and more with transparent huge pages: a
+# fresh splat output (hundreds of MB) is faulted in 512x fewer times (measured: writing a
+# new 313 MiB tensor 0.070 -> 0.038 s). Read by torch at its first allocation, so like the
+# line above it only works if set before torch is imported.
+os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")
 
 import taichi as ti  # noqa: E402
 

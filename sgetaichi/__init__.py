@@ -11,5 +11,6 @@ import os
 # (OpenMP) and taichi are first imported. Users may override both.
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")  # no network version check at ti.init
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")   # spinning OpenMP workers starve Taichi's threads
+os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")    # huge pages for big tensors: fewer page faults
 
 __version__ = "0.1.0"

@@ -12,7 +12,12 @@ Per backend: forward time (autograd on, as in training), forward+backward time
 peak memory, and (Gaussian, voxel) pairs per second. The machine's copy
 bandwidth is measured in the same run (``dst.copy_(src)`` on preallocated
 buffers the size of the output); the bandwidth floor is the time to copy the
-output tensors once at that rate.
+output tensors once at that rate. Two more bounds are measured and printed
+beside it: writing a freshly allocated output once (on the CPU the kernel
+faults in every new page on first touch, which a copy between warm buffers
+never pays) and the pair GEMM floor, one multiply-add per (Gaussian, voxel)
+pair and channel at the rate the machine's batched GEMM reaches on the
+splat's block shape.
 
 Memory method: torch's CPU allocations are invisible to tracemalloc, so the
 peak is the process's resident high-water mark (``VmHWM``, reset through
@@ -40,6 +45,8 @@ os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 # Idle OpenMP workers of torch spin by default and starve Taichi's threads between the
 # GEMMs and the kernels of one splat (measured: ~1.5x CPU time); must be set before torch loads.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# As engine/_runtime.py sets it (this script imports torch first): huge pages for big tensors.
+os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")
 
 import torch  # noqa: E402
 
@@ -103,6 +110,40 @@ def copy_bandwidth(nbytes: int, device, repeats: int = 5) -> float:
         _sync(device)
         times.append(time.perf_counter() - t0)
     return n * 4 / statistics.median(times)
+
+
+def fresh_write_seconds(nbytes: int, device, repeats: int = 3) -> float:
+    """Seconds to allocate a fresh tensor of ``nbytes`` and write it once (median).
+
+    Unlike the copy bandwidth this pays what a new output really costs on the CPU: the
+    kernel faults in and zeroes every fresh page on first touch."""
+    n = max(1, nbytes // 4)
+    times = []
+    for _ in range(repeats):
+        _sync(device)
+        t0 = time.perf_counter()
+        x = torch.empty(n, device=device)
+        x.fill_(1.0)
+        _sync(device)
+        times.append(time.perf_counter() - t0)
+        del x
+    return statistics.median(times)
+
+
+def gemm_flops(device, c: int, repeats: int = 5) -> float:
+    """Float32 FLOP/s of the batched GEMM shape the Taichi splat runs (64-row blocks, C channels)."""
+    a = torch.rand(256, 64, 64, device=device)
+    b = torch.rand(256, 64, c, device=device)
+    out = torch.empty(256, 64, c, device=device)
+    torch.bmm(a, b, out=out)
+    times = []
+    for _ in range(repeats):
+        _sync(device)
+        t0 = time.perf_counter()
+        torch.bmm(a, b, out=out)
+        _sync(device)
+        times.append(time.perf_counter() - t0)
+    return 2 * 256 * 64 * 64 * c / statistics.median(times)
 
 
 def _sync(device):
@@ -172,8 +213,14 @@ def bench_scale(name, arch, repeats, ref_repeats, seed):
     del f, o, params
     bw = copy_bandwidth(out_bytes, dev)
     floor = out_bytes / bw
+    # Two more floors that bound the forward (reported, not targets): writing a fresh
+    # output (page faults included), and one multiply-add per (pair, channel) at the
+    # machine's GEMM rate.
+    fresh = fresh_write_seconds(out_bytes, dev)
+    flops = gemm_flops(dev, c)
     row = {"K": k, "C": c, "grid_shape": list(grid.shape), "pairs": pairs, "output_bytes": out_bytes,
-           "copy_bandwidth_Bps": bw, "bandwidth_floor_s": floor}
+           "copy_bandwidth_Bps": bw, "bandwidth_floor_s": floor, "fresh_output_write_s": fresh,
+           "gemm_flops": flops, "pair_gemm_floor_s": 2.0 * pairs * c / flops}
     row["taichi"] = bench_backend(field, grid, "taichi", repeats, gf, go)
     row["torch"] = bench_backend(field, grid, "torch", ref_repeats, gf, go)
     for b in ("taichi", "torch"):
@@ -187,6 +234,7 @@ def bench_scale(name, arch, repeats, ref_repeats, seed):
         "forward_speedup_vs_torch": ref["forward_s"] / t["forward_s"],
         "forward_backward_speedup_vs_torch": ref["forward_backward_s"] / t["forward_backward_s"],
         "taichi_forward_over_bandwidth_floor": t["forward_s"] / floor,
+        "taichi_forward_over_fresh_write_plus_gemm_floor": t["forward_s"] / (fresh + row["pair_gemm_floor_s"]),
         "taichi_forward_peak_over_output": t["forward_peak_over_output"],
         "taichi_forward_backward_peak_over_output": t["forward_backward_peak_over_output"],
     }
@@ -212,6 +260,10 @@ def print_table(results):
               f"at {row['copy_bandwidth_Bps'] / 1e9:.1f} GB/s), peak/output fwd "
               f"{q['taichi_forward_peak_over_output']:.2f} f+b {q['taichi_forward_backward_peak_over_output']:.2f} "
               f"(target <= 1.5)")
+        print(f"{name:6s} bounds : a fresh output written once {row['fresh_output_write_s']:.3f} s (page faults "
+              f"included), one FMA per (pair, channel) at the GEMM rate {row['gemm_flops'] / 1e9:.0f} GFLOP/s "
+              f"{row['pair_gemm_floor_s']:.3f} s; fwd / their sum "
+              f"{q['taichi_forward_over_fresh_write_plus_gemm_floor']:.1f}x")
 
 
 def main(argv=None):
@@ -227,7 +279,8 @@ def main(argv=None):
     names = ["small", "paper"] if args.scale == "both" else [args.scale]
     results = {n: bench_scale(n, arch, args.repeats, args.ref_repeats, args.seed) for n in names}
     print_table(results)
-    meta = {"arch": arch, "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"), "torch": torch.__version__, "threads": torch.get_num_threads(),
+    meta = {"arch": arch, "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+            "thp_mem_alloc_enable": os.environ.get("THP_MEM_ALLOC_ENABLE"), "torch": torch.__version__, "threads": torch.get_num_threads(),
             "cpu_count": os.cpu_count(), "platform": platform.platform(),
             "loadavg_at_end": os.getloadavg(), "argv": sys.argv[1:] if argv is None else list(argv)}
     if args.out:

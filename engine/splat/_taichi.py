@@ -2,26 +2,25 @@
 
 Design (why it is shaped like this):
 
-- The grid is cut into compact 3D blocks of ``BLOCK_SHAPE`` voxels (4 x 4 x 16,
-  clipped to the grid), numbered block-major. Reach cubes are ~15 x 15 x 11
-  voxels at paper scale, so a compact block is covered densely: ~58% of a
-  block's (voxel, Gaussian) slots are real pairs, against ~28% for the earlier
-  512-voxel one-voxel-thick slabs (measured on the paper scene). Each Gaussian
-  is entered into the bin of every block its cube meets (exactly those: box
-  against box), by torch work on (K,)- and (entries,)-sized tensors.
+- The grid is cut into blocks of ``1 x by x Z`` voxels: one x, ``by`` consecutive y
+  (a divisor of Y, so no block is partial) and the whole column in z. Such a block
+  is one contiguous run of rows of the (X, Y, Z, C) output, and so is any run of
+  consecutive blocks: each wave's GEMM writes its result straight into the output
+  (no staging buffer and no scatter, forward or backward), and block-major voxel
+  slots are flat voxel indices. With ``by * Z`` about ``BLOCK_VOXELS`` = 128, the
+  ~15 x 15 x 11 reach cubes of the paper scene fill a block's (voxel, Gaussian)
+  slots densely. Each Gaussian is entered into the bin of every block its cube
+  meets (exactly those: box against box), by torch work on (K,)- and
+  (entries,)-sized tensors.
 - Per block, the splat is a small dense product: with A[v, t] the weight of the
   block's t-th Gaussian at voxel v (0 outside its cube),
-  ``features[block] = A @ f[bin]``. Taichi computes A (the irregular part: cube
-  tests, Mahalanobis distances, per-voxel products and sums, and the
-  normalisation alpha / S folded into A); the product runs as one batched GEMM
-  per wave of blocks into a wave-sized staging buffer, whose rows are copied
-  once into the (X, Y, Z, C) output (a block's rows are not contiguous there).
-  Measured here: Taichi's own channel loops stay scalar (about 3 GFMA/s on
-  this CPU) and ``+=`` on global memory compiles to an atomic CAS, while the
-  GEMM runs at tens of GFMA/s.
-- Per-voxel side values (occupancy, products, sums) live in block-major order
-  inside the autograd function; padding voxels of partial blocks get no pairs,
-  hence A = 0 rows, and are never copied out.
+  ``features[block] = A @ f[bin]``. Taichi computes the irregular part (cube
+  tests and Mahalanobis distances, as log e); torch's vectorised passes take the
+  exp, the per-voxel products and sums and the normalisation alpha / S folded
+  into A; the product runs as one batched GEMM per wave of consecutive blocks.
+  Measured here: Taichi's loops stay scalar (its channel loops about 3 GFMA/s, its
+  exp ~10x slower than torch's) and ``+=`` on global memory compiles to an atomic
+  CAS, while the GEMM runs at hundreds of GFLOP/s.
 - Backward (Taichi autodiff is wrong for this loop shape, see TAICHI_NOTES.md;
   derived by hand): dA = G[block] @ f[bin]^T and df[bin] = A^T @ G[block] are
   two more GEMMs; Taichi turns dA into per-pair gradients (one thread per
@@ -50,17 +49,24 @@ from ._prepare import precision_and_weight, reach_cubes, sym6
 
 # Values of sum_i p_i at or below this give zero features (issue 2's rule).
 S_MIN = 1e-9
-# Voxels per block along x, y, z (clipped to the grid): compact, and a whole Occ3D column
-# deep, so the ~15 x 15 x 11 reach cubes of the paper scene fill blocks densely (see above).
-BLOCK_SHAPE = (4, 4, 16)
-# Elements of the per-wave coefficient buffer (4 MB of float32), and of its staging buffer:
-# waves that stay in cache measured faster than the earlier 16 MB ones.
-WAVE_ELEMENTS = 1 << 20
+# The fill writes log e_i clamped to [LOG_E_MIN, 0]: e stays a normal float (denormals
+# measured several times slower in the passes that follow; they differ from the exact
+# value by less than 2e-38) and rounding never lifts e above 1.
+LOG_E_MIN = {torch.float32: -87.0, torch.float64: -708.0}
+# Target voxels per block (by * Z): 128-row GEMMs keep MKL efficient while the blocks stay
+# small next to the reach cubes (paper scene: 57% of an entry's slots are pairs; 64 and
+# 256 measured no faster: more entries to bin and gather, or more padding).
+BLOCK_VOXELS = 128
+# Elements of the per-wave coefficient buffer (8 MB of float32): measured ~10% faster than
+# 4 MB waves and 1.6x faster than 1 MB ones (fewer launches; the passes stream anyway).
+WAVE_ELEMENTS = 1 << 21
 
 
 def block_shape(grid_shape):
-    """``BLOCK_SHAPE`` clipped to the grid: a small grid is not padded past its own size."""
-    return tuple(min(b, int(s)) for b, s in zip(BLOCK_SHAPE, grid_shape))
+    """(1, by, Z): by the largest divisor of Y with by * Z <= BLOCK_VOXELS (at least 1)."""
+    y_n, z_n = int(grid_shape[1]), int(grid_shape[2])
+    by = max([d for d in range(1, y_n + 1) if y_n % d == 0 and d * z_n <= BLOCK_VOXELS] or [1])
+    return (1, by, z_n)
 
 
 def block_counts(grid_shape, block):
@@ -102,35 +108,13 @@ def bin_gaussians(lo: torch.Tensor, hi: torch.Tensor, grid_shape, block):
     return entry, start
 
 
-def block_voxel_index(grid_shape, block, device):
-    """Flat voxel index of each block-major slot, and its inverse.
-
-    Returns:
-        rows: (NB * BV,) int64 flat index x * Y * Z + y * Z + z of slot
-            b * BV + (lx * by + ly) * bz + lz, or -1 for padding past the grid.
-        inv: (X * Y * Z,) int64 slot of each flat voxel.
-    """
-    x_n, y_n, z_n = (int(s) for s in grid_shape)
-    bx, by, bz = block
-    nbx, nby, nbz = block_counts(grid_shape, block)
-    xs = torch.arange(nbx * bx, device=device)[:, None, None]
-    ys = torch.arange(nby * by, device=device)[None, :, None]
-    zs = torch.arange(nbz * bz, device=device)[None, None, :]
-    flat = (xs * y_n + ys) * z_n + zs
-    flat = torch.where((xs < x_n) & (ys < y_n) & (zs < z_n), flat, torch.full_like(flat, -1))
-    rows = flat.view(nbx, bx, nby, by, nbz, bz).permute(0, 2, 4, 1, 3, 5).reshape(-1)
-    valid = rows >= 0
-    inv = torch.empty(x_n * y_n * z_n, dtype=torch.int64, device=device)
-    inv[rows[valid]] = torch.nonzero(valid).squeeze(1)
-    return rows, inv
-
-
 @functools.cache
 def _kernels(real_name: str, mode: str):
     """Compile-once kernels for one dtype and mode (config baked in with ti.static).
 
     ``dims`` is (X, Y, Z, bx, by, bz, nbx, nby, nbz); per-voxel side arrays are
-    indexed by block-major slot b * BV + lv, lv = (lx * by + ly) * bz + lz.
+    indexed by block-major slot b * BV + lv, lv = (lx * by + ly) * bz + lz, which for
+    the blocks of :func:`block_shape` is the flat voxel index.
     """
     real = {"f32": ti.f32, "f64": ti.f64}[real_name]
     prob = mode == "probabilistic"
@@ -164,7 +148,9 @@ def _kernels(real_name: str, mode: str):
     @ti.kernel
     def fill_e(means: r2, prec: r2, lo: i2, hi: i2, entry: i1, start: l1, g: r1, dims: l1, blocks: l1,
                e_buf: r3):
-        """e_i(x) at every (voxel, entry) pair of the wave's blocks; e_buf comes in zeroed.
+        """log e_i(x), clamped to [g[5], 0], at every (voxel, entry) pair of the wave's blocks;
+        e_buf comes in at -inf (e = 0 off the pairs) and the caller exponentiates it in torch
+        (vectorised: Taichi's exp stays scalar here).
 
         One thread per entry (a per-voxel loop testing every entry's cube was measured
         3x slower: indirect loads and branches per slot).
@@ -192,7 +178,7 @@ def _kernels(real_name: str, mode: str):
                         for z in range(za, zb + 1):
                             d2 = g[2] + (ti.cast(z, real) + half) * vs - m2
                             q = c0 + d2 * (c1 + q22 * d2)
-                            e_buf[bw, row + z, t] = ti.exp(-0.5 * q)
+                            e_buf[bw, row + z, t] = ti.min(ti.max(-0.5 * q, g[5]), 0.0)
 
     @ti.kernel
     def voxel_pass(wt: r2, start: l1, g: r1, blocks: l1, e_buf: r3, a: r3,
@@ -200,7 +186,7 @@ def _kernels(real_name: str, mode: str):
         """Per voxel: products and sums over its row of e, and the row of A = (alpha / S) p or p.
 
         ``a`` may be ``e_buf`` itself: each entry is read before it is overwritten.
-        Padding voxels have e = 0 throughout, hence alpha = S = 0 and a zero row.
+        Voxels no Gaussian reaches have e = 0 throughout, hence alpha = S = 0 and a zero row.
         """
         for bw, lv in ti.ndrange(a.shape[0], a.shape[1]):
             b = blocks[bw]
@@ -342,32 +328,30 @@ def _kernels(real_name: str, mode: str):
 
 
 def _wave_budget(nvox: int, channels: int) -> int:
-    """Elements of one wave's buffers: at most WAVE_ELEMENTS, and small next to the output."""
+    """Elements of one wave's coefficient buffer: at most WAVE_ELEMENTS, and small next to the output."""
     return max(1 << 18, min(WAVE_ELEMENTS, nvox * channels // 16))
 
 
-def _waves(start: torch.Tensor, bv: int, budget: int = WAVE_ELEMENTS, channels: int = 1):
-    """Groups of blocks whose coefficient (BV x width) and staging (BV x C) buffers each fit
-    ``budget`` elements.
+def _waves(start: torch.Tensor, bv: int, budget: int = WAVE_ELEMENTS):
+    """Runs of consecutive blocks whose coefficient buffer (blocks x BV x width) fits ``budget``.
 
-    Blocks are taken in order of entry count, so that each wave pads its blocks only
-    to a similar width (paper scene: 0.6% padding entries, against 22% for waves of
-    consecutive blocks); the rows are scattered to the output by index anyway.
+    Consecutive, so that a wave's voxels are one contiguous range of output rows; the
+    width is the largest entry count of the run (neighbouring blocks share most of
+    their Gaussians, so padding stays small).
 
     Returns:
-        [(blocks (n,) int64 block numbers, width)], covering every block once.
+        [(b0, b1, width)]: blocks b0 <= b < b1, covering every block once, in order.
     """
-    counts = (start[1:] - start[:-1]).clamp(min=1)
-    order = torch.sort(counts, stable=True).indices
-    sorted_counts = counts[order].tolist()
-    waves, w0 = [], 0
-    for j, c in enumerate(sorted_counts):
-        # Counts ascend, so the widest of a wave is its last block.
-        if j > w0 and (j - w0 + 1) * bv * max(c, channels) > budget:
-            waves.append((order[w0:j], sorted_counts[j - 1]))
-            w0 = j
-    if sorted_counts:
-        waves.append((order[w0:], sorted_counts[-1]))
+    counts = (start[1:] - start[:-1]).clamp(min=1).tolist()
+    waves, b0, width = [], 0, 0
+    for b, c in enumerate(counts):
+        w = max(width, c)
+        if b > b0 and (b - b0 + 1) * bv * w > budget:
+            waves.append((b0, b, width))
+            b0, w = b, c
+        width = w
+    if counts:
+        waves.append((b0, len(counts), width))
     return waves
 
 
@@ -379,94 +363,94 @@ def _padded_entries(entry, start, blocks, width, pad):
     return torch.where(valid, ent, torch.full_like(ent, pad))
 
 
-def _scatter_rows(out, rows, stage, padded: bool):
-    """out[rows[j]] = stage[j] for the (n, C) staging rows of one wave; rows -1 are padding."""
-    if padded:
-        keep = rows >= 0
-        rows, stage = rows[keep], stage[keep]
-    out.index_copy_(0, rows, stage)
+def _normalise(e, wt, occ, mode: str):
+    """In place, e (n, BV, W) -> A, and occupancy (n, BV) written: vectorised torch passes.
 
-
-def _gather_rows(src, rows, padded: bool):
-    """(n, C) rows src[rows[j]] of one wave, zero where rows[j] is padding (-1)."""
-    got = torch.index_select(src, 0, rows.clamp(min=0))
-    if padded:
-        got.masked_fill_((rows < 0)[:, None], 0.0)
-    return got
+    probabilistic: alpha = 1 - prod(1 - e) (e <= 1 by the fill's clamp, and e = 1 gives
+    alpha = 1 exactly; a product measured faster than -expm1(sum log1p(-e))), S = sum w e,
+    A = (alpha / S) w e, and A = 0 where S <= S_MIN; sum: occupancy S, A = w e.
+    Measured faster than the Taichi voxel pass, whose loops stay scalar; the backward
+    still runs that pass, which also keeps the zero-factor counts it needs.
+    """
+    s = torch.bmm(e, wt[:, :, None]).squeeze(2)
+    if mode == "probabilistic":
+        alpha = torch.rsub(e, 1.0).prod(-1).neg_().add_(1.0)
+        k = torch.where(s > S_MIN, alpha / s.clamp_min(S_MIN), torch.zeros_like(s))
+        occ.copy_(alpha)
+        e.mul_(wt[:, None, :]).mul_(k[:, :, None])
+    else:
+        occ.copy_(s)
+        e.mul_(wt[:, None, :])
 
 
 class _SplatFunction(torch.autograd.Function):
     """(means, prec6, weight, feats) -> (features (V, C), occupancy (V,)) in flat voxel order."""
 
     @staticmethod
-    def forward(ctx, means, prec6, weight, feats, lo, hi, entry, start, g, dims, rows, inv, mode):
-        fill_e, voxel_pass, _, _ = _kernels("f64" if means.dtype == torch.float64 else "f32", mode)
-        bv, nslot, c = int(dims[3] * dims[4] * dims[5]), len(rows), feats.shape[1]
-        padded = nslot != len(inv)
-        rows_b = rows.view(-1, bv)
+    def forward(ctx, means, prec6, weight, feats, lo, hi, entry, start, g, dims, mode):
+        fill_e, _, _, _ = _kernels("f64" if means.dtype == torch.float64 else "f32", mode)
+        bv, c = int(dims[3] * dims[4] * dims[5]), feats.shape[1]
+        nvox = int(dims[0] * dims[1] * dims[2])
         opts = dict(dtype=feats.dtype, device=feats.device)
-        out = torch.empty(len(inv), c, **opts)
-        occ = torch.zeros(nslot, **opts)
-        tnz, ssum = torch.empty(nslot, **opts), torch.empty(nslot, **opts)
-        nzero = torch.empty(nslot, dtype=torch.int32, device=feats.device)
+        out = torch.empty(nvox, c, **opts)
+        occ, tnz, ssum = torch.empty(nvox, **opts), torch.empty(nvox, **opts), torch.empty(nvox, **opts)
+        nzero = torch.empty(nvox, dtype=torch.int32, device=feats.device)
         # Detached: Taichi keys compiled kernels on requires_grad too.
         means_d, prec_d, weight_d = means.detach(), prec6.detach(), weight.detach()
         fpad = torch.cat([feats.detach(), feats.new_zeros(1, c)])
-        budget = _wave_budget(len(inv), c)
         wpad = torch.cat([weight_d, weight_d.new_zeros(1)])
-        for blocks, width in _waves(start, bv, budget, c):
-            nb = len(blocks)
+        for b0, b1, width in _waves(start, bv, _wave_budget(nvox, c)):
+            nb = b1 - b0
+            blocks = torch.arange(b0, b1, device=feats.device)
             # (blocks, voxels, entries): each voxel's row is contiguous for the voxel passes.
-            a = torch.zeros(nb, bv, width, **opts)
+            a = torch.full((nb, bv, width), LOG_E_MIN[feats.dtype], **opts)
             ids = _padded_entries(entry, start, blocks, width, len(feats))
             fill_e(means_d, prec_d, lo, hi, entry, start, g, dims, blocks, a)
-            voxel_pass(wpad[ids], start, g, blocks, a, a, occ, tnz, nzero, ssum)
+            a.exp_()
+            _normalise(a, wpad[ids], occ[b0 * bv:b1 * bv].view(nb, bv), mode)
             fb = torch.index_select(fpad, 0, ids.reshape(-1)).view(nb, width, c)
-            stage = torch.bmm(a, fb).view(-1, c)
-            _scatter_rows(out, rows_b[blocks].reshape(-1), stage, padded)
+            torch.bmm(a, fb, out=out[b0 * bv:b1 * bv].view(nb, bv, c))
         ctx.mode = mode
-        ctx.save_for_backward(means, prec6, weight, feats, lo, hi, entry, start, g, dims, rows, inv)
-        return out, occ[inv]
+        ctx.save_for_backward(means, prec6, weight, feats, lo, hi, entry, start, g, dims)
+        return out, occ
 
     @staticmethod
     def backward(ctx, gout, gocc):
-        means, prec6, weight, feats, lo, hi, entry, start, g, dims, rows, inv = ctx.saved_tensors
+        means, prec6, weight, feats, lo, hi, entry, start, g, dims = ctx.saved_tensors
         fill_e, voxel_pass, pair_grads, entry_grads = _kernels(
             "f64" if means.dtype == torch.float64 else "f32", ctx.mode)
-        bv, nslot = int(dims[3] * dims[4] * dims[5]), len(rows)
-        padded = nslot != len(inv)
-        rows_b = rows.view(-1, bv)
+        bv = int(dims[3] * dims[4] * dims[5])
+        nvox = int(dims[0] * dims[1] * dims[2])
         k, c = feats.shape
         opts = dict(dtype=feats.dtype, device=feats.device)
-        gout = torch.zeros(len(inv), c, **opts) if gout is None else gout.contiguous()
-        gocc_b = torch.zeros(nslot, **opts)
-        if gocc is not None:
-            gocc_b[inv] = gocc
-        occ, tnz, ssum = (torch.empty(nslot, **opts) for _ in range(3))
-        nzero = torch.empty(nslot, dtype=torch.int32, device=feats.device)
+        gout = torch.zeros(nvox, c, **opts) if gout is None else gout.contiguous()
+        gocc = torch.zeros(nvox, **opts) if gocc is None else gocc.contiguous()
+        occ, tnz, ssum = (torch.empty(nvox, **opts) for _ in range(3))
+        nzero = torch.empty(nvox, dtype=torch.int32, device=feats.device)
         means_d, prec_d, weight_d = means.detach(), prec6.detach(), weight.detach()
         fpad = torch.cat([feats.detach(), feats.new_zeros(1, c)])
         gfeat = torch.zeros(k + 1, c, **opts)
         gpar = torch.empty(len(entry), 10, **opts)
-        budget = _wave_budget(len(inv), c)
         wpad = torch.cat([weight_d, weight_d.new_zeros(1)])
-        for blocks, width in _waves(start, bv, budget, c):
-            nb = len(blocks)
-            e_buf = torch.zeros(nb, bv, width, **opts)
+        for b0, b1, width in _waves(start, bv, _wave_budget(nvox, c)):
+            nb = b1 - b0
+            blocks = torch.arange(b0, b1, device=feats.device)
+            e_buf = torch.full((nb, bv, width), LOG_E_MIN[feats.dtype], **opts)
             a = torch.empty_like(e_buf)
             ids = _padded_entries(entry, start, blocks, width, k)
             wt = wpad[ids]
             fill_e(means_d, prec_d, lo, hi, entry, start, g, dims, blocks, e_buf)
+            e_buf.exp_()
             voxel_pass(wt, start, g, blocks, e_buf, a, occ, tnz, nzero, ssum)
-            gblk = _gather_rows(gout, rows_b[blocks].reshape(-1), padded).view(nb, bv, c)
+            gblk = gout[b0 * bv:b1 * bv].view(nb, bv, c)
             gfeat.index_add_(0, ids.reshape(-1), torch.bmm(a.transpose(1, 2), gblk).reshape(-1, c))
             fb = torch.index_select(fpad, 0, ids.reshape(-1)).view(nb, width, c)
             da = torch.bmm(gblk, fb.transpose(1, 2))
             extra = a  # A is spent: its buffer holds the alpha part of dL/de
-            pair_grads(wt, start, g, blocks, e_buf, da, extra, occ, gocc_b, tnz, nzero, ssum)
+            pair_grads(wt, start, g, blocks, e_buf, da, extra, occ, gocc, tnz, nzero, ssum)
             entry_grads(means_d, prec_d, weight_d, lo, hi, entry, start, g, dims, blocks, e_buf, da, extra, gpar)
         gp = torch.zeros(k, 10, **opts).index_add_(0, entry.long(), gpar)
-        return (gp[:, 0:3], gp[:, 3:9], gp[:, 9], gfeat[:k]) + (None,) * 9
+        return (gp[:, 0:3], gp[:, 3:9], gp[:, 9], gfeat[:k]) + (None,) * 7
 
 
 def splat_taichi(field, grid, mode: str, scale_multiplier: float, min_radius: int):
@@ -483,12 +467,11 @@ def splat_taichi(field, grid, mode: str, scale_multiplier: float, min_radius: in
     lo, hi = reach_cubes(means, scales, grid, scale_multiplier, min_radius)
     block = block_shape(grid.shape)
     entry, start = bin_gaussians(lo, hi, grid.shape, block)
-    rows, inv = block_voxel_index(grid.shape, block, dev)
-    # origin x y z, voxel size, and the 1e-9 threshold passed in the field's dtype.
-    g = torch.tensor([*grid.origin, grid.voxel_size, S_MIN], dtype=dtype, device=dev)
+    # origin x y z, voxel size, the 1e-9 threshold and the floor of log e, in the field's dtype.
+    g = torch.tensor([*grid.origin, grid.voxel_size, S_MIN, LOG_E_MIN[dtype]], dtype=dtype, device=dev)
     dims = torch.tensor([*grid.shape, *block, *block_counts(grid.shape, block)], dtype=torch.int64, device=dev)
     out, occ = _SplatFunction.apply(
         means.contiguous(), sym6(prec).contiguous(), weight.contiguous(), field.features[keep].contiguous(),
-        lo.to(torch.int32).contiguous(), hi.to(torch.int32).contiguous(), entry, start, g, dims, rows, inv, mode)
+        lo.to(torch.int32).contiguous(), hi.to(torch.int32).contiguous(), entry, start, g, dims, mode)
     x, y, z = grid.shape
     return out.view(x, y, z, c), occ.view(x, y, z)

@@ -90,10 +90,11 @@ def test_gradients_match_torch_reference(mode, gen):
         torch.testing.assert_close(a, b, rtol=1e-8, atol=1e-10, msg=name)
 
 
-@pytest.mark.parametrize("shape", [(8, 8, 5), (5, 4, 20)], ids=["blocks-tile-grid", "z-deeper-than-block"])
+@pytest.mark.parametrize("shape", [(8, 8, 5), (5, 4, 20), (3, 7, 4), (2, 3, 70)],
+                         ids=["several-y-per-block", "one-y-per-block", "prime-y", "z-past-block-voxels"])
 def test_block_layouts_match_torch_reference(shape, gen):
-    """Grids the 4 x 4 x 16 blocks tile exactly (no padding), and grids needing several
-    blocks along z with partial ones: values and gradients as the reference."""
+    """Blocks of several y rows, of one (Y prime, or Z near BLOCK_VOXELS) and columns deeper
+    than BLOCK_VOXELS: values and gradients as the reference."""
     grid = VoxelGrid((-1.0, -2.0, 0.5), 0.5, shape)
     params = [t.requires_grad_() for t in random_field(gen, k=10, c=3, grid=grid)]
     wf = torch.randn(*shape, 3, generator=gen, dtype=torch.float64)
@@ -239,20 +240,16 @@ def test_cuda_gradients_match_reference(mode, gen):
 
 
 def test_bins_hold_each_touched_block_once(gen):
-    """Every (block, Gaussian) whose cube meets the 3D block appears exactly once, in Gaussian order;
-    the block-major slot index maps back and forth to flat voxels, -1 on padding."""
+    """Every (block, Gaussian) whose cube meets the 3D block appears exactly once, in Gaussian order."""
     from engine.splat._prepare import reach_cubes
-    from engine.splat._taichi import bin_gaussians, block_counts, block_voxel_index
+    from engine.splat._taichi import bin_gaussians, block_counts
 
     means, scales, *_ = random_field(gen, k=30)
     lo, hi = reach_cubes(means, scales, GRID, 3.0, 1)
     block = (2, 4, 3)  # partial blocks on every axis of the 7 x 6 x 5 grid
     entry, start = bin_gaussians(lo, hi, GRID.shape, block)
-    rows, inv = block_voxel_index(GRID.shape, block, "cpu")
     nbx, nby, nbz = block_counts(GRID.shape, block)
     assert len(start) - 1 == nbx * nby * nbz == 4 * 2 * 2
-    ii = torch.stack(torch.meshgrid(*[torch.arange(n) for n in GRID.shape], indexing="ij"), -1).reshape(-1, 3)
-    bv = block[0] * block[1] * block[2]
     want = []
     for b in range(len(start) - 1):
         bi, bj, bk = b // (nby * nbz), (b // nbz) % nby, b % nbz
@@ -260,11 +257,32 @@ def test_bins_hold_each_touched_block_once(gen):
         b_hi = b_lo + torch.tensor(block) - 1
         meets = ((lo <= b_hi) & (hi >= b_lo)).all(1)
         want.append(torch.nonzero(meets).squeeze(1).tolist())
-        # The block's valid slots hold exactly its voxels, in (lx, ly, lz) order.
-        r = rows[b * bv:(b + 1) * bv]
-        vox = ii[r[r >= 0]]
-        assert ((vox >= b_lo) & (vox <= b_hi)).all()
-        assert len(vox) == int((torch.minimum(b_hi + 1, torch.tensor(GRID.shape)) - b_lo).prod())
     got = [entry[start[b]:start[b + 1]].tolist() for b in range(len(start) - 1)]
     assert got == want
-    assert torch.equal(rows[inv], torch.arange(GRID.num_voxels))
+
+
+@pytest.mark.parametrize("shape", [(7, 6, 5), (3, 200, 16), (2, 7, 16), (2, 3, 100), (4, 100, 8)])
+def test_blocks_are_contiguous_output_rows(shape):
+    """Blocks are (1, by, Z), by the largest divisor of Y with by * Z <= BLOCK_VOXELS (else 1):
+    block-major slots are then the flat voxel order, with no partial block."""
+    from engine.splat._taichi import BLOCK_VOXELS, block_counts, block_shape
+
+    bx, by, bz = block_shape(shape)
+    assert (bx, bz) == (1, shape[2]) and shape[1] % by == 0
+    assert by == 1 or by * bz <= BLOCK_VOXELS
+    assert not any(shape[1] % d == 0 and d * bz <= BLOCK_VOXELS for d in range(by + 1, shape[1] + 1))
+    nbx, nby, nbz = block_counts(shape, (bx, by, bz))
+    assert nbx * nby * nbz * bx * by * bz == shape[0] * shape[1] * shape[2]
+
+
+def test_waves_cover_consecutive_blocks_within_budget():
+    from engine.splat._taichi import _waves
+
+    counts = torch.tensor([3, 0, 7, 7, 2, 9, 1, 1, 4])
+    start = torch.cat([torch.zeros(1, dtype=torch.long), torch.cumsum(counts, 0)])
+    waves = _waves(start, bv=4, budget=80)
+    assert waves[0][0] == 0 and waves[-1][1] == len(counts)
+    for (b0, b1, w), nxt in zip(waves, waves[1:] + [(len(counts),)]):
+        assert b1 == nxt[0] and b1 > b0  # consecutive, none empty
+        assert w == max(1, int(counts[b0:b1].max()))
+        assert (b1 - b0) * 4 * w <= 80 or b1 - b0 == 1
