@@ -145,40 +145,54 @@ def _kernels(real_name: str, mode: str):
         zb = ti.min(hi[i, 2], z0 + ti.cast(dims[5], ti.i32) - 1)
         return x0, y0, z0, xa, xb, ya, yb, za, zb
 
-    @ti.kernel
-    def fill_e(means: r2, prec: r2, lo: i2, hi: i2, entry: i1, start: l1, g: r1, dims: l1, blocks: l1,
-               e_buf: r3):
-        """log e_i(x), clamped to [g[5], 0], at every (voxel, entry) pair of the wave's blocks;
-        e_buf comes in at -inf (e = 0 off the pairs) and the caller exponentiates it in torch
-        (vectorised: Taichi's exp stays scalar here).
+    def make_fill(entry_major: bool):
+        """The fill kernel for buffers (blocks, voxels, entries), or (blocks, entries, voxels)
+        when ``entry_major`` (each entry's z-runs contiguous: the forward's layout)."""
+        t_axis = 1 if entry_major else 2
 
-        One thread per entry (a per-voxel loop testing every entry's cube was measured
-        3x slower: indirect loads and branches per slot).
-        """
-        for bw, t in ti.ndrange(e_buf.shape[0], e_buf.shape[2]):
-            b = blocks[bw]
-            s0 = start[b]
-            if t < start[b + 1] - s0:
-                i = entry[s0 + t]
-                # Per-entry constants in registers: the compiler cannot hoist ndarray loads
-                # past the stores into e_buf. Along z, q is a quadratic in d2.
-                half = ti.cast(0.5, real)
-                vs = g[3]
-                m0, m1, m2 = means[i, 0], means[i, 1], means[i, 2]
-                q00, q11, q22, q01, q02, q12 = prec[i, 0], prec[i, 1], prec[i, 2], prec[i, 3], prec[i, 4], prec[i, 5]
-                by, bz = ti.cast(dims[4], ti.i32), ti.cast(dims[5], ti.i32)
-                x0, y0, z0, xa, xb, ya, yb, za, zb = _box(b, dims, lo, hi, i)
-                for x in range(xa, xb + 1):
-                    d0 = g[0] + (ti.cast(x, real) + half) * vs - m0
-                    for y in range(ya, yb + 1):
-                        d1 = g[1] + (ti.cast(y, real) + half) * vs - m1
-                        c0 = q00 * d0 * d0 + q11 * d1 * d1 + 2.0 * q01 * d0 * d1
-                        c1 = 2.0 * (q02 * d0 + q12 * d1)
-                        row = ((x - x0) * by + (y - y0)) * bz - z0
-                        for z in range(za, zb + 1):
-                            d2 = g[2] + (ti.cast(z, real) + half) * vs - m2
-                            q = c0 + d2 * (c1 + q22 * d2)
-                            e_buf[bw, row + z, t] = ti.min(ti.max(-0.5 * q, g[5]), 0.0)
+        @ti.kernel
+        def fill_e(means: r2, prec: r2, lo: i2, hi: i2, entry: i1, start: l1, g: r1, dims: l1, blocks: l1,
+                   e_buf: r3):
+            """log e_i(x), clamped to [g[5], 0], at every (voxel, entry) pair of the wave's blocks.
+
+            e_buf comes in at g[5] (e ~ 1e-38 off the pairs: zero to any tolerance) and the
+            caller exponentiates it in torch (vectorised: Taichi's exp stays scalar here).
+
+            One thread per entry (a per-voxel loop testing every entry's cube was measured
+            3x slower: indirect loads and branches per slot).
+            """
+            for bw, t in ti.ndrange(e_buf.shape[0], e_buf.shape[t_axis]):
+                b = blocks[bw]
+                s0 = start[b]
+                if t < start[b + 1] - s0:
+                    i = entry[s0 + t]
+                    # Per-entry constants in registers: the compiler cannot hoist ndarray loads
+                    # past the stores into e_buf. Along z, q is a quadratic in d2.
+                    half = ti.cast(0.5, real)
+                    vs = g[3]
+                    m0, m1, m2 = means[i, 0], means[i, 1], means[i, 2]
+                    q00, q11, q22, q01, q02, q12 = prec[i, 0], prec[i, 1], prec[i, 2], prec[i, 3], prec[i, 4], prec[i, 5]
+                    by, bz = ti.cast(dims[4], ti.i32), ti.cast(dims[5], ti.i32)
+                    x0, y0, z0, xa, xb, ya, yb, za, zb = _box(b, dims, lo, hi, i)
+                    for x in range(xa, xb + 1):
+                        d0 = g[0] + (ti.cast(x, real) + half) * vs - m0
+                        for y in range(ya, yb + 1):
+                            d1 = g[1] + (ti.cast(y, real) + half) * vs - m1
+                            c0 = q00 * d0 * d0 + q11 * d1 * d1 + 2.0 * q01 * d0 * d1
+                            c1 = 2.0 * (q02 * d0 + q12 * d1)
+                            row = ((x - x0) * by + (y - y0)) * bz - z0
+                            for z in range(za, zb + 1):
+                                d2 = g[2] + (ti.cast(z, real) + half) * vs - m2
+                                q = c0 + d2 * (c1 + q22 * d2)
+                                v = ti.min(ti.max(-0.5 * q, g[5]), 0.0)
+                                if ti.static(entry_major):
+                                    e_buf[bw, t, row + z] = v
+                                else:
+                                    e_buf[bw, row + z, t] = v
+
+        return fill_e
+
+    fill_e, fill_e_entry_major = make_fill(False), make_fill(True)
 
     @ti.kernel
     def voxel_pass(wt: r2, start: l1, g: r1, blocks: l1, e_buf: r3, a: r3,
@@ -324,7 +338,7 @@ def _kernels(real_name: str, mode: str):
                 gpar[j, 8] = p5
                 gpar[j, 9] = aw
 
-    return fill_e, voxel_pass, pair_grads, entry_grads
+    return fill_e, fill_e_entry_major, voxel_pass, pair_grads, entry_grads
 
 
 def _wave_budget(nvox: int, channels: int) -> int:
@@ -364,7 +378,7 @@ def _padded_entries(entry, start, blocks, width, pad):
 
 
 def _normalise(e, wt, occ, mode: str):
-    """In place, e (n, BV, W) -> A, and occupancy (n, BV) written: vectorised torch passes.
+    """In place, e (n, W, BV) (entry-major) -> A^T, and occupancy (n, BV) written: vectorised torch passes.
 
     probabilistic: alpha = 1 - prod(1 - e) (e <= 1 by the fill's clamp, and e = 1 gives
     alpha = 1 exactly; a product measured faster than -expm1(sum log1p(-e))), S = sum w e,
@@ -372,15 +386,15 @@ def _normalise(e, wt, occ, mode: str):
     Measured faster than the Taichi voxel pass, whose loops stay scalar; the backward
     still runs that pass, which also keeps the zero-factor counts it needs.
     """
-    s = torch.bmm(e, wt[:, :, None]).squeeze(2)
+    s = torch.bmm(wt[:, None, :], e).squeeze(1)
     if mode == "probabilistic":
-        alpha = torch.rsub(e, 1.0).prod(-1).neg_().add_(1.0)
+        alpha = torch.rsub(e, 1.0).prod(1).neg_().add_(1.0)
         k = torch.where(s > S_MIN, alpha / s.clamp_min(S_MIN), torch.zeros_like(s))
         occ.copy_(alpha)
-        e.mul_(wt[:, None, :]).mul_(k[:, :, None])
+        e.mul_(wt[:, :, None]).mul_(k[:, None, :])
     else:
         occ.copy_(s)
-        e.mul_(wt[:, None, :])
+        e.mul_(wt[:, :, None])
 
 
 class _SplatFunction(torch.autograd.Function):
@@ -388,7 +402,7 @@ class _SplatFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, means, prec6, weight, feats, lo, hi, entry, start, g, dims, mode):
-        fill_e, _, _, _ = _kernels("f64" if means.dtype == torch.float64 else "f32", mode)
+        _, fill_t, _, _, _ = _kernels("f64" if means.dtype == torch.float64 else "f32", mode)
         bv, c = int(dims[3] * dims[4] * dims[5]), feats.shape[1]
         nvox = int(dims[0] * dims[1] * dims[2])
         opts = dict(dtype=feats.dtype, device=feats.device)
@@ -402,14 +416,14 @@ class _SplatFunction(torch.autograd.Function):
         for b0, b1, width in _waves(start, bv, _wave_budget(nvox, c)):
             nb = b1 - b0
             blocks = torch.arange(b0, b1, device=feats.device)
-            # (blocks, voxels, entries): each voxel's row is contiguous for the voxel passes.
-            a = torch.full((nb, bv, width), LOG_E_MIN[feats.dtype], **opts)
+            # (blocks, entries, voxels): the fill's z-runs are contiguous, and the GEMM takes A^T as is.
+            a = torch.full((nb, width, bv), LOG_E_MIN[feats.dtype], **opts)
             ids = _padded_entries(entry, start, blocks, width, len(feats))
-            fill_e(means_d, prec_d, lo, hi, entry, start, g, dims, blocks, a)
+            fill_t(means_d, prec_d, lo, hi, entry, start, g, dims, blocks, a)
             a.exp_()
             _normalise(a, wpad[ids], occ[b0 * bv:b1 * bv].view(nb, bv), mode)
             fb = torch.index_select(fpad, 0, ids.reshape(-1)).view(nb, width, c)
-            torch.bmm(a, fb, out=out[b0 * bv:b1 * bv].view(nb, bv, c))
+            torch.bmm(a.transpose(1, 2), fb, out=out[b0 * bv:b1 * bv].view(nb, bv, c))
         ctx.mode = mode
         ctx.save_for_backward(means, prec6, weight, feats, lo, hi, entry, start, g, dims)
         return out, occ
@@ -417,7 +431,7 @@ class _SplatFunction(torch.autograd.Function):
     @staticmethod
     def backward(ctx, gout, gocc):
         means, prec6, weight, feats, lo, hi, entry, start, g, dims = ctx.saved_tensors
-        fill_e, voxel_pass, pair_grads, entry_grads = _kernels(
+        fill_e, _, voxel_pass, pair_grads, entry_grads = _kernels(
             "f64" if means.dtype == torch.float64 else "f32", ctx.mode)
         bv = int(dims[3] * dims[4] * dims[5])
         nvox = int(dims[0] * dims[1] * dims[2])
