@@ -28,12 +28,12 @@ model:
 train:
   batch_size: 1
   num_workers: 0              # loading a frame costs ~0.03 s CPU: no worker process
-  num_threads: 1              # one torch thread: on 2 shared cores 2-10x faster in wall time than two
+  num_threads: 2              # both cores (1.3x faster than one on a quiet box; set 1 when sharing them)
   optimizer: {lr: 2.0e-3, backbone_lr: 2.0e-3, weight_decay: 0.01}   # a from-scratch backbone: one rate
   schedule: {warmup_iters: 20, warmup_ratio: 0.01, min_lr_ratio: 0.01}
   ema: {enabled: false}
-  single: {epochs: 1, max_iters: 850, augment: {flip_prob: 0.5, max_rotation_deg: 5.0}}
-  multi: {epochs: 1, max_iters: 100, clip_len: 2}
+  single: {epochs: 1, max_iters: 1100, augment: {flip_prob: 0.5, max_rotation_deg: 5.0}}
+  multi: {epochs: 1, max_iters: 80, clip_len: 2}
   log_interval: 5
   checkpoint_interval: 100
   keep_checkpoints: 2

@@ -41,6 +41,10 @@ DEFAULTS = {
         "class_weight": 2.0, "mask_weight": 5.0, "dice_weight": 5.0, "no_object_weight": 0.1,
         "matcher": {"class": 2.0, "mask": 5.0, "dice": 5.0},
         "num_points": 12544, "occupied_point_fraction": 0.5,
+        # of the occupied points, the share drawn segment-balanced (an ablation: 0.5 on
+        # configs/cpu_tiny.yaml gave val mIoU 12.8 / IoU 42.4 against 17.9 / 67.0 at 0:
+        # over-sampled positives make every mask too wide)
+        "balanced_point_fraction": 0.0,
         "gaussian_semantic_weight": 10.0, "free_weight": 0.25,
         "depth_weight": 1.0,
         "use_camera_mask": True,  # count only voxels the dataset's mask_camera marks visible

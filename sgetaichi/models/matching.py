@@ -55,11 +55,19 @@ def build_segments(semantics: torch.Tensor, instances: torch.Tensor, labels, val
 
 
 def sample_points(semantics: torch.Tensor, labels, valid: torch.Tensor | None, n: int, generator: torch.Generator,
-                  occupied_fraction: float = 0.5) -> torch.Tensor:
+                  occupied_fraction: float = 0.5, segments: Segments | None = None,
+                  balanced_fraction: float = 0.0) -> torch.Tensor:
     """(n,) flat voxel indices for point-sampled mask losses: a share from occupied voxels, the rest uniform.
 
-    Only ``valid`` voxels are drawn (with replacement).
+    Only ``valid`` voxels are drawn (with replacement). Of the occupied share, a
+    ``balanced_fraction`` is drawn segment-balanced: a segment chosen uniformly, then a
+    voxel of it. Drawn uniformly over occupied voxels, a car of ~100 voxels next to
+    ~5000 of road gets a handful of points and its mask barely learns; balanced, every
+    segment gets about the same number. ``segments`` (from :func:`build_segments`) is
+    needed when ``balanced_fraction > 0``.
     """
+    if not 0.0 <= balanced_fraction <= 1.0:
+        raise ValueError(f"model.loss.balanced_point_fraction must be in [0, 1], got {balanced_fraction}")
     sem = semantics.reshape(-1)
     ok = torch.ones_like(sem, dtype=torch.bool) if valid is None else valid.reshape(-1)
     pool_all = torch.nonzero(ok).squeeze(1)
@@ -67,9 +75,29 @@ def sample_points(semantics: torch.Tensor, labels, valid: torch.Tensor | None, n
         pool_all = torch.arange(sem.numel(), device=sem.device)
     pool_occ = torch.nonzero(ok & (sem != labels.free)).squeeze(1)
     n_occ = int(n * occupied_fraction) if len(pool_occ) else 0
-    pick_occ = pool_occ[torch.randint(len(pool_occ), (n_occ,), generator=generator)] if n_occ else pool_occ[:0]
+    n_bal = 0
+    if balanced_fraction > 0 and n_occ:
+        if segments is None:
+            raise ValueError("sample_points: balanced_fraction > 0 needs the frame's segments")
+        if len(segments.labels):
+            n_bal = int(round(n_occ * balanced_fraction))
+    pick_bal = _segment_balanced(segments.masks, n_bal, generator) if n_bal else pool_occ[:0]
+    n_uni = n_occ - n_bal
+    pick_occ = pool_occ[torch.randint(len(pool_occ), (n_uni,), generator=generator)] if n_uni else pool_occ[:0]
     pick_all = pool_all[torch.randint(len(pool_all), (n - n_occ,), generator=generator)]
-    return torch.cat([pick_occ, pick_all])
+    return torch.cat([pick_bal.to(pool_all.device), pick_occ, pick_all])
+
+
+def _segment_balanced(masks: torch.Tensor, n: int, generator: torch.Generator) -> torch.Tensor:
+    """(n,) flat voxel indices: each a uniform segment of ``masks`` (S, V) bool, then a uniform voxel of it."""
+    seg, vox = torch.nonzero(masks, as_tuple=True)  # sorted by segment
+    counts = torch.bincount(seg, minlength=masks.shape[0])
+    present = torch.nonzero(counts).squeeze(1)
+    offsets = torch.cumsum(counts, 0) - counts
+    s = present[torch.randint(len(present), (n,), generator=generator).to(present.device)]
+    r = torch.rand(n, generator=generator, dtype=torch.float64).to(counts.device)
+    within = (r * counts[s]).long().clamp_max(counts[s] - 1)
+    return vox[offsets[s] + within]
 
 
 def batch_mask_costs(logits: torch.Tensor, targets: torch.Tensor):

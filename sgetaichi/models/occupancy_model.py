@@ -179,7 +179,7 @@ class OccupancyModel(nn.Module):
         for i in range(b):
             segs = build_segments(sem[i], inst[i], self.labels, None if valid is None else valid[i])
             p = sample_points(sem[i], self.labels, None if valid is None else valid[i], lc["num_points"],
-                              gen, lc["occupied_point_fraction"]).to(sem.device)
+                              gen, lc["occupied_point_fraction"], segs, lc["balanced_point_fraction"]).to(sem.device)
             pts.append(p)
             seg_pts.append(segs.masks[:, p])
             segments.append(segs)

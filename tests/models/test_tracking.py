@@ -3,7 +3,7 @@ import torch
 
 from sgetaichi.models.labels import LabelSpace
 from sgetaichi.models.losses import dice_loss, gaussian_semantic_loss
-from sgetaichi.models.matching import build_segments, match_queries
+from sgetaichi.models.matching import build_segments, match_queries, sample_points
 from sgetaichi.models.panoptic import panoptic_fusion
 from sgetaichi.models.tracker import init_tracks, reset_tracks, slots_to_instances, update_tracks
 
@@ -118,3 +118,31 @@ def test_dice_loss_perfect_and_opposite():
     t = torch.tensor([[1.0, 0.0, 1.0]])
     assert float(dice_loss(torch.tensor([[20.0, -20.0, 20.0]]), t)) < 1e-6
     assert float(dice_loss(torch.tensor([[-20.0, 20.0, -20.0]]), t)) > 0.7
+
+
+def test_balanced_point_sampling_gives_small_segments_their_share():
+    sem = torch.full((20, 20, 4), ROAD)
+    sem[..., 1:] = TABLE.free_class
+    inst = torch.zeros_like(sem)
+    sem[2:4, 2:4, 1], inst[2:4, 2:4, 1] = CAR, 7  # a 4-voxel car beside 400 road voxels
+    segs = build_segments(sem, inst, LABELS)
+    car = segs.masks[segs.labels == LABELS.to_index(torch.tensor(CAR))][0]
+    n = 4000
+    def car_share(frac):
+        g = torch.Generator().manual_seed(0)
+        p = sample_points(sem, LABELS, None, n, g, 0.5, segs, frac)
+        assert p.shape == (n,) and bool((p >= 0).all() & (p < sem.numel()).all())
+        occ = p[:n // 2]
+        assert bool((sem.reshape(-1)[occ] != TABLE.free_class).all())  # the occupied share stays occupied
+        return float(car[occ].float().mean())
+    assert car_share(0.0) < 0.03  # uniform: ~4/404 of the occupied points
+    assert abs(car_share(1.0) - 0.5) < 0.05  # balanced over the 2 segments
+    g1, g2 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+    assert torch.equal(sample_points(sem, LABELS, None, 100, g1, 0.5, segs, 0.5),
+                       sample_points(sem, LABELS, None, 100, g2, 0.5, segs, 0.5))
+    try:
+        sample_points(sem, LABELS, None, 100, g1, 0.5, None, 0.5)
+    except ValueError as e:
+        assert "segments" in str(e)
+    else:
+        raise AssertionError("balanced sampling without segments must raise")
