@@ -370,10 +370,12 @@ def _waves(start: torch.Tensor, bv: int, budget: int = WAVE_ELEMENTS):
 
 
 def _padded_entries(entry, start, blocks, width, pad):
-    """(n, width) Gaussian ids of the entries of each of ``blocks`` (n,), ``pad`` past the end."""
+    """(n, width) Gaussian ids of the entries of each of ``blocks`` (n,), ``pad`` past the end.
+
+    ``entry``: (E,) int64 (converted once per splat by the caller, not once per wave)."""
     idx = start[blocks, None] + torch.arange(width, device=start.device)
     valid = idx < start[blocks + 1, None]
-    ent = entry.long()[idx.clamp(max=max(len(entry) - 1, 0))] if len(entry) else torch.zeros_like(idx)
+    ent = entry[idx.clamp(max=max(len(entry) - 1, 0))] if len(entry) else torch.zeros_like(idx)
     return torch.where(valid, ent, torch.full_like(ent, pad))
 
 
@@ -413,12 +415,13 @@ class _SplatFunction(torch.autograd.Function):
         means_d, prec_d, weight_d = means.detach(), prec6.detach(), weight.detach()
         fpad = torch.cat([feats.detach(), feats.new_zeros(1, c)])
         wpad = torch.cat([weight_d, weight_d.new_zeros(1)])
+        entry_l = entry.long()
         for b0, b1, width in _waves(start, bv, _wave_budget(nvox, c)):
             nb = b1 - b0
             blocks = torch.arange(b0, b1, device=feats.device)
             # (blocks, entries, voxels): the fill's z-runs are contiguous, and the GEMM takes A^T as is.
             a = torch.full((nb, width, bv), LOG_E_MIN[feats.dtype], **opts)
-            ids = _padded_entries(entry, start, blocks, width, len(feats))
+            ids = _padded_entries(entry_l, start, blocks, width, len(feats))
             fill_t(means_d, prec_d, lo, hi, entry, start, g, dims, blocks, a)
             a.exp_()
             _normalise(a, wpad[ids], occ[b0 * bv:b1 * bv].view(nb, bv), mode)
@@ -446,12 +449,13 @@ class _SplatFunction(torch.autograd.Function):
         gfeat = torch.zeros(k + 1, c, **opts)
         gpar = torch.empty(len(entry), 10, **opts)
         wpad = torch.cat([weight_d, weight_d.new_zeros(1)])
+        entry_l = entry.long()
         for b0, b1, width in _waves(start, bv, _wave_budget(nvox, c)):
             nb = b1 - b0
             blocks = torch.arange(b0, b1, device=feats.device)
             e_buf = torch.full((nb, bv, width), LOG_E_MIN[feats.dtype], **opts)
             a = torch.empty_like(e_buf)
-            ids = _padded_entries(entry, start, blocks, width, k)
+            ids = _padded_entries(entry_l, start, blocks, width, k)
             wt = wpad[ids]
             fill_e(means_d, prec_d, lo, hi, entry, start, g, dims, blocks, e_buf)
             e_buf.exp_()
