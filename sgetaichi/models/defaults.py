@@ -35,7 +35,8 @@ DEFAULTS = {
     "fusion": {"channels": 256, "mid_channels": 64},
     "decoder": {"layers": 4, "dim": 256, "heads": 8, "instance_queries": 500, "semantic_queries": 100,
                 "deform_points": 8, "deform_radius_m": 2.0, "ffn_ratio": 4.0},
-    "panoptic": {"score_threshold": 0.3, "mask_threshold": 0.5},
+    # stuff_label: "owner" (the owning query's class) or "sum" (semantic inference, see panoptic.py)
+    "panoptic": {"score_threshold": 0.3, "mask_threshold": 0.5, "stuff_label": "owner"},
     "tracker": {"max_missed": 3},
     "loss": {
         "class_weight": 2.0, "mask_weight": 5.0, "dice_weight": 5.0, "no_object_weight": 0.1,
@@ -47,6 +48,9 @@ DEFAULTS = {
         "balanced_point_fraction": 0.0,
         "gaussian_semantic_weight": 10.0, "free_weight": 0.25,
         "depth_weight": 1.0,
+        # an auxiliary per-voxel cross-entropy on the fused volume (a 1x1x1 head; free
+        # weighted by free_weight): 0 = off, as LaGS
+        "voxel_semantic_weight": 0.0,
         "use_camera_mask": True,  # count only voxels the dataset's mask_camera marks visible
         "seed": 0,
     },

@@ -58,3 +58,22 @@ def gaussian_semantic_loss(class_probs: torch.Tensor, occupancy: torch.Tensor, t
     if valid is not None:
         w = w * valid.to(nll.dtype)
     return (nll * w).sum() / w.sum().clamp_min(1e-6)
+
+
+def voxel_semantic_loss(logits: torch.Tensor, target_index: torch.Tensor, valid: torch.Tensor | None,
+                        free_weight: float) -> torch.Tensor:
+    """Weighted mean cross-entropy of per-voxel class logits.
+
+    Args:
+        logits: (B, C, X, Y, Z) over the model's class indices, C-1 = free;
+        target_index: (B, X, Y, Z) model class index; valid: optional (B, X, Y, Z) bool.
+        free_weight: the weight of free voxels (the others weigh 1).
+    Returns:
+        the weighted mean (scalar, float32).
+    """
+    ce = F.cross_entropy(logits.float(), target_index, reduction="none")
+    free = logits.shape[1] - 1
+    w = torch.where(target_index == free, free_weight, 1.0).to(ce.dtype)
+    if valid is not None:
+        w = w * valid.to(ce.dtype)
+    return (ce * w).sum() / w.sum().clamp_min(1e-6)

@@ -17,7 +17,7 @@ from .backbones import build_backbone
 from .gaussian_encoder import FrameInputs, build_encoder
 from .labels import LabelSpace
 from .lifting import Lifting, depth_loss
-from .losses import gaussian_semantic_loss, set_losses
+from .losses import gaussian_semantic_loss, set_losses, voxel_semantic_loss
 from .mask_decoder import MaskDecoder, mask_logits
 from .matching import build_segments, match_queries, sample_points
 from .neck import FPNNeck
@@ -75,6 +75,9 @@ class OccupancyModel(nn.Module):
         self.decoder_tokens = ImageTokens(nc, dd)
         self.decoder = MaskDecoder(cfg["decoder"], cfg["fusion"]["channels"], self.labels.num_nonfree, self.grid)
         self.num_instance = cfg["decoder"]["instance_queries"]
+        # Optional dense supervision of the volume the masks are read from (classes + free).
+        self.voxel_sem_head = (nn.Conv3d(cfg["fusion"]["channels"], self.labels.num_nonfree + 1, 1)
+                               if cfg["loss"]["voxel_semantic_weight"] > 0 else None)
         # point-sampling draws repeat from the seed and a call count that is saved with the
         # weights, so a resumed run continues the same sequence
         self.register_buffer("loss_calls", torch.zeros((), dtype=torch.long))
@@ -158,6 +161,8 @@ class OccupancyModel(nn.Module):
         outputs = dict(dec)
         outputs.update({"depth_logits": depth_logits, "gaussians": gaussians, "query_feats": query_feats,
                         "gauss_class_probs": class_probs, "gauss_occupancy": occupancy})
+        if self.voxel_sem_head is not None:
+            outputs["voxel_sem_logits"] = self.voxel_sem_head(vox)
         new_state = dict(state)
         new_state["encoder"] = enc_state
         new_state["carry_set"] = False
@@ -215,6 +220,9 @@ class OccupancyModel(nn.Module):
         out["loss_dice"] = total_dice * lc["dice_weight"]
         out["loss_gauss_sem"] = lc["gaussian_semantic_weight"] * gaussian_semantic_loss(
             outputs["gauss_class_probs"], outputs["gauss_occupancy"], self.labels.to_index(sem), valid, lc["free_weight"])
+        if "voxel_sem_logits" in outputs:
+            out["loss_voxel_sem"] = lc["voxel_semantic_weight"] * voxel_semantic_loss(
+                outputs["voxel_sem_logits"], self.labels.to_index(sem), valid, lc["free_weight"])
         if "lidar_depth" in batch and lc["depth_weight"] > 0:
             out["loss_depth"] = lc["depth_weight"] * depth_loss(outputs["depth_logits"], batch["lidar_depth"],
                                                                 self.cfg["lifting"], self.stride)

@@ -22,7 +22,7 @@ CPU_TINY = {
     "fusion": {"channels": 64, "mid_channels": 16},
     "decoder": {"layers": 2, "dim": 64, "heads": 4, "instance_queries": 48, "semantic_queries": 16,
                 "deform_points": 4, "ffn_ratio": 2.0},
-    "loss": {"num_points": 4096},
+    "loss": {"num_points": 4096, "voxel_semantic_weight": 5.0},
 }
 
 PRESETS = {"cpu_tiny": CPU_TINY}

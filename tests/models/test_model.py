@@ -182,3 +182,32 @@ def test_losses_repeat_after_reloading_the_weights():
     lb, _ = b.losses(out_b, batch, st_b)
     assert torch.equal(out_a["gaussians"].means, out_b["gaussians"].means)
     assert all(torch.allclose(la[k], lb[k]) for k in la)
+
+
+def test_voxel_semantic_loss_is_a_config_switch(model):
+    """Off by default (no head, no loss key); on, the head is trained and the loss is finite."""
+    from sgetaichi.models.losses import voxel_semantic_loss
+
+    assert model.voxel_sem_head is None
+    m = build_model(tiny_cfg(loss={"voxel_semantic_weight": 2.0}), TABLE)
+    batch = make_batch(1)
+    out, state = m(batch)
+    assert out["voxel_sem_logits"].shape == (1, m.labels.num_nonfree + 1, 16, 16, 4)
+    losses, _ = m.losses(out, batch, state)
+    assert bool(torch.isfinite(losses["loss_voxel_sem"])) and float(losses["loss_voxel_sem"]) > 0
+    losses["loss"].backward()
+    assert float(m.voxel_sem_head.weight.grad.abs().sum()) > 0
+    # by hand: a confident right answer costs ~0, a confident wrong one a lot; free weighs less
+    target = torch.tensor([[[[0, 2]]]])  # (1, 1, 1, 2): a class-0 voxel and a free one (C = 3)
+    right = torch.tensor([[10.0, -10.0], [-10.0, -10.0], [-10.0, 10.0]]).view(1, 3, 1, 1, 2)
+    assert float(voxel_semantic_loss(right, target, None, 0.5)) < 1e-4
+    wrong = torch.zeros(1, 3, 1, 1, 2)
+    wrong[0, 1] = 10.0  # both voxels confidently class 1
+    ce = float(torch.log(torch.exp(torch.tensor(10.0)) + 2.0))  # -log softmax: logits (0, 10, 0), true 0 or 2
+    got = float(voxel_semantic_loss(wrong, target, None, 0.5))
+    assert abs(got - ce) < 1e-4  # weighted mean of two equal losses
+    valid = torch.tensor([[[[True, False]]]])
+    assert abs(float(voxel_semantic_loss(wrong, target, valid, 0.5)) - ce) < 1e-4
+    wrong[0, 1, 0, 0, 1], wrong[0, 2, 0, 0, 1] = -10.0, 10.0  # the free voxel now right, weighing 0.5 against 1
+    both = float(voxel_semantic_loss(wrong, target, None, 0.5))
+    assert abs(both - (ce * 1.0 + 0.0 * 0.5) / 1.5) < 1e-3

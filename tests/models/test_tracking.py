@@ -103,6 +103,37 @@ def test_panoptic_fusion_assigns_voxels_to_confident_queries():
     assert det.tolist() == [[True, False]]
 
 
+def test_panoptic_fusion_stuff_label_sum_keeps_a_class_its_queries_lean_to():
+    """One voxel. Query A (sidewalk 0.5, terrain 0.3, mask 0.95) owns it (0.475 against B's
+    0.9 * 0.45 = 0.405); query B is terrain 0.9 with mask 0.45. "owner": sidewalk. "sum":
+    terrain 0.3 * 0.95 + 0.9 * 0.45 = 0.69 beats sidewalk 0.5 * 0.95 + 0.05 * 0.45 = 0.50."""
+    side, terr = TABLE.id_of("sidewalk"), TABLE.id_of("terrain")
+    i_side, i_terr = int(LABELS.to_index(torch.tensor(side))), int(LABELS.to_index(torch.tensor(terr)))
+    feats = torch.ones(1, 1, 1, 1, 1)
+    embed = torch.logit(torch.tensor([[[0.95], [0.45]]]))  # mask logits of A and B at the voxel
+    c = LABELS.num_nonfree + 1
+    probs = torch.full((1, 2, c), 1e-4)
+    probs[0, 0, i_side], probs[0, 0, i_terr], probs[0, 0, -1] = 0.5, 0.3, 0.2
+    probs[0, 1, i_terr], probs[0, 1, i_side], probs[0, 1, -1] = 0.9, 0.05, 0.05
+    logits = probs.log()
+    cfg = {"score_threshold": 0.3, "mask_threshold": 0.5}
+    owner = panoptic_fusion(logits, embed, feats, LABELS, 0, {**cfg, "stuff_label": "owner"})[0]
+    summed = panoptic_fusion(logits, embed, feats, LABELS, 0, {**cfg, "stuff_label": "sum"})[0]
+    assert owner.flatten().tolist() == [side]
+    assert summed.flatten().tolist() == [terr]
+    # below the mask threshold the voxel stays free in both modes
+    weak = torch.logit(torch.tensor([[[0.4], [0.3]]]))
+    for mode in ("owner", "sum"):
+        sem = panoptic_fusion(logits, weak, feats, LABELS, 0, {**cfg, "stuff_label": mode})[0]
+        assert sem.flatten().tolist() == [TABLE.free_class]
+    try:
+        panoptic_fusion(logits, embed, feats, LABELS, 0, {**cfg, "stuff_label": "vote"})
+    except ValueError as e:
+        assert "stuff_label" in str(e)
+    else:
+        raise AssertionError("an unknown stuff_label must raise")
+
+
 def test_gaussian_semantic_loss_by_hand():
     c1 = LABELS.num_nonfree
     probs = torch.zeros(1, c1, 2, 1, 1)
