@@ -155,8 +155,14 @@ def test_predict_keeps_the_track_id_of_a_perfectly_detected_object(model):
     assert bool(state["carry"][0, 2]) and int(state["carry"].sum()) == 1
 
 
-def test_bf16_autocast_keeps_losses_in_float32(model):
-    """The trainer runs bf16 autocast on CUDA; the same code path under CPU autocast."""
+def test_bf16_autocast_keeps_losses_in_float32():
+    """The trainer runs bf16 autocast on CUDA; the same code path under CPU autocast.
+
+    A model of its own, seeded: with the module's shared model (its batch-norm statistics
+    and the global RNG left by whichever tests ran before) the bf16 pass now and then
+    met non-finite values, depending on test order."""
+    torch.manual_seed(0)
+    model = build_model(tiny_cfg(), TABLE).train()
     batch = make_batch(1)
     with torch.autocast("cpu", dtype=torch.bfloat16):
         out, state = model(batch)
