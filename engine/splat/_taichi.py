@@ -409,8 +409,7 @@ class _SplatFunction(torch.autograd.Function):
         nvox = int(dims[0] * dims[1] * dims[2])
         opts = dict(dtype=feats.dtype, device=feats.device)
         out = torch.empty(nvox, c, **opts)
-        occ, tnz, ssum = torch.empty(nvox, **opts), torch.empty(nvox, **opts), torch.empty(nvox, **opts)
-        nzero = torch.empty(nvox, dtype=torch.int32, device=feats.device)
+        occ = torch.empty(nvox, **opts)  # every voxel lies in one wave: fully written
         # Detached: Taichi keys compiled kernels on requires_grad too.
         means_d, prec_d, weight_d = means.detach(), prec6.detach(), weight.detach()
         fpad = torch.cat([feats.detach(), feats.new_zeros(1, c)])
