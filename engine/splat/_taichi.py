@@ -151,7 +151,7 @@ def _kernels(real_name: str, mode: str):
         t_axis = 1 if entry_major else 2
 
         @ti.kernel
-        def fill_e(means: r2, prec: r2, lo: i2, hi: i2, entry: i1, start: l1, g: r1, dims: l1, blocks: l1,
+        def fill_e(means: r2, prec: r2, lo: i2, hi: i2, entry: i1, start: l1, g: r1, dims: l1, b0: ti.i64,
                    e_buf: r3):
             """log e_i(x), clamped to [g[5], 0], at every (voxel, entry) pair of the wave's blocks.
 
@@ -162,7 +162,7 @@ def _kernels(real_name: str, mode: str):
             3x slower: indirect loads and branches per slot).
             """
             for bw, t in ti.ndrange(e_buf.shape[0], e_buf.shape[t_axis]):
-                b = blocks[bw]
+                b = b0 + bw
                 s0 = start[b]
                 if t < start[b + 1] - s0:
                     i = entry[s0 + t]
@@ -195,15 +195,16 @@ def _kernels(real_name: str, mode: str):
     fill_e, fill_e_entry_major = make_fill(False), make_fill(True)
 
     @ti.kernel
-    def voxel_pass(wt: r2, start: l1, g: r1, blocks: l1, e_buf: r3, a: r3,
+    def voxel_pass(wt: r2, start: l1, g: r1, b0: ti.i64, e_buf: r3, a: r3,
                    occ: r1, tnz: r1, nzero: i1, ssum: r1):
         """Per voxel: products and sums over its row of e, and the row of A = (alpha / S) p or p.
 
         ``a`` may be ``e_buf`` itself: each entry is read before it is overwritten.
-        Voxels no Gaussian reaches have e = 0 throughout, hence alpha = S = 0 and a zero row.
+        Voxels no Gaussian reaches have e ~ 1e-38 (the fill's floor) throughout, hence
+        S <= S_MIN and a zero row in probabilistic mode, and rows ~1e-38 in sum mode.
         """
         for bw, lv in ti.ndrange(a.shape[0], a.shape[1]):
-            b = blocks[bw]
+            b = b0 + bw
             v = b * a.shape[1] + lv
             n = ti.cast(start[b + 1] - start[b], ti.i32)
             t_nz = ti.cast(1.0, real)
@@ -238,7 +239,7 @@ def _kernels(real_name: str, mode: str):
                 a[bw, lv, t] = ti.cast(0.0, real)
 
     @ti.kernel
-    def pair_grads(wt: r2, start: l1, g: r1, blocks: l1, e_buf: r3, da: r3,
+    def pair_grads(wt: r2, start: l1, g: r1, b0: ti.i64, e_buf: r3, da: r3,
                    extra: r3, occ: r1, gocc: r1, tnz: r1, nzero: i1, ssum: r1):
         """dA (= G . f_i per pair) -> dL/dp_i in ``da``; the alpha part of dL/de_i in ``extra``.
 
@@ -246,7 +247,7 @@ def _kernels(real_name: str, mode: str):
         that entry_grads never reads.
         """
         for bw, lv in ti.ndrange(da.shape[0], da.shape[1]):
-            b = blocks[bw]
+            b = b0 + bw
             v = b * da.shape[1] + lv
             n = ti.cast(start[b + 1] - start[b], ti.i32)
             if ti.static(prob):
@@ -278,10 +279,10 @@ def _kernels(real_name: str, mode: str):
 
     @ti.kernel
     def entry_grads(means: r2, prec: r2, weight: r1, lo: i2, hi: i2, entry: i1, start: l1, g: r1,
-                    dims: l1, blocks: l1, e_buf: r3, da: r3, extra: r3, gpar: r2):
+                    dims: l1, b0: ti.i64, e_buf: r3, da: r3, extra: r3, gpar: r2):
         """Per (block, Gaussian) entry: sums over its pairs of dL/dmu, dL/dP (6), dL/dw."""
         for bw, t in ti.ndrange(da.shape[0], da.shape[2]):
-            b = blocks[bw]
+            b = b0 + bw
             s0 = start[b]
             if t < start[b + 1] - s0:
                 i = entry[s0 + t]
@@ -369,12 +370,12 @@ def _waves(start: torch.Tensor, bv: int, budget: int = WAVE_ELEMENTS):
     return waves
 
 
-def _padded_entries(entry, start, blocks, width, pad):
-    """(n, width) Gaussian ids of the entries of each of ``blocks`` (n,), ``pad`` past the end.
+def _padded_entries(entry, start, b0, b1, width, pad):
+    """(b1 - b0, width) Gaussian ids of the entries of blocks b0 <= b < b1, ``pad`` past the end.
 
     ``entry``: (E,) int64 (converted once per splat by the caller, not once per wave)."""
-    idx = start[blocks, None] + torch.arange(width, device=start.device)
-    valid = idx < start[blocks + 1, None]
+    idx = start[b0:b1, None] + torch.arange(width, device=start.device)
+    valid = idx < start[b0 + 1:b1 + 1, None]
     ent = entry[idx.clamp(max=max(len(entry) - 1, 0))] if len(entry) else torch.zeros_like(idx)
     return torch.where(valid, ent, torch.full_like(ent, pad))
 
@@ -417,11 +418,10 @@ class _SplatFunction(torch.autograd.Function):
         entry_l = entry.long()
         for b0, b1, width in _waves(start, bv, _wave_budget(nvox, c)):
             nb = b1 - b0
-            blocks = torch.arange(b0, b1, device=feats.device)
             # (blocks, entries, voxels): the fill's z-runs are contiguous, and the GEMM takes A^T as is.
             a = torch.full((nb, width, bv), LOG_E_MIN[feats.dtype], **opts)
-            ids = _padded_entries(entry_l, start, blocks, width, len(feats))
-            fill_t(means_d, prec_d, lo, hi, entry, start, g, dims, blocks, a)
+            ids = _padded_entries(entry_l, start, b0, b1, width, len(feats))
+            fill_t(means_d, prec_d, lo, hi, entry, start, g, dims, b0, a)
             a.exp_()
             _normalise(a, wpad[ids], occ[b0 * bv:b1 * bv].view(nb, bv), mode)
             fb = torch.index_select(fpad, 0, ids.reshape(-1)).view(nb, width, c)
@@ -451,21 +451,20 @@ class _SplatFunction(torch.autograd.Function):
         entry_l = entry.long()
         for b0, b1, width in _waves(start, bv, _wave_budget(nvox, c)):
             nb = b1 - b0
-            blocks = torch.arange(b0, b1, device=feats.device)
             e_buf = torch.full((nb, bv, width), LOG_E_MIN[feats.dtype], **opts)
             a = torch.empty_like(e_buf)
-            ids = _padded_entries(entry_l, start, blocks, width, k)
+            ids = _padded_entries(entry_l, start, b0, b1, width, k)
             wt = wpad[ids]
-            fill_e(means_d, prec_d, lo, hi, entry, start, g, dims, blocks, e_buf)
+            fill_e(means_d, prec_d, lo, hi, entry, start, g, dims, b0, e_buf)
             e_buf.exp_()
-            voxel_pass(wt, start, g, blocks, e_buf, a, occ, tnz, nzero, ssum)
+            voxel_pass(wt, start, g, b0, e_buf, a, occ, tnz, nzero, ssum)
             gblk = gout[b0 * bv:b1 * bv].view(nb, bv, c)
             gfeat.index_add_(0, ids.reshape(-1), torch.bmm(a.transpose(1, 2), gblk).reshape(-1, c))
             fb = torch.index_select(fpad, 0, ids.reshape(-1)).view(nb, width, c)
             da = torch.bmm(gblk, fb.transpose(1, 2))
             extra = a  # A is spent: its buffer holds the alpha part of dL/de
-            pair_grads(wt, start, g, blocks, e_buf, da, extra, occ, gocc, tnz, nzero, ssum)
-            entry_grads(means_d, prec_d, weight_d, lo, hi, entry, start, g, dims, blocks, e_buf, da, extra, gpar)
+            pair_grads(wt, start, g, b0, e_buf, da, extra, occ, gocc, tnz, nzero, ssum)
+            entry_grads(means_d, prec_d, weight_d, lo, hi, entry, start, g, dims, b0, e_buf, da, extra, gpar)
         gp = torch.zeros(k, 10, **opts).index_add_(0, entry.long(), gpar)
         return (gp[:, 0:3], gp[:, 3:9], gp[:, 9], gfeat[:k]) + (None,) * 7
 
