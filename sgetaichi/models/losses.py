@@ -53,11 +53,16 @@ def gaussian_semantic_loss(class_probs: torch.Tensor, occupancy: torch.Tensor, t
     """
     probs = torch.cat([class_probs.float(), (1 - occupancy.float())[:, None]], dim=1).clamp(1e-6, 1.0)
     nll = -probs.log().gather(1, target_index[:, None]).squeeze(1)
-    free = class_probs.shape[1]
-    w = torch.where(target_index == free, free_weight, 1.0).to(nll.dtype)
+    return _free_weighted_mean(nll, target_index, class_probs.shape[1], valid, free_weight)
+
+
+def _free_weighted_mean(loss, target_index, free: int, valid, free_weight: float) -> torch.Tensor:
+    """Mean of per-voxel ``loss`` with free voxels (index ``free``) weighted ``free_weight``,
+    the others 1, and voxels where ``valid`` is False left out."""
+    w = torch.where(target_index == free, free_weight, 1.0).to(loss.dtype)
     if valid is not None:
-        w = w * valid.to(nll.dtype)
-    return (nll * w).sum() / w.sum().clamp_min(1e-6)
+        w = w * valid.to(loss.dtype)
+    return (loss * w).sum() / w.sum().clamp_min(1e-6)
 
 
 def voxel_semantic_loss(logits: torch.Tensor, target_index: torch.Tensor, valid: torch.Tensor | None,
@@ -72,8 +77,4 @@ def voxel_semantic_loss(logits: torch.Tensor, target_index: torch.Tensor, valid:
         the weighted mean (scalar, float32).
     """
     ce = F.cross_entropy(logits.float(), target_index, reduction="none")
-    free = logits.shape[1] - 1
-    w = torch.where(target_index == free, free_weight, 1.0).to(ce.dtype)
-    if valid is not None:
-        w = w * valid.to(ce.dtype)
-    return (ce * w).sum() / w.sum().clamp_min(1e-6)
+    return _free_weighted_mean(ce, target_index, logits.shape[1] - 1, valid, free_weight)

@@ -218,11 +218,12 @@ class OccupancyModel(nn.Module):
         out["loss_cls"] = total_cls * lc["class_weight"]
         out["loss_mask"] = total_mask * lc["mask_weight"]
         out["loss_dice"] = total_dice * lc["dice_weight"]
+        sem_index = self.labels.to_index(sem)
         out["loss_gauss_sem"] = lc["gaussian_semantic_weight"] * gaussian_semantic_loss(
-            outputs["gauss_class_probs"], outputs["gauss_occupancy"], self.labels.to_index(sem), valid, lc["free_weight"])
+            outputs["gauss_class_probs"], outputs["gauss_occupancy"], sem_index, valid, lc["free_weight"])
         if "voxel_sem_logits" in outputs:
             out["loss_voxel_sem"] = lc["voxel_semantic_weight"] * voxel_semantic_loss(
-                outputs["voxel_sem_logits"], self.labels.to_index(sem), valid, lc["free_weight"])
+                outputs["voxel_sem_logits"], sem_index, valid, lc["free_weight"])
         if "lidar_depth" in batch and lc["depth_weight"] > 0:
             out["loss_depth"] = lc["depth_weight"] * depth_loss(outputs["depth_logits"], batch["lidar_depth"],
                                                                 self.cfg["lifting"], self.stride)

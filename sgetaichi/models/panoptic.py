@@ -56,7 +56,7 @@ def panoptic_fusion(class_logits, mask_embed, mask_feats, labels, num_instance: 
             relabel = occupied & ~is_thing_idx[idx]
             idx = torch.where(relabel, stuff_idx[stuff_score.argmax(0)], idx)
         sem = labels.to_class(idx)
-        is_thing = labels.index_is_thing.to(idx.device)[idx]
+        is_thing = is_thing_idx[idx]
         slot = torch.where(occupied & is_thing & (owner < num_instance), owner, torch.full_like(owner, -1))
         det = torch.zeros(num_instance, dtype=torch.bool, device=idx.device)
         det[slot[slot >= 0].unique()] = True
