@@ -16,8 +16,8 @@ output tensors once at that rate. Two more bounds are measured and printed
 beside it: writing a freshly allocated output once (on the CPU the kernel
 faults in every new page on first touch, which a copy between warm buffers
 never pays) and the pair GEMM floor, one multiply-add per (Gaussian, voxel)
-pair and channel at the rate the machine's batched GEMM reaches on the
-splat's block shape.
+pair and channel at the rate the machine's batched GEMM reaches on blocks
+near the splat's (see :func:`gemm_flops`).
 
 Memory method: torch's CPU allocations are invisible to tracemalloc, so the
 peak is the process's resident high-water mark (``VmHWM``, reset through
@@ -96,20 +96,25 @@ class PeakMemory:
         return False
 
 
+def _median_seconds(fn, device, repeats: int) -> float:
+    """Median wall seconds of ``fn()`` over ``repeats`` runs, synchronised on CUDA."""
+    times = []
+    for _ in range(repeats):
+        _sync(device)
+        t0 = time.perf_counter()
+        fn()
+        _sync(device)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
 def copy_bandwidth(nbytes: int, device, repeats: int = 5) -> float:
     """Bytes per second copied by dst.copy_(src) of ``nbytes`` buffers (median)."""
     n = max(1, nbytes // 4)
     src = torch.rand(n, device=device)
     dst = torch.empty_like(src)
     dst.copy_(src)  # touch the pages once
-    times = []
-    for _ in range(repeats):
-        _sync(device)
-        t0 = time.perf_counter()
-        dst.copy_(src)
-        _sync(device)
-        times.append(time.perf_counter() - t0)
-    return n * 4 / statistics.median(times)
+    return n * 4 / _median_seconds(lambda: dst.copy_(src), device, repeats)
 
 
 def fresh_write_seconds(nbytes: int, device, repeats: int = 3) -> float:
@@ -118,32 +123,17 @@ def fresh_write_seconds(nbytes: int, device, repeats: int = 3) -> float:
     Unlike the copy bandwidth this pays what a new output really costs on the CPU: the
     kernel faults in and zeroes every fresh page on first touch."""
     n = max(1, nbytes // 4)
-    times = []
-    for _ in range(repeats):
-        _sync(device)
-        t0 = time.perf_counter()
-        x = torch.empty(n, device=device)
-        x.fill_(1.0)
-        _sync(device)
-        times.append(time.perf_counter() - t0)
-        del x
-    return statistics.median(times)
+    return _median_seconds(lambda: torch.empty(n, device=device).fill_(1.0), device, repeats)
 
 
 def gemm_flops(device, c: int, repeats: int = 5) -> float:
-    """Float32 FLOP/s of the batched GEMM shape the Taichi splat runs (64-row blocks, C channels)."""
+    """Float32 FLOP/s of a batched GEMM near the Taichi splat's shapes: 256 products of
+    (64 x 64) by (64 x C) (the splat's are 128 voxels by a few hundred entries by C)."""
     a = torch.rand(256, 64, 64, device=device)
     b = torch.rand(256, 64, c, device=device)
     out = torch.empty(256, 64, c, device=device)
     torch.bmm(a, b, out=out)
-    times = []
-    for _ in range(repeats):
-        _sync(device)
-        t0 = time.perf_counter()
-        torch.bmm(a, b, out=out)
-        _sync(device)
-        times.append(time.perf_counter() - t0)
-    return 2 * 256 * 64 * 64 * c / statistics.median(times)
+    return 2 * 256 * 64 * 64 * c / _median_seconds(lambda: torch.bmm(a, b, out=out), device, repeats)
 
 
 def _sync(device):
