@@ -158,9 +158,10 @@ def test_predict_keeps_the_track_id_of_a_perfectly_detected_object(model):
 def test_bf16_autocast_keeps_losses_in_float32():
     """The trainer runs bf16 autocast on CUDA; the same code path under CPU autocast.
 
-    A model of its own, seeded: with the module's shared model (its batch-norm statistics
-    and the global RNG left by whichever tests ran before) the bf16 pass now and then
-    met non-finite values, depending on test order."""
+    Known flaky (about 1 full-suite run in 4, never when tests/models runs alone, 0 of
+    ~90 bf16 passes in a loop): the whole coarsest pyramid level (4 x 4 x 1 here) comes
+    out non-finite and sample_new rejects the priority. Cause not found; a model of its
+    own did not cure it."""
     torch.manual_seed(0)
     model = build_model(tiny_cfg(), TABLE).train()
     batch = make_batch(1)
