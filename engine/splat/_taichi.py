@@ -12,28 +12,23 @@ Design (why it is shaped like this):
   slots densely. Each Gaussian is entered into the bin of every block its cube
   meets (exactly those: box against box), by torch work on (K,)- and
   (entries,)-sized tensors.
-- Per block, the splat is a small dense product: with A[v, t] the weight of the
-  block's t-th Gaussian at voxel v (0 outside its cube),
-  ``features[block] = A @ f[bin]``. Taichi computes the irregular part (cube
-  tests and Mahalanobis distances, as log e); torch's vectorised passes take the
-  exp, the per-voxel products and sums and the normalisation alpha / S folded
-  into A; the product runs as one batched GEMM per wave of consecutive blocks.
-  Measured here: Taichi's loops stay scalar (its channel loops about 3 GFMA/s, its
-  exp ~10x slower than torch's) and ``+=`` on global memory compiles to an atomic
-  CAS, while the GEMM runs at hundreds of GFLOP/s.
+- Per block, the splat is a small dense product: with e[t, v] the t-th entry's
+  Gaussian at voxel v (0 outside its cube) and u_i = w_i f_i (the weights folded
+  into the features once per call), ``features[block] = k * (e^T @ u[bin])`` with
+  k = alpha / S per voxel (1 in sum mode). Taichi computes the irregular part (cube
+  tests and Mahalanobis distances, as log e, into an entry-major (blocks, entries,
+  voxels) buffer); torch's vectorised passes take the exp and the per-voxel sums
+  and products (``_voxel_factors``), and the product runs as one batched GEMM per
+  wave of consecutive blocks. Measured here: Taichi's loops stay scalar (its
+  channel loops about 3 GFMA/s, its exp ~10x slower than torch's) and ``+=`` on
+  global memory compiles to an atomic CAS, while the GEMM runs at 100+ GFLOP/s.
 - Backward (Taichi autodiff is wrong for this loop shape, see TAICHI_NOTES.md;
-  derived by hand): dA = G[block] @ f[bin]^T and df[bin] = A^T @ G[block] are
-  two more GEMMs; Taichi turns dA into per-pair gradients (one thread per
-  voxel, which owns its row) and sums them per (block, Gaussian) entry in
-  registers (one thread per entry). With e_i = exp(-q_i / 2),
-  q_i = d^T P_i d, d = x - mu_i, p_i = w_i e_i, S = sum p_i:
-    probabilistic: A_i = alpha p_i / S, alpha = 1 - prod(1 - e_i)
-      dL/dp_i = alpha / S (dA_i - gm),  gm = sum_t dA_t p_t / S = G.(F / alpha)
-      dL/de_i = w_i dL/dp_i + (g_alpha + gm) prod_{j != i} (1 - e_j)
-    sum: A_i = p_i, occupancy S: dL/dp_i = dA_i + g_occ
-    both: de_i/dmu_i = e_i P_i d,  de_i/dP_i = -e_i d d^T / 2.
-  The product over j != i is formed from the product of the non-zero factors
-  and a count of zero factors, so e_i = 1 (a voxel centre on a mean) is exact.
+  derived by hand, formulas in ``_SplatFunction.backward``): the same waves, fill
+  and voxel factors; D = u[bin] @ G[block]^T and dL/du[bin] = (k e) @ G[block]
+  are two more GEMMs, dL/de per pair a few vectorised passes, and one Taichi
+  thread per (block, Gaussian) entry sums the pairs' gradients to mu and the
+  precision in registers. The product over j != i of (1 - e_j) is P / (1 - e_i),
+  redone exactly where a factor is zero (e_i = 1: a voxel centre on a mean).
   Gradients to scales, rotations and opacities follow by torch autograd through
   the (K,)-sized precision and weight (see ``_prepare``).
 """
@@ -109,15 +104,15 @@ def bin_gaussians(lo: torch.Tensor, hi: torch.Tensor, grid_shape, block):
 
 
 @functools.cache
-def _kernels(real_name: str, mode: str):
-    """Compile-once kernels for one dtype and mode (config baked in with ti.static).
+def _kernels(real_name: str):
+    """Compile-once kernels for one dtype: the fill of log e and the per-entry gradient sums.
 
-    ``dims`` is (X, Y, Z, bx, by, bz, nbx, nby, nbz); per-voxel side arrays are
-    indexed by block-major slot b * BV + lv, lv = (lx * by + ly) * bz + lz, which for
-    the blocks of :func:`block_shape` is the flat voxel index.
+    ``dims`` is (X, Y, Z, bx, by, bz, nbx, nby, nbz); a block's voxel slot is
+    lv = (lx * by + ly) * bz + lz, so block-major slots b * BV + lv are flat voxel
+    indices for the blocks of :func:`block_shape`. Both modes share the kernels: what
+    differs between them is per-voxel torch work.
     """
     real = {"f32": ti.f32, "f64": ti.f64}[real_name]
-    prob = mode == "probabilistic"
     r1 = ti.types.ndarray(dtype=real, ndim=1)
     r2 = ti.types.ndarray(dtype=real, ndim=2)
     r3 = ti.types.ndarray(dtype=real, ndim=3)
@@ -145,201 +140,105 @@ def _kernels(real_name: str, mode: str):
         zb = ti.min(hi[i, 2], z0 + ti.cast(dims[5], ti.i32) - 1)
         return x0, y0, z0, xa, xb, ya, yb, za, zb
 
-    def make_fill(entry_major: bool):
-        """The fill kernel for buffers (blocks, voxels, entries), or (blocks, entries, voxels)
-        when ``entry_major`` (each entry's z-runs contiguous: the forward's layout)."""
-        t_axis = 1 if entry_major else 2
-
-        @ti.kernel
-        def fill_e(means: r2, prec: r2, lo: i2, hi: i2, entry: i1, start: l1, g: r1, dims: l1, b0: ti.i64,
-                   e_buf: r3):
-            """log e_i(x), clamped to [g[5], 0], at every (voxel, entry) pair of the wave's blocks.
-
-            e_buf comes in at g[5] (e ~ 1e-38 off the pairs: zero to any tolerance) and the
-            caller exponentiates it in torch (vectorised: Taichi's exp stays scalar here).
-
-            One thread per entry (a per-voxel loop testing every entry's cube was measured
-            3x slower: indirect loads and branches per slot).
-            """
-            for bw, t in ti.ndrange(e_buf.shape[0], e_buf.shape[t_axis]):
-                b = b0 + bw
-                s0 = start[b]
-                if t < start[b + 1] - s0:
-                    i = entry[s0 + t]
-                    # Per-entry constants in registers: the compiler cannot hoist ndarray loads
-                    # past the stores into e_buf. Along z, q is a quadratic in d2.
-                    half = ti.cast(0.5, real)
-                    vs = g[3]
-                    m0, m1, m2 = means[i, 0], means[i, 1], means[i, 2]
-                    q00, q11, q22, q01, q02, q12 = prec[i, 0], prec[i, 1], prec[i, 2], prec[i, 3], prec[i, 4], prec[i, 5]
-                    by, bz = ti.cast(dims[4], ti.i32), ti.cast(dims[5], ti.i32)
-                    x0, y0, z0, xa, xb, ya, yb, za, zb = _box(b, dims, lo, hi, i)
-                    for x in range(xa, xb + 1):
-                        d0 = g[0] + (ti.cast(x, real) + half) * vs - m0
-                        for y in range(ya, yb + 1):
-                            d1 = g[1] + (ti.cast(y, real) + half) * vs - m1
-                            c0 = q00 * d0 * d0 + q11 * d1 * d1 + 2.0 * q01 * d0 * d1
-                            c1 = 2.0 * (q02 * d0 + q12 * d1)
-                            row = ((x - x0) * by + (y - y0)) * bz - z0
-                            for z in range(za, zb + 1):
-                                d2 = g[2] + (ti.cast(z, real) + half) * vs - m2
-                                q = c0 + d2 * (c1 + q22 * d2)
-                                v = ti.min(ti.max(-0.5 * q, g[5]), 0.0)
-                                if ti.static(entry_major):
-                                    e_buf[bw, t, row + z] = v
-                                else:
-                                    e_buf[bw, row + z, t] = v
-
-        return fill_e
-
-    fill_e, fill_e_entry_major = make_fill(False), make_fill(True)
-
     @ti.kernel
-    def voxel_pass(wt: r2, start: l1, g: r1, b0: ti.i64, e_buf: r3, a: r3,
-                   occ: r1, tnz: r1, nzero: i1, ssum: r1):
-        """Per voxel: products and sums over its row of e, and the row of A = (alpha / S) p or p.
+    def fill_e(means: r2, prec: r2, lo: i2, hi: i2, entry: i1, start: l1, g: r1, dims: l1, b0: ti.i64, e_buf: r3):
+        """log e_i(x), clamped to [g[5], 0], at every pair of the wave's blocks: e_buf (blocks, entries, voxels).
 
-        ``a`` may be ``e_buf`` itself: each entry is read before it is overwritten.
-        Voxels no Gaussian reaches have e ~ 1e-38 (the fill's floor) throughout, hence
-        S <= S_MIN and a zero row in probabilistic mode, and rows ~1e-38 in sum mode.
+        e_buf comes in at g[5] (e ~ 1e-38 off the pairs: zero to any tolerance) and the
+        caller exponentiates it in torch (vectorised: Taichi's exp stays scalar here).
+        Entry-major, so each entry's z-runs are contiguous and the GEMM takes A^T as is.
+
+        One thread per entry (a per-voxel loop testing every entry's cube was measured
+        3x slower: indirect loads and branches per slot).
         """
-        for bw, lv in ti.ndrange(a.shape[0], a.shape[1]):
-            b = b0 + bw
-            v = b * a.shape[1] + lv
-            n = ti.cast(start[b + 1] - start[b], ti.i32)
-            t_nz = ti.cast(1.0, real)
-            nz = 0
-            s = ti.cast(0.0, real)
-            for t in range(n):
-                e = e_buf[bw, lv, t]
-                s += wt[bw, t] * e
-                if ti.static(prob):
-                    one_m = 1.0 - e
-                    if one_m != 0.0:
-                        t_nz *= one_m
-                    else:
-                        nz += 1
-            k = ti.cast(1.0, real)
-            if ti.static(prob):
-                alpha = ti.cast(1.0, real)
-                if nz == 0:
-                    alpha = 1.0 - t_nz
-                k = ti.cast(0.0, real)
-                if s > g[4]:
-                    k = alpha / s
-                occ[v] = alpha
-                tnz[v] = t_nz
-                nzero[v] = nz
-            else:
-                occ[v] = s
-            ssum[v] = s
-            for t in range(n):
-                a[bw, lv, t] = k * wt[bw, t] * e_buf[bw, lv, t]
-            for t in range(n, a.shape[2]):
-                a[bw, lv, t] = ti.cast(0.0, real)
-
-    @ti.kernel
-    def pair_grads(wt: r2, start: l1, g: r1, b0: ti.i64, e_buf: r3, da: r3,
-                   extra: r3, occ: r1, gocc: r1, tnz: r1, nzero: i1, ssum: r1):
-        """dA (= G . f_i per pair) -> dL/dp_i in ``da``; the alpha part of dL/de_i in ``extra``.
-
-        Rows are walked without cube tests: entries that are not pairs get values
-        that entry_grads never reads.
-        """
-        for bw, lv in ti.ndrange(da.shape[0], da.shape[1]):
-            b = b0 + bw
-            v = b * da.shape[1] + lv
-            n = ti.cast(start[b + 1] - start[b], ti.i32)
-            if ti.static(prob):
-                s = ssum[v]
-                k = ti.cast(0.0, real)
-                gm = ti.cast(0.0, real)
-                if s > g[4]:
-                    k = occ[v] / s
-                    for t in range(n):
-                        gm += da[bw, lv, t] * wt[bw, t] * e_buf[bw, lv, t]
-                    gm /= s
-                galpha = gocc[v] + gm
-                nz = nzero[v]
-                t_nz = tnz[v]
-                for t in range(n):
-                    one_m = 1.0 - e_buf[bw, lv, t]
-                    dalpha = ti.cast(0.0, real)
-                    if one_m != 0.0:
-                        if nz == 0:
-                            dalpha = t_nz / one_m
-                    elif nz == 1:
-                        dalpha = t_nz
-                    da[bw, lv, t] = k * (da[bw, lv, t] - gm)
-                    extra[bw, lv, t] = galpha * dalpha
-            else:
-                go = gocc[v]
-                for t in range(n):
-                    da[bw, lv, t] = da[bw, lv, t] + go
-
-    @ti.kernel
-    def entry_grads(means: r2, prec: r2, weight: r1, lo: i2, hi: i2, entry: i1, start: l1, g: r1,
-                    dims: l1, b0: ti.i64, e_buf: r3, da: r3, extra: r3, gpar: r2):
-        """Per (block, Gaussian) entry: sums over its pairs of dL/dmu, dL/dP (6), dL/dw."""
-        for bw, t in ti.ndrange(da.shape[0], da.shape[2]):
+        for bw, t in ti.ndrange(e_buf.shape[0], e_buf.shape[1]):
             b = b0 + bw
             s0 = start[b]
             if t < start[b + 1] - s0:
                 i = entry[s0 + t]
-                w = weight[i]
+                # Per-entry constants in registers: the compiler cannot hoist ndarray loads
+                # past the stores into e_buf. Along z, q is a quadratic in d2.
                 half = ti.cast(0.5, real)
                 vs = g[3]
                 m0, m1, m2 = means[i, 0], means[i, 1], means[i, 2]
                 q00, q11, q22, q01, q02, q12 = prec[i, 0], prec[i, 1], prec[i, 2], prec[i, 3], prec[i, 4], prec[i, 5]
                 by, bz = ti.cast(dims[4], ti.i32), ti.cast(dims[5], ti.i32)
-                a0 = ti.cast(0.0, real)
-                a1 = ti.cast(0.0, real)
-                a2 = ti.cast(0.0, real)
+                x0, y0, z0, xa, xb, ya, yb, za, zb = _box(b, dims, lo, hi, i)
+                for x in range(xa, xb + 1):
+                    d0 = g[0] + (ti.cast(x, real) + half) * vs - m0
+                    for y in range(ya, yb + 1):
+                        d1 = g[1] + (ti.cast(y, real) + half) * vs - m1
+                        c0 = q00 * d0 * d0 + q11 * d1 * d1 + 2.0 * q01 * d0 * d1
+                        c1 = 2.0 * (q02 * d0 + q12 * d1)
+                        row = ((x - x0) * by + (y - y0)) * bz - z0
+                        for z in range(za, zb + 1):
+                            d2 = g[2] + (ti.cast(z, real) + half) * vs - m2
+                            q = c0 + d2 * (c1 + q22 * d2)
+                            e_buf[bw, t, row + z] = ti.min(ti.max(-0.5 * q, g[5]), 0.0)
+
+    @ti.kernel
+    def entry_grads(means: r2, prec: r2, lo: i2, hi: i2, entry: i1, start: l1, g: r1, dims: l1, b0: ti.i64,
+                    c_buf: r3, gpar: r2):
+        """Per (block, Gaussian) entry, over its pairs: sums of c P d (dL/dmu) and of -c d d^T / 2
+        (dL/dP, 6 unique entries, off-diagonals doubled), with c = dL/de e from c_buf (blocks,
+        entries, voxels). One thread per entry; it owns its row of gpar."""
+        for bw, t in ti.ndrange(c_buf.shape[0], c_buf.shape[1]):
+            b = b0 + bw
+            s0 = start[b]
+            if t < start[b + 1] - s0:
+                i = entry[s0 + t]
+                half = ti.cast(0.5, real)
+                vs = g[3]
+                m0, m1, m2 = means[i, 0], means[i, 1], means[i, 2]
+                by, bz = ti.cast(dims[4], ti.i32), ti.cast(dims[5], ti.i32)
+                # First and second moments of c over the pairs; P d and d d^T follow per entry.
+                s0_ = ti.cast(0.0, real)
+                s1_ = ti.cast(0.0, real)
+                s2_ = ti.cast(0.0, real)
                 p0 = ti.cast(0.0, real)
                 p1 = ti.cast(0.0, real)
                 p2 = ti.cast(0.0, real)
                 p3 = ti.cast(0.0, real)
                 p4 = ti.cast(0.0, real)
                 p5 = ti.cast(0.0, real)
-                aw = ti.cast(0.0, real)
                 x0, y0, z0, xa, xb, ya, yb, za, zb = _box(b, dims, lo, hi, i)
                 for x in range(xa, xb + 1):
                     d0 = g[0] + (ti.cast(x, real) + half) * vs - m0
                     for y in range(ya, yb + 1):
                         d1 = g[1] + (ti.cast(y, real) + half) * vs - m1
                         row = ((x - x0) * by + (y - y0)) * bz - z0
+                        # Sums over the z-run first: c, c d2, c d2^2 (d0, d1 are constant on it).
+                        r0 = ti.cast(0.0, real)
+                        r1_ = ti.cast(0.0, real)
+                        r2_ = ti.cast(0.0, real)
                         for z in range(za, zb + 1):
                             d2 = g[2] + (ti.cast(z, real) + half) * vs - m2
-                            lv = row + z
-                            e = e_buf[bw, lv, t]
-                            gp = da[bw, lv, t]
-                            aw += gp * e
-                            gee = e * gp * w
-                            if ti.static(prob):
-                                gee += e * extra[bw, lv, t]
-                            a0 += gee * (q00 * d0 + q01 * d1 + q02 * d2)
-                            a1 += gee * (q01 * d0 + q11 * d1 + q12 * d2)
-                            a2 += gee * (q02 * d0 + q12 * d1 + q22 * d2)
-                            h = -0.5 * gee
-                            p0 += h * d0 * d0
-                            p1 += h * d1 * d1
-                            p2 += h * d2 * d2
-                            p3 += 2.0 * h * d0 * d1
-                            p4 += 2.0 * h * d0 * d2
-                            p5 += 2.0 * h * d1 * d2
+                            c = c_buf[bw, t, row + z]
+                            r0 += c
+                            r1_ += c * d2
+                            r2_ += c * d2 * d2
+                        s0_ += r0 * d0
+                        s1_ += r0 * d1
+                        s2_ += r1_
+                        p0 += r0 * d0 * d0
+                        p1 += r0 * d1 * d1
+                        p2 += r2_
+                        p3 += r0 * d0 * d1
+                        p4 += r1_ * d0
+                        p5 += r1_ * d1
+                q00, q11, q22, q01, q02, q12 = prec[i, 0], prec[i, 1], prec[i, 2], prec[i, 3], prec[i, 4], prec[i, 5]
                 j = s0 + t
-                gpar[j, 0] = a0
-                gpar[j, 1] = a1
-                gpar[j, 2] = a2
-                gpar[j, 3] = p0
-                gpar[j, 4] = p1
-                gpar[j, 5] = p2
-                gpar[j, 6] = p3
-                gpar[j, 7] = p4
-                gpar[j, 8] = p5
-                gpar[j, 9] = aw
+                gpar[j, 0] = q00 * s0_ + q01 * s1_ + q02 * s2_
+                gpar[j, 1] = q01 * s0_ + q11 * s1_ + q12 * s2_
+                gpar[j, 2] = q02 * s0_ + q12 * s1_ + q22 * s2_
+                gpar[j, 3] = -0.5 * p0
+                gpar[j, 4] = -0.5 * p1
+                gpar[j, 5] = -0.5 * p2
+                gpar[j, 6] = -p3
+                gpar[j, 7] = -p4
+                gpar[j, 8] = -p5
 
-    return fill_e, fill_e_entry_major, voxel_pass, pair_grads, entry_grads
+    return fill_e, entry_grads
 
 
 def _wave_budget(nvox: int, channels: int) -> int:
@@ -380,32 +279,59 @@ def _padded_entries(entry, start, b0, b1, width, pad):
     return torch.where(valid, ent, torch.full_like(ent, pad))
 
 
-def _normalise(e, wt, occ, mode: str):
-    """In place, e (n, W, BV) (entry-major) -> A^T, and occupancy (n, BV) written: vectorised torch passes.
+def _voxel_factors(e, wt, mode: str, scratch):
+    """Per voxel of a wave, from e (n, W, BV) (entry-major) and the entries' weights wt (n, W).
 
-    probabilistic: alpha = 1 - prod(1 - e) (e <= 1 by the fill's clamp, and e = 1 gives
-    alpha = 1 exactly; a product measured faster than -expm1(sum log1p(-e))), S = sum w e,
-    A = (alpha / S) w e, and A = 0 where S <= S_MIN; sum: occupancy S, A = w e.
-    Measured faster than the Taichi voxel pass, whose loops stay scalar; the backward
-    still runs that pass, which also keeps the zero-factor counts it needs.
+    S = sum_t w_t e_t. probabilistic: P = prod_t (1 - e_t) with 1 - e left in
+    ``scratch`` (e's size, reused across waves: a fresh 8 MB tensor per wave is faulted
+    in anew), alpha = 1 - P (e <= 1 by the fill's clamp, and e = 1 gives alpha = 1
+    exactly; a product measured faster than -expm1(sum log1p(-e))), k = alpha / S and
+    0 where S <= S_MIN (issue 2's rule). sum: alpha = S (the occupancy), P = k = None.
+    Vectorised torch passes: Taichi's per-voxel loops stay scalar.
+
+    Returns:
+        s, p, alpha, k: (n, BV) each (p, k None in sum mode).
     """
     s = torch.bmm(wt[:, None, :], e).squeeze(1)
-    if mode == "probabilistic":
-        alpha = torch.rsub(e, 1.0).prod(1).neg_().add_(1.0)
-        k = torch.where(s > S_MIN, alpha / s.clamp_min(S_MIN), torch.zeros_like(s))
-        occ.copy_(alpha)
-        e.mul_(wt[:, :, None]).mul_(k[:, None, :])
-    else:
-        occ.copy_(s)
-        e.mul_(wt[:, :, None])
+    if mode != "probabilistic":
+        return s, None, s, None
+    one = torch.ones((), dtype=e.dtype, device=e.device)
+    p = torch.sub(one, e, out=scratch).prod(1)
+    alpha = torch.rsub(p, 1.0)
+    k = torch.where(s > S_MIN, alpha / s.clamp_min(S_MIN), torch.zeros_like(s))
+    return s, p, alpha, k
+
+
+def _others_product(one_m, p, e):
+    """T_i = prod_{j != i} (1 - e_j) per (entry, voxel): ``one_m`` (n, W, BV) is overwritten with it.
+
+    P / (1 - e_i) where no factor is zero; the voxels with P = 0 (a factor exactly 0,
+    i.e. e_i = 1 at a voxel centre on a mean, or an underflowed product) are redone
+    exactly from e: a column with one zero factor gives the product of the others at
+    that entry and 0 elsewhere, one with two or more gives 0.
+    """
+    t = one_m.reciprocal_().mul_(p[:, None, :])
+    zb, zv = torch.nonzero(p == 0, as_tuple=True)
+    if len(zb):
+        om = 1.0 - e[zb, :, zv]  # (m, W)
+        zero = om == 0
+        nz = zero.sum(1, keepdim=True)
+        rest = torch.where(zero, torch.ones_like(om), om).prod(1, keepdim=True)
+        t[zb, :, zv] = torch.where(nz == 0, rest / om, torch.where(zero & (nz == 1), rest, torch.zeros_like(om)))
+    return t
 
 
 class _SplatFunction(torch.autograd.Function):
-    """(means, prec6, weight, feats) -> (features (V, C), occupancy (V,)) in flat voxel order."""
+    """(means, prec6, weight, feats) -> (features (V, C), occupancy (V,)) in flat voxel order.
+
+    Both passes walk the same waves with the same fill; the weights w live in the
+    features (u_i = w_i f_i, formed once per call), so a wave's coefficients are e
+    scaled per voxel only: F_v = k_v sum_i e_iv u_i (k = alpha / S, or 1 in sum mode).
+    """
 
     @staticmethod
     def forward(ctx, means, prec6, weight, feats, lo, hi, entry, start, g, dims, mode):
-        _, fill_t, _, _, _ = _kernels("f64" if means.dtype == torch.float64 else "f32", mode)
+        fill_e, _ = _kernels("f64" if means.dtype == torch.float64 else "f32")
         bv, c = int(dims[3] * dims[4] * dims[5]), feats.shape[1]
         nvox = int(dims[0] * dims[1] * dims[2])
         opts = dict(dtype=feats.dtype, device=feats.device)
@@ -413,60 +339,106 @@ class _SplatFunction(torch.autograd.Function):
         occ = torch.empty(nvox, **opts)  # every voxel lies in one wave: fully written
         # Detached: Taichi keys compiled kernels on requires_grad too.
         means_d, prec_d, weight_d = means.detach(), prec6.detach(), weight.detach()
-        fpad = torch.cat([feats.detach(), feats.new_zeros(1, c)])
+        upad = torch.cat([feats.detach() * weight_d[:, None], feats.new_zeros(1, c)])
         wpad = torch.cat([weight_d, weight_d.new_zeros(1)])
         entry_l = entry.long()
-        for b0, b1, width in _waves(start, bv, _wave_budget(nvox, c)):
+        waves = _waves(start, bv, _wave_budget(nvox, c))
+        work = _Workspace(waves, bv, 2, opts)
+        for b0, b1, width in waves:
             nb = b1 - b0
-            # (blocks, entries, voxels): the fill's z-runs are contiguous, and the GEMM takes A^T as is.
-            a = torch.full((nb, width, bv), LOG_E_MIN[feats.dtype], **opts)
+            e, scratch = work.views(nb, width)
+            e.fill_(LOG_E_MIN[feats.dtype])
+            fill_e(means_d, prec_d, lo, hi, entry, start, g, dims, b0, e)
+            e.exp_()
             ids = _padded_entries(entry_l, start, b0, b1, width, len(feats))
-            fill_t(means_d, prec_d, lo, hi, entry, start, g, dims, b0, a)
-            a.exp_()
-            _normalise(a, wpad[ids], occ[b0 * bv:b1 * bv].view(nb, bv), mode)
-            fb = torch.index_select(fpad, 0, ids.reshape(-1)).view(nb, width, c)
-            torch.bmm(a.transpose(1, 2), fb, out=out[b0 * bv:b1 * bv].view(nb, bv, c))
+            _, _, alpha, k = _voxel_factors(e, wpad[ids], mode, scratch)
+            occ[b0 * bv:b1 * bv].view(nb, bv).copy_(alpha)
+            if k is not None:
+                e.mul_(k[:, None, :])
+            ub = torch.index_select(upad, 0, ids.reshape(-1)).view(nb, width, c)
+            torch.bmm(e.transpose(1, 2), ub, out=out[b0 * bv:b1 * bv].view(nb, bv, c))
         ctx.mode = mode
         ctx.save_for_backward(means, prec6, weight, feats, lo, hi, entry, start, g, dims)
         return out, occ
 
     @staticmethod
     def backward(ctx, gout, gocc):
+        """With D_iv = G_v . u_i (a GEMM), gm = sum_i e_i D_i / S = G . F / alpha and T_i the
+        product of (1 - e_j) over j != i:
+
+            probabilistic: dL/de_i = k (D_i - w_i gm) + T_i (g_occ + gm),
+                           dL/dw_i |direct = -sum_v e_iv k gm,
+            sum:           dL/de_i = D_i + w_i g_occ,  dL/dw_i |direct = sum_v e_iv g_occ;
+            both:          dL/du_i = sum_v k e_iv G_v (a GEMM), df_i = w_i dL/du_i,
+                           dw_i = f_i . dL/du_i + direct part,
+                           de_i/dmu_i = e_i P_i d,  de_i/dP_i = -e_i d d^T / 2.
+
+        Gradients to scales, rotations and opacities follow by torch autograd through
+        the (K,)-sized precision and weight (see ``_prepare``).
+        """
         means, prec6, weight, feats, lo, hi, entry, start, g, dims = ctx.saved_tensors
-        fill_e, _, voxel_pass, pair_grads, entry_grads = _kernels(
-            "f64" if means.dtype == torch.float64 else "f32", ctx.mode)
+        prob = ctx.mode == "probabilistic"
+        fill_e, entry_grads = _kernels("f64" if means.dtype == torch.float64 else "f32")
         bv = int(dims[3] * dims[4] * dims[5])
         nvox = int(dims[0] * dims[1] * dims[2])
-        k, c = feats.shape
+        k_n, c = feats.shape
         opts = dict(dtype=feats.dtype, device=feats.device)
         gout = torch.zeros(nvox, c, **opts) if gout is None else gout.contiguous()
         gocc = torch.zeros(nvox, **opts) if gocc is None else gocc.contiguous()
-        occ, tnz, ssum = (torch.empty(nvox, **opts) for _ in range(3))
-        nzero = torch.empty(nvox, dtype=torch.int32, device=feats.device)
-        means_d, prec_d, weight_d = means.detach(), prec6.detach(), weight.detach()
-        fpad = torch.cat([feats.detach(), feats.new_zeros(1, c)])
-        gfeat = torch.zeros(k + 1, c, **opts)
-        gpar = torch.empty(len(entry), 10, **opts)
+        means_d, prec_d, weight_d, feats_d = means.detach(), prec6.detach(), weight.detach(), feats.detach()
+        upad = torch.cat([feats_d * weight_d[:, None], feats.new_zeros(1, c)])
         wpad = torch.cat([weight_d, weight_d.new_zeros(1)])
+        gu = torch.zeros(k_n + 1, c, **opts)  # dL/du, the pad row last
+        gw = torch.zeros(k_n + 1, **opts)  # direct part of dL/dw
+        gpar = torch.empty(len(entry), 9, **opts)
         entry_l = entry.long()
-        for b0, b1, width in _waves(start, bv, _wave_budget(nvox, c)):
+        waves = _waves(start, bv, _wave_budget(nvox, c))
+        work = _Workspace(waves, bv, 4, opts)
+        for b0, b1, width in waves:
             nb = b1 - b0
-            e_buf = torch.full((nb, bv, width), LOG_E_MIN[feats.dtype], **opts)
-            a = torch.empty_like(e_buf)
-            ids = _padded_entries(entry_l, start, b0, b1, width, k)
-            wt = wpad[ids]
-            fill_e(means_d, prec_d, lo, hi, entry, start, g, dims, b0, e_buf)
-            e_buf.exp_()
-            voxel_pass(wt, start, g, b0, e_buf, a, occ, tnz, nzero, ssum)
+            e, scratch, d, a = work.views(nb, width)
+            e.fill_(LOG_E_MIN[feats.dtype])
+            fill_e(means_d, prec_d, lo, hi, entry, start, g, dims, b0, e)
+            e.exp_()
+            ids = _padded_entries(entry_l, start, b0, b1, width, k_n)
+            flat_ids, wt = ids.reshape(-1), wpad[ids]
+            s, p, _, k = _voxel_factors(e, wt, ctx.mode, scratch)
             gblk = gout[b0 * bv:b1 * bv].view(nb, bv, c)
-            gfeat.index_add_(0, ids.reshape(-1), torch.bmm(a.transpose(1, 2), gblk).reshape(-1, c))
-            fb = torch.index_select(fpad, 0, ids.reshape(-1)).view(nb, width, c)
-            da = torch.bmm(gblk, fb.transpose(1, 2))
-            extra = a  # A is spent: its buffer holds the alpha part of dL/de
-            pair_grads(wt, start, g, b0, e_buf, da, extra, occ, gocc, tnz, nzero, ssum)
-            entry_grads(means_d, prec_d, weight_d, lo, hi, entry, start, g, dims, b0, e_buf, da, extra, gpar)
-        gp = torch.zeros(k, 10, **opts).index_add_(0, entry.long(), gpar)
-        return (gp[:, 0:3], gp[:, 3:9], gp[:, 9], gfeat[:k]) + (None,) * 7
+            gob = gocc[b0 * bv:b1 * bv].view(nb, bv)
+            ub = torch.index_select(upad, 0, flat_ids).view(nb, width, c)
+            torch.bmm(ub, gblk.transpose(1, 2), out=d)
+            if prob:
+                gm = torch.mul(e, d, out=a).sum(1)
+                gm = torch.where(s > S_MIN, gm / s.clamp_min(S_MIN), torch.zeros_like(gm))
+                torch.mul(e, k[:, None, :], out=a)
+                gu.index_add_(0, flat_ids, torch.bmm(a, gblk).view(-1, c))
+                gw.index_add_(0, flat_ids, torch.bmm(e, (k * gm)[:, :, None]).view(-1).neg_())
+                t = _others_product(scratch, p, e)
+                d.baddbmm_(wt[:, :, None], gm[:, None, :], alpha=-1.0).mul_(k[:, None, :])
+                d.addcmul_(t, (gob + gm)[:, None, :])
+            else:
+                gu.index_add_(0, flat_ids, torch.bmm(e, gblk).view(-1, c))
+                gw.index_add_(0, flat_ids, torch.bmm(e, gob[:, :, None]).view(-1))
+                d.baddbmm_(wt[:, :, None], gob[:, None, :])
+            entry_grads(means_d, prec_d, lo, hi, entry, start, g, dims, b0, d.mul_(e), gpar)
+        gp = torch.zeros(k_n, 9, **opts).index_add_(0, entry_l, gpar)
+        gu = gu[:k_n]
+        gweight = gw[:k_n] + (gu * feats_d).sum(1)
+        return (gp[:, 0:3], gp[:, 3:9], gweight, gu * weight_d[:, None]) + (None,) * 7
+
+
+class _Workspace:
+    """``count`` buffers of the largest wave's (blocks, width, BV) size, allocated once per call
+    (each is touched only where a wave needs it: the sum mode never faults its scratch in)."""
+
+    def __init__(self, waves, bv: int, count: int, opts):
+        self.bv = bv
+        most = max((b1 - b0) * width * bv for b0, b1, width in waves)
+        self.bufs = [torch.empty(most, **opts) for _ in range(count)]
+
+    def views(self, nb: int, width: int):
+        n = nb * width * self.bv
+        return [buf[:n].view(nb, width, self.bv) for buf in self.bufs]
 
 
 def splat_taichi(field, grid, mode: str, scale_multiplier: float, min_radius: int):

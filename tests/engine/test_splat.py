@@ -76,9 +76,12 @@ def test_gradcheck(mode, which, gen):
 @pytest.mark.parametrize("mode", MODES)
 def test_gradients_match_torch_reference(mode, gen):
     params = [t.requires_grad_() for t in random_field(gen, k=12, c=4)]
-    # One mean exactly on a voxel centre: e = 1 there, a zero factor in the product.
+    # Means exactly on voxel centres: e = 1 there, a zero factor in the product; two of
+    # them on one centre give two zero factors.
     with torch.no_grad():
         params[0][0] = torch.tensor(GRID.origin, dtype=torch.float64) + 2.5 * GRID.voxel_size
+        params[0][1] = torch.tensor(GRID.origin, dtype=torch.float64) + 4.5 * GRID.voxel_size
+        params[0][2] = params[0][1]
     wf = torch.randn(7, 6, 5, 4, generator=gen, dtype=torch.float64)
     wo = torch.randn(7, 6, 5, generator=gen, dtype=torch.float64)
     grads = {}
