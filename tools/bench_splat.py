@@ -12,12 +12,15 @@ Per backend: forward time (autograd on, as in training), forward+backward time
 peak memory, and (Gaussian, voxel) pairs per second. The machine's copy
 bandwidth is measured in the same run (``dst.copy_(src)`` on preallocated
 buffers the size of the output); the bandwidth floor is the time to copy the
-output tensors once at that rate. Two more bounds are measured and printed
+output tensors once at that rate. Three more bounds are measured and printed
 beside it: writing a freshly allocated output once (on the CPU the kernel
 faults in every new page on first touch, which a copy between warm buffers
-never pays) and the pair GEMM floor, one multiply-add per (Gaussian, voxel)
-pair and channel at the rate the machine's batched GEMM reaches on blocks
-near the splat's (see :func:`gemm_flops`).
+never pays); the pair GEMM floor, one multiply-add per (Gaussian, voxel)
+pair and channel at the rate the machine's batched GEMM reaches on the
+splat's wave shape (see :func:`gemm_flops`); and the design's own GEMM, the
+same rate over the coefficient slots the Taichi forward multiplies (pairs
+plus the padding of reach cubes to blocks and of blocks to their wave's
+widest bin, see :func:`coefficient_slots`).
 
 Memory method: torch's CPU allocations are invisible to tracemalloc, so the
 peak is the process's resident high-water mark (``VmHWM``, reset through
@@ -55,6 +58,7 @@ from engine import GaussianField, VoxelGrid  # noqa: E402
 from engine.demo import random_field  # noqa: E402
 from engine.splat import splat  # noqa: E402
 from engine.splat._prepare import reach_cubes  # noqa: E402
+from engine.splat._taichi import _wave_budget, _waves, bin_gaussians, block_shape  # noqa: E402
 
 SCALES = {
     "small": dict(k=1024, c=32, grid=VoxelGrid((-20.0, -20.0, -1.0), 0.4, (100, 100, 8))),
@@ -127,13 +131,26 @@ def fresh_write_seconds(nbytes: int, device, repeats: int = 3) -> float:
 
 
 def gemm_flops(device, c: int, repeats: int = 5) -> float:
-    """Float32 FLOP/s of a batched GEMM near the Taichi splat's shapes: 256 products of
-    (64 x 64) by (64 x C) (the splat's are 128 voxels by a few hundred entries by C)."""
-    a = torch.rand(256, 64, 64, device=device)
-    b = torch.rand(256, 64, c, device=device)
-    out = torch.empty(256, 64, c, device=device)
-    torch.bmm(a, b, out=out)
-    return 2 * 256 * 64 * 64 * c / _median_seconds(lambda: torch.bmm(a, b, out=out), device, repeats)
+    """Float32 FLOP/s of the batched GEMM shape the Taichi splat runs per wave: 128 blocks of
+    (128 voxels x 96 entries) by (96 entries x C), the coefficients a transposed view as
+    in the splat, into a preallocated output."""
+    a = torch.rand(128, 96, 128, device=device)
+    b = torch.rand(128, 96, c, device=device)
+    out = torch.empty(128, 128, c, device=device)
+    torch.bmm(a.transpose(1, 2), b, out=out)
+    return 2 * 128 * 128 * 96 * c / _median_seconds(lambda: torch.bmm(a.transpose(1, 2), b, out=out), device, repeats)
+
+
+def coefficient_slots(field: GaussianField, grid: VoxelGrid) -> int:
+    """(voxel, entry) coefficient slots the Taichi splat's forward GEMMs multiply: every
+    block's voxels times the widest bin of its wave (its design's padding included)."""
+    keep = field.opacities != 0
+    lo, hi = reach_cubes(field.means[keep], field.scales[keep], grid, 3.0, 1)
+    block = block_shape(grid.shape)
+    _, start = bin_gaussians(lo, hi, grid.shape, block)
+    bv = block[0] * block[1] * block[2]
+    waves = _waves(start, bv, _wave_budget(grid.num_voxels, field.num_channels))
+    return sum((b1 - b0) * bv * width for b0, b1, width in waves)
 
 
 def _sync(device):
@@ -208,9 +225,11 @@ def bench_scale(name, arch, repeats, ref_repeats, seed):
     # machine's GEMM rate.
     fresh = fresh_write_seconds(out_bytes, dev)
     flops = gemm_flops(dev, c)
+    slots = coefficient_slots(field, grid)
     row = {"K": k, "C": c, "grid_shape": list(grid.shape), "pairs": pairs, "output_bytes": out_bytes,
            "copy_bandwidth_Bps": bw, "bandwidth_floor_s": floor, "fresh_output_write_s": fresh,
-           "gemm_flops": flops, "pair_gemm_floor_s": 2.0 * pairs * c / flops}
+           "gemm_flops": flops, "pair_gemm_floor_s": 2.0 * pairs * c / flops,
+           "coefficient_slots": slots, "slot_gemm_s": 2.0 * slots * c / flops}
     row["taichi"] = bench_backend(field, grid, "taichi", repeats, gf, go)
     row["torch"] = bench_backend(field, grid, "torch", ref_repeats, gf, go)
     for b in ("taichi", "torch"):
@@ -225,6 +244,8 @@ def bench_scale(name, arch, repeats, ref_repeats, seed):
         "forward_backward_speedup_vs_torch": ref["forward_backward_s"] / t["forward_backward_s"],
         "taichi_forward_over_bandwidth_floor": t["forward_s"] / floor,
         "taichi_forward_over_fresh_write_plus_gemm_floor": t["forward_s"] / (fresh + row["pair_gemm_floor_s"]),
+        "taichi_forward_over_fresh_write_plus_slot_gemm": t["forward_s"] / (fresh + row["slot_gemm_s"]),
+        "slot_gemm_over_bandwidth_floor": row["slot_gemm_s"] / floor,
         "taichi_forward_peak_over_output": t["forward_peak_over_output"],
         "taichi_forward_backward_peak_over_output": t["forward_backward_peak_over_output"],
     }
@@ -254,6 +275,10 @@ def print_table(results):
               f"included), one FMA per (pair, channel) at the GEMM rate {row['gemm_flops'] / 1e9:.0f} GFLOP/s "
               f"{row['pair_gemm_floor_s']:.3f} s; fwd / their sum "
               f"{q['taichi_forward_over_fresh_write_plus_gemm_floor']:.1f}x")
+        print(f"{name:6s} design : the forward's GEMMs multiply {row['coefficient_slots'] / 1e6:.1f} M coefficient "
+              f"slots ({row['pairs'] / row['coefficient_slots']:.0%} of them pairs): {row['slot_gemm_s']:.3f} s at "
+              f"that rate = {q['slot_gemm_over_bandwidth_floor']:.1f}x the bandwidth floor on their own; fwd / "
+              f"(fresh write + slot GEMM) {q['taichi_forward_over_fresh_write_plus_slot_gemm']:.1f}x")
 
 
 def main(argv=None):
