@@ -191,10 +191,10 @@ def _kernels(real_name: str):
                 vs = g[3]
                 m0, m1, m2 = means[i, 0], means[i, 1], means[i, 2]
                 by, bz = ti.cast(dims[4], ti.i32), ti.cast(dims[5], ti.i32)
-                # First and second moments of c over the pairs; P d and d d^T follow per entry.
-                s0_ = ti.cast(0.0, real)
-                s1_ = ti.cast(0.0, real)
-                s2_ = ti.cast(0.0, real)
+                # First (f) and second (p) moments of c d over the pairs; P d and d d^T follow per entry.
+                f0 = ti.cast(0.0, real)
+                f1 = ti.cast(0.0, real)
+                f2 = ti.cast(0.0, real)
                 p0 = ti.cast(0.0, real)
                 p1 = ti.cast(0.0, real)
                 p2 = ti.cast(0.0, real)
@@ -207,30 +207,30 @@ def _kernels(real_name: str):
                     for y in range(ya, yb + 1):
                         d1 = g[1] + (ti.cast(y, real) + half) * vs - m1
                         row = ((x - x0) * by + (y - y0)) * bz - z0
-                        # Sums over the z-run first: c, c d2, c d2^2 (d0, d1 are constant on it).
-                        r0 = ti.cast(0.0, real)
-                        r1_ = ti.cast(0.0, real)
-                        r2_ = ti.cast(0.0, real)
+                        # Sums over the z-run first (d0, d1 are constant on it): c, c d2, c d2^2.
+                        run = ti.cast(0.0, real)
+                        run_z = ti.cast(0.0, real)
+                        run_zz = ti.cast(0.0, real)
                         for z in range(za, zb + 1):
                             d2 = g[2] + (ti.cast(z, real) + half) * vs - m2
                             c = c_buf[bw, t, row + z]
-                            r0 += c
-                            r1_ += c * d2
-                            r2_ += c * d2 * d2
-                        s0_ += r0 * d0
-                        s1_ += r0 * d1
-                        s2_ += r1_
-                        p0 += r0 * d0 * d0
-                        p1 += r0 * d1 * d1
-                        p2 += r2_
-                        p3 += r0 * d0 * d1
-                        p4 += r1_ * d0
-                        p5 += r1_ * d1
+                            run += c
+                            run_z += c * d2
+                            run_zz += c * d2 * d2
+                        f0 += run * d0
+                        f1 += run * d1
+                        f2 += run_z
+                        p0 += run * d0 * d0
+                        p1 += run * d1 * d1
+                        p2 += run_zz
+                        p3 += run * d0 * d1
+                        p4 += run_z * d0
+                        p5 += run_z * d1
                 q00, q11, q22, q01, q02, q12 = prec[i, 0], prec[i, 1], prec[i, 2], prec[i, 3], prec[i, 4], prec[i, 5]
                 j = s0 + t
-                gpar[j, 0] = q00 * s0_ + q01 * s1_ + q02 * s2_
-                gpar[j, 1] = q01 * s0_ + q11 * s1_ + q12 * s2_
-                gpar[j, 2] = q02 * s0_ + q12 * s1_ + q22 * s2_
+                gpar[j, 0] = q00 * f0 + q01 * f1 + q02 * f2
+                gpar[j, 1] = q01 * f0 + q11 * f1 + q12 * f2
+                gpar[j, 2] = q02 * f0 + q12 * f1 + q22 * f2
                 gpar[j, 3] = -0.5 * p0
                 gpar[j, 4] = -0.5 * p1
                 gpar[j, 5] = -0.5 * p2
