@@ -20,8 +20,10 @@ Design (why it is shaped like this):
   voxels) buffer); torch's vectorised passes take the exp and the per-voxel sums
   and products (``_voxel_factors``), and the product runs as one batched GEMM per
   wave of consecutive blocks. Measured here: Taichi's loops stay scalar (its
-  channel loops about 3 GFMA/s, its exp ~10x slower than torch's) and ``+=`` on
-  global memory compiles to an atomic CAS, while the GEMM runs at 100+ GFLOP/s.
+  channel loops about 3 GFMA/s, its exp 3-10x slower than torch's; a fill that
+  writes every slot of a block, branch-free and unrolled, ran 2x slower than this
+  one after torch's fill_) and ``+=`` on global memory compiles to an atomic CAS,
+  while the GEMM runs at 100+ GFLOP/s.
 - Backward (Taichi autodiff is wrong for this loop shape, see TAICHI_NOTES.md;
   derived by hand, formulas in ``_SplatFunction.backward``): the same waves, fill
   and voxel factors; D = u[bin] @ G[block]^T and dL/du[bin] = (k e) @ G[block]
