@@ -6,8 +6,33 @@ import torch.nn.functional as F
 from torch import nn
 
 
+class StridedConv3d(nn.Conv3d):
+    """``nn.Conv3d`` that leaves CPU bf16 autocast in the one case oneDNN gets wrong.
+
+    PyTorch issue 169688 (fix proposed in PR 188426, open): on CPUs with AVX512-bf16 or
+    AMX, bf16 conv3d runs a oneDNN primitive whose result is wrong when the innermost
+    output size is 1 and its stride is above 1 (errors larger than the output itself).
+    Such a convolution runs in float32 here; every other one is left to autocast. Only
+    thin grids meet the case (e.g. Z = 2 at stride 2, as in the model tests' tiny grid).
+    """
+
+    def _degenerate_under_cpu_bf16(self, x: torch.Tensor) -> bool:
+        if x.device.type != "cpu" or self.stride[-1] <= 1 or not torch.is_autocast_enabled("cpu"):
+            return False
+        if torch.get_autocast_dtype("cpu") != torch.bfloat16:
+            return False
+        k, s, p, d = self.kernel_size[-1], self.stride[-1], self.padding[-1], self.dilation[-1]
+        return (x.shape[-1] + 2 * p - d * (k - 1) - 1) // s + 1 == 1
+
+    def forward(self, x):
+        if self._degenerate_under_cpu_bf16(x):
+            with torch.autocast("cpu", enabled=False):
+                return super().forward(x.float())
+        return super().forward(x)
+
+
 def conv_bn_relu3d(in_ch, out_ch, kernel=3, stride=1):
-    return nn.Sequential(nn.Conv3d(in_ch, out_ch, kernel, stride, kernel // 2, bias=False),
+    return nn.Sequential(StridedConv3d(in_ch, out_ch, kernel, stride, kernel // 2, bias=False),
                          nn.BatchNorm3d(out_ch), nn.ReLU(inplace=True))
 
 
@@ -18,7 +43,7 @@ class ResBlock3d(nn.Module):
         self.conv2 = nn.Sequential(nn.Conv3d(out_ch, out_ch, 3, 1, 1, bias=False), nn.BatchNorm3d(out_ch))
         self.skip = None
         if stride != 1 or in_ch != out_ch:
-            self.skip = nn.Sequential(nn.Conv3d(in_ch, out_ch, 1, stride, bias=False), nn.BatchNorm3d(out_ch))
+            self.skip = nn.Sequential(StridedConv3d(in_ch, out_ch, 1, stride, bias=False), nn.BatchNorm3d(out_ch))
 
     def forward(self, x):
         idt = x if self.skip is None else self.skip(x)

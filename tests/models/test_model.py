@@ -186,11 +186,12 @@ def test_bf16_autocast_keeps_losses_in_float32():
     In a fresh interpreter: run in this process after the rest of the suite, it failed
     in about one full-suite run in four during one session (the whole coarsest pyramid
     level, 4 x 4 x 1 here, came out non-finite and sample_new rejected the priority),
-    then in none of 14 suite runs the next (10 with forward hooks on every module, 4
-    without). Never in a fresh process, never in float32; not reproduced by ~90 bf16
-    passes in a loop or by NaN-poisoned allocator free lists. Cause not found (stale
-    memory read by the CPU's bf16 kernels is a suspicion, not a finding); the trainer's
-    CPU default runs without autocast."""
+    then in none of 19 suite runs the next (6 of them of its engine, data and model
+    parts), on another host (AVX2 only), with the code of either session. The likely cause, found afterwards: PyTorch issue 169688 (bf16
+    conv3d through oneDNN on AVX512-bf16/AMX CPUs is wrong when the innermost output
+    is 1 at stride > 1), which is exactly this tiny grid's last stage (z: 2 -> 1 at
+    stride 2); the pyramid's StridedConv3d now runs that case in float32. The fresh
+    interpreter stays until a run on such a CPU confirms it."""
     env = {**os.environ, "TI_SKIP_VERSION_CHECK": "ON",
            "PYTHONPATH": os.pathsep.join([os.path.dirname(__file__), os.environ.get("PYTHONPATH", "")])}
     r = subprocess.run([sys.executable, "-c", BF16_CHECK], capture_output=True, text=True, timeout=600, env=env)

@@ -10,7 +10,7 @@ from sgetaichi.models.gaussian_head import GaussianHead, inverse_sigmoid
 from sgetaichi.models.lifting import Lifting, depth_loss, downsample_lidar_depth, pool_frustum
 from sgetaichi.models.mask_decoder import sample_volume
 from sgetaichi.models.neck import FPNNeck
-from sgetaichi.models.pyramid3d import Pyramid3D
+from sgetaichi.models.pyramid3d import Pyramid3D, StridedConv3d
 from sgetaichi.models.query_sampling import feature_priority, sample_voxels, thin_priority
 
 from synthetic import cam_to_ego
@@ -101,6 +101,24 @@ def test_pyramid_levels_and_full_volume():
     assert full.shape == (1, 10, 16, 16, 4)
     full.sum().backward()
     assert _grads_ok(x)
+
+
+def test_strided_conv3d_leaves_cpu_bf16_autocast_only_where_onednn_is_wrong():
+    """A strided conv3d whose innermost output is 1 runs in float32 under CPU bf16
+    autocast (PyTorch issue 169688); a deeper input, or a stride-1 conv, stays in bf16."""
+    torch.manual_seed(0)
+    conv = StridedConv3d(4, 6, 3, 2, 1, bias=False)
+    skip = StridedConv3d(4, 6, 1, 2, bias=False)
+    flat = StridedConv3d(4, 6, 3, 1, 1, bias=False)
+    thin, deep = torch.randn(1, 4, 4, 4, 2), torch.randn(1, 4, 4, 4, 4)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        a, b, c, d = conv(thin), conv(deep), skip(thin), flat(thin)
+    assert a.shape[-1] == 1 and a.dtype == torch.float32
+    assert c.shape[-1] == 1 and c.dtype == torch.float32
+    assert b.shape[-1] == 2 and b.dtype == torch.bfloat16
+    assert d.shape[-1] == 2 and d.dtype == torch.bfloat16
+    torch.testing.assert_close(a, conv(thin), rtol=0, atol=0)  # the float32 convolution itself
+    assert conv(thin).dtype == torch.float32  # no autocast: an ordinary Conv3d
 
 
 def test_window_attention_with_one_window_is_full_attention():
