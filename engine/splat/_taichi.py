@@ -323,6 +323,53 @@ def _others_product(one_m, p, e):
     return t
 
 
+class _Workspace:
+    """``count`` buffers of the largest wave's (blocks, width, BV) size, allocated once per call
+    (each is touched only where a wave needs it: the sum mode never faults its scratch in)."""
+
+    def __init__(self, waves, bv: int, count: int, opts):
+        self.bv = bv
+        most = max((b1 - b0) * width * bv for b0, b1, width in waves)
+        self.bufs = [torch.empty(most, **opts) for _ in range(count)]
+
+    def views(self, nb: int, width: int):
+        n = nb * width * self.bv
+        return [buf[:n].view(nb, width, self.bv) for buf in self.bufs]
+
+
+class _Pass:
+    """What the forward and the backward share in one call: the detached inputs, u = w f and
+    w with a zero pad row (the pad entry's), and the fill of a wave's e, so that both passes
+    compute the same coefficients."""
+
+    def __init__(self, means, prec6, weight, feats, lo, hi, entry, start, g, dims):
+        self.fill_e, self.entry_grads = _kernels("f64" if means.dtype == torch.float64 else "f32")
+        self.means, self.prec, self.weight, self.feats = means.detach(), prec6.detach(), weight.detach(), feats.detach()
+        self.lo, self.hi, self.entry, self.start, self.g, self.dims = lo, hi, entry, start, g, dims
+        self.k, self.c = feats.shape
+        self.bv, self.nvox = int(dims[3] * dims[4] * dims[5]), int(dims[0] * dims[1] * dims[2])
+        self.opts = dict(dtype=feats.dtype, device=feats.device)
+        self.upad = torch.cat([self.feats * self.weight[:, None], feats.new_zeros(1, self.c)])
+        self.wpad = torch.cat([self.weight, weight.new_zeros(1)])
+        self.entry_l = entry.long()
+
+    def fill(self, e, b0: int, b1: int, width: int):
+        """e (b1 - b0, width, BV) <- e_i at the pairs of blocks b0 <= b < b1 (the floor elsewhere).
+
+        Returns:
+            ids: (b1 - b0, width) the entries' Gaussians, the pad index K past each bin.
+        """
+        e.fill_(LOG_E_MIN[e.dtype])
+        self.fill_e(self.means, self.prec, self.lo, self.hi, self.entry, self.start, self.g, self.dims, b0, e)
+        e.exp_()
+        return _padded_entries(self.entry_l, self.start, b0, b1, width, self.k)
+
+    def entry_sums(self, c_buf, b0: int, gpar):
+        """gpar rows of the entries of the wave at b0 <- their pairs' dL/dmu and dL/dP sums, c_buf = dL/de e."""
+        self.entry_grads(self.means, self.prec, self.lo, self.hi, self.entry, self.start, self.g, self.dims, b0,
+                         c_buf, gpar)
+
+
 class _SplatFunction(torch.autograd.Function):
     """(means, prec6, weight, feats) -> (features (V, C), occupancy (V,)) in flat voxel order.
 
@@ -333,33 +380,23 @@ class _SplatFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, means, prec6, weight, feats, lo, hi, entry, start, g, dims, mode):
-        fill_e, _ = _kernels("f64" if means.dtype == torch.float64 else "f32")
-        bv, c = int(dims[3] * dims[4] * dims[5]), feats.shape[1]
-        nvox = int(dims[0] * dims[1] * dims[2])
-        opts = dict(dtype=feats.dtype, device=feats.device)
-        out = torch.empty(nvox, c, **opts)
-        occ = torch.empty(nvox, **opts)  # every voxel lies in one wave: fully written
-        # Detached: Taichi keys compiled kernels on requires_grad too.
-        means_d, prec_d, weight_d = means.detach(), prec6.detach(), weight.detach()
-        upad = torch.cat([feats.detach() * weight_d[:, None], feats.new_zeros(1, c)])
-        wpad = torch.cat([weight_d, weight_d.new_zeros(1)])
-        entry_l = entry.long()
-        waves = _waves(start, bv, _wave_budget(nvox, c))
-        work = _Workspace(waves, bv, 2, opts)
+        run = _Pass(means, prec6, weight, feats, lo, hi, entry, start, g, dims)
+        bv, c = run.bv, run.c
+        out = torch.empty(run.nvox, c, **run.opts)
+        occ = torch.empty(run.nvox, **run.opts)  # every voxel lies in one wave: fully written
+        waves = _waves(start, bv, _wave_budget(run.nvox, c))
+        work = _Workspace(waves, bv, 2, run.opts)
         for b0, b1, width in waves:
             nb = b1 - b0
             e, scratch = work.views(nb, width)
-            e.fill_(LOG_E_MIN[feats.dtype])
-            fill_e(means_d, prec_d, lo, hi, entry, start, g, dims, b0, e)
-            e.exp_()
-            ids = _padded_entries(entry_l, start, b0, b1, width, len(feats))
-            _, _, alpha, k = _voxel_factors(e, wpad[ids], mode, scratch)
+            ids = run.fill(e, b0, b1, width)
+            _, _, alpha, k = _voxel_factors(e, run.wpad[ids], mode, scratch)
             occ[b0 * bv:b1 * bv].view(nb, bv).copy_(alpha)
             if k is not None:
                 e.mul_(k[:, None, :])
-            ub = torch.index_select(upad, 0, ids.reshape(-1)).view(nb, width, c)
+            ub = torch.index_select(run.upad, 0, ids.reshape(-1)).view(nb, width, c)
             torch.bmm(e.transpose(1, 2), ub, out=out[b0 * bv:b1 * bv].view(nb, bv, c))
-        ctx.mode = mode
+        ctx.mode, ctx.waves = mode, waves
         ctx.save_for_backward(means, prec6, weight, feats, lo, hi, entry, start, g, dims)
         return out, occ
 
@@ -378,36 +415,24 @@ class _SplatFunction(torch.autograd.Function):
         Gradients to scales, rotations and opacities follow by torch autograd through
         the (K,)-sized precision and weight (see ``_prepare``).
         """
-        means, prec6, weight, feats, lo, hi, entry, start, g, dims = ctx.saved_tensors
+        run = _Pass(*ctx.saved_tensors)
         prob = ctx.mode == "probabilistic"
-        fill_e, entry_grads = _kernels("f64" if means.dtype == torch.float64 else "f32")
-        bv = int(dims[3] * dims[4] * dims[5])
-        nvox = int(dims[0] * dims[1] * dims[2])
-        k_n, c = feats.shape
-        opts = dict(dtype=feats.dtype, device=feats.device)
-        gout = torch.zeros(nvox, c, **opts) if gout is None else gout.contiguous()
-        gocc = torch.zeros(nvox, **opts) if gocc is None else gocc.contiguous()
-        means_d, prec_d, weight_d, feats_d = means.detach(), prec6.detach(), weight.detach(), feats.detach()
-        upad = torch.cat([feats_d * weight_d[:, None], feats.new_zeros(1, c)])
-        wpad = torch.cat([weight_d, weight_d.new_zeros(1)])
+        bv, c, k_n, opts = run.bv, run.c, run.k, run.opts
+        gout = torch.zeros(run.nvox, c, **opts) if gout is None else gout.contiguous()
+        gocc = torch.zeros(run.nvox, **opts) if gocc is None else gocc.contiguous()
         gu = torch.zeros(k_n + 1, c, **opts)  # dL/du, the pad row last
         gw = torch.zeros(k_n + 1, **opts)  # direct part of dL/dw
-        gpar = torch.empty(len(entry), 9, **opts)
-        entry_l = entry.long()
-        waves = _waves(start, bv, _wave_budget(nvox, c))
-        work = _Workspace(waves, bv, 4, opts)
-        for b0, b1, width in waves:
+        gpar = torch.empty(len(run.entry), 9, **opts)
+        work = _Workspace(ctx.waves, bv, 4, opts)
+        for b0, b1, width in ctx.waves:
             nb = b1 - b0
             e, scratch, d, a = work.views(nb, width)
-            e.fill_(LOG_E_MIN[feats.dtype])
-            fill_e(means_d, prec_d, lo, hi, entry, start, g, dims, b0, e)
-            e.exp_()
-            ids = _padded_entries(entry_l, start, b0, b1, width, k_n)
-            flat_ids, wt = ids.reshape(-1), wpad[ids]
+            ids = run.fill(e, b0, b1, width)
+            flat_ids, wt = ids.reshape(-1), run.wpad[ids]
             s, p, _, k = _voxel_factors(e, wt, ctx.mode, scratch)
             gblk = gout[b0 * bv:b1 * bv].view(nb, bv, c)
             gob = gocc[b0 * bv:b1 * bv].view(nb, bv)
-            ub = torch.index_select(upad, 0, flat_ids).view(nb, width, c)
+            ub = torch.index_select(run.upad, 0, flat_ids).view(nb, width, c)
             torch.bmm(ub, gblk.transpose(1, 2), out=d)
             if prob:
                 gm = torch.mul(e, d, out=a).sum(1)
@@ -422,25 +447,11 @@ class _SplatFunction(torch.autograd.Function):
                 gu.index_add_(0, flat_ids, torch.bmm(e, gblk).view(-1, c))
                 gw.index_add_(0, flat_ids, torch.bmm(e, gob[:, :, None]).view(-1))
                 d.baddbmm_(wt[:, :, None], gob[:, None, :])
-            entry_grads(means_d, prec_d, lo, hi, entry, start, g, dims, b0, d.mul_(e), gpar)
-        gp = torch.zeros(k_n, 9, **opts).index_add_(0, entry_l, gpar)
+            run.entry_sums(d.mul_(e), b0, gpar)
+        gp = torch.zeros(k_n, 9, **opts).index_add_(0, run.entry_l, gpar)
         gu = gu[:k_n]
-        gweight = gw[:k_n] + (gu * feats_d).sum(1)
-        return (gp[:, 0:3], gp[:, 3:9], gweight, gu * weight_d[:, None]) + (None,) * 7
-
-
-class _Workspace:
-    """``count`` buffers of the largest wave's (blocks, width, BV) size, allocated once per call
-    (each is touched only where a wave needs it: the sum mode never faults its scratch in)."""
-
-    def __init__(self, waves, bv: int, count: int, opts):
-        self.bv = bv
-        most = max((b1 - b0) * width * bv for b0, b1, width in waves)
-        self.bufs = [torch.empty(most, **opts) for _ in range(count)]
-
-    def views(self, nb: int, width: int):
-        n = nb * width * self.bv
-        return [buf[:n].view(nb, width, self.bv) for buf in self.bufs]
+        gweight = gw[:k_n] + (gu * run.feats).sum(1)
+        return (gp[:, 0:3], gp[:, 3:9], gweight, gu * run.weight[:, None]) + (None,) * 7
 
 
 def splat_taichi(field, grid, mode: str, scale_multiplier: float, min_radius: int):
