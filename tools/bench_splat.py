@@ -141,15 +141,14 @@ def gemm_flops(device, c: int, repeats: int = 5) -> float:
     return 2 * 128 * 128 * 96 * c / _median_seconds(lambda: torch.bmm(a.transpose(1, 2), b, out=out), device, repeats)
 
 
-def coefficient_slots(field: GaussianField, grid: VoxelGrid) -> int:
-    """(voxel, entry) coefficient slots the Taichi splat's forward GEMMs multiply: every
-    block's voxels times the widest bin of its wave (its design's padding included)."""
-    keep = field.opacities != 0
-    lo, hi = reach_cubes(field.means[keep], field.scales[keep], grid, 3.0, 1)
+def coefficient_slots(lo: torch.Tensor, hi: torch.Tensor, grid: VoxelGrid, channels: int) -> int:
+    """(voxel, entry) coefficient slots the Taichi splat's forward GEMMs multiply for the
+    reach cubes lo, hi (see :func:`reach`): every block's voxels times the widest bin of
+    its wave (its design's padding included)."""
     block = block_shape(grid.shape)
     _, start = bin_gaussians(lo, hi, grid.shape, block)
     bv = block[0] * block[1] * block[2]
-    waves = _waves(start, bv, _wave_budget(grid.num_voxels, field.num_channels))
+    waves = _waves(start, bv, _wave_budget(grid.num_voxels, channels))
     return sum((b1 - b0) * bv * width for b0, b1, width in waves)
 
 
@@ -158,10 +157,10 @@ def _sync(device):
         torch.cuda.synchronize()
 
 
-def count_pairs(field: GaussianField, grid: VoxelGrid) -> int:
+def reach(field: GaussianField, grid: VoxelGrid):
+    """Inclusive reach cubes (lo, hi) of the Gaussians the splat keeps (opacity != 0), at its defaults."""
     keep = field.opacities != 0
-    lo, hi = reach_cubes(field.means[keep], field.scales[keep], grid, 3.0, 1)
-    return int((hi - lo + 1).prod(dim=1).sum())
+    return reach_cubes(field.means[keep], field.scales[keep], grid, 3.0, 1)
 
 
 def bench_backend(field, grid, backend, repeats, gf, go):
@@ -209,7 +208,8 @@ def bench_scale(name, arch, repeats, ref_repeats, seed):
     gf = torch.randn(*grid.shape, c, generator=gen).to(dev)
     go = torch.randn(*grid.shape, generator=gen).to(dev)
     out_bytes = grid.num_voxels * (c + 1) * 4
-    pairs = count_pairs(field, grid)
+    lo, hi = reach(field, grid)
+    pairs = int((hi - lo + 1).prod(dim=1).sum())
     print(f"[{name}] K={k} C={c} grid={grid.shape}: {pairs} (Gaussian, voxel) pairs, "
           f"output {out_bytes / 2**20:.0f} MiB", flush=True)
     # Warm-up: compiles (or loads from the offline cache) the Taichi kernels.
@@ -220,12 +220,12 @@ def bench_scale(name, arch, repeats, ref_repeats, seed):
     del f, o, params
     bw = copy_bandwidth(out_bytes, dev)
     floor = out_bytes / bw
-    # Two more floors that bound the forward (reported, not targets): writing a fresh
-    # output (page faults included), and one multiply-add per (pair, channel) at the
-    # machine's GEMM rate.
+    # Three more floors that bound the forward (reported, not targets): writing a fresh
+    # output (page faults included), one multiply-add per (pair, channel) at the
+    # machine's GEMM rate, and that rate over the design's coefficient slots.
     fresh = fresh_write_seconds(out_bytes, dev)
     flops = gemm_flops(dev, c)
-    slots = coefficient_slots(field, grid)
+    slots = coefficient_slots(lo, hi, grid, c)
     row = {"K": k, "C": c, "grid_shape": list(grid.shape), "pairs": pairs, "output_bytes": out_bytes,
            "copy_bandwidth_Bps": bw, "bandwidth_floor_s": floor, "fresh_output_write_s": fresh,
            "gemm_flops": flops, "pair_gemm_floor_s": 2.0 * pairs * c / flops,
