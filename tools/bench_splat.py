@@ -20,7 +20,10 @@ pair and channel at the rate the machine's batched GEMM reaches on the
 splat's wave shape (see :func:`gemm_flops`); and the design's own GEMM, the
 same rate over the coefficient slots the Taichi forward multiplies (pairs
 plus the padding of reach cubes to blocks and of blocks to their wave's
-widest bin, see :func:`coefficient_slots`).
+widest bin, see :func:`coefficient_slots`). The roofline floor is the larger of the
+bandwidth floor and the pair GEMM floor: the forward's arithmetic intensity (2 x
+pairs x C FLOP over the output bytes) against the machine's ridge point (GEMM
+FLOP/s over copy bytes/s) says which of the two binds.
 
 Memory method: torch's CPU allocations are invisible to tracemalloc, so the
 peak is the process's resident high-water mark (``VmHWM``, reset through
@@ -229,7 +232,9 @@ def bench_scale(name, arch, repeats, ref_repeats, seed):
     row = {"K": k, "C": c, "grid_shape": list(grid.shape), "pairs": pairs, "output_bytes": out_bytes,
            "copy_bandwidth_Bps": bw, "bandwidth_floor_s": floor, "fresh_output_write_s": fresh,
            "gemm_flops": flops, "pair_gemm_floor_s": 2.0 * pairs * c / flops,
-           "coefficient_slots": slots, "slot_gemm_s": 2.0 * slots * c / flops}
+           "coefficient_slots": slots, "slot_gemm_s": 2.0 * slots * c / flops,
+           "arithmetic_intensity_flop_per_byte": 2.0 * pairs * c / out_bytes, "ridge_flop_per_byte": flops / bw}
+    row["roofline_floor_s"] = max(floor, row["pair_gemm_floor_s"])
     row["taichi"] = bench_backend(field, grid, "taichi", repeats, gf, go)
     row["torch"] = bench_backend(field, grid, "torch", ref_repeats, gf, go)
     for b in ("taichi", "torch"):
@@ -246,6 +251,7 @@ def bench_scale(name, arch, repeats, ref_repeats, seed):
         "taichi_forward_over_fresh_write_plus_gemm_floor": t["forward_s"] / (fresh + row["pair_gemm_floor_s"]),
         "taichi_forward_over_fresh_write_plus_slot_gemm": t["forward_s"] / (fresh + row["slot_gemm_s"]),
         "slot_gemm_over_bandwidth_floor": row["slot_gemm_s"] / floor,
+        "taichi_forward_over_roofline_floor": t["forward_s"] / row["roofline_floor_s"],
         "taichi_forward_peak_over_output": t["forward_peak_over_output"],
         "taichi_forward_backward_peak_over_output": t["forward_backward_peak_over_output"],
     }
@@ -279,6 +285,10 @@ def print_table(results):
               f"slots ({row['pairs'] / row['coefficient_slots']:.0%} of them pairs): {row['slot_gemm_s']:.3f} s at "
               f"that rate = {q['slot_gemm_over_bandwidth_floor']:.1f}x the bandwidth floor on their own; fwd / "
               f"(fresh write + slot GEMM) {q['taichi_forward_over_fresh_write_plus_slot_gemm']:.1f}x")
+        ai, ridge = row["arithmetic_intensity_flop_per_byte"], row["ridge_flop_per_byte"]
+        print(f"{name:6s} roofline: {ai:.1f} FLOP per output byte against this machine's ridge point "
+              f"{ridge:.1f} ({'compute' if ai > ridge else 'bandwidth'}-bound): floor "
+              f"{row['roofline_floor_s']:.3f} s, fwd / roofline floor {q['taichi_forward_over_roofline_floor']:.1f}x")
 
 
 def main(argv=None):

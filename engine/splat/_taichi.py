@@ -23,7 +23,16 @@ Design (why it is shaped like this):
   channel loops about 3 GFMA/s, its exp 3-10x slower than torch's; a fill that
   writes every slot of a block, branch-free and unrolled, ran 2x slower than this
   one after torch's fill_) and ``+=`` on global memory compiles to an atomic CAS,
-  while the GEMM runs at 100+ GFLOP/s.
+  while the GEMM runs at 100+ GFLOP/s. Why scalar, from Taichi 1.7.4's optimised
+  LLVM IR of a 128-channel gather: it reloads each ndarray's data pointer and
+  strides from the kernel context after every store (LLVM cannot rule out that the
+  store aliases them) and indexes in 32-bit arithmetic without no-wrap flags (so
+  neighbouring channels are not provably contiguous); fields, ndarrays of vector
+  elements, static and dynamic channel loops all ran at ~4 GFMA/s. A fill built
+  from separable parts (log e = y-terms + z-terms + a y-z cross product, per-entry
+  factors from Taichi, three broadcast torch passes) measured 10% slower than this
+  one: Taichi writing 48 factors per entry took most of what writing its ~73 pairs
+  takes, and torch building them took longer still (many small passes per wave).
 - Backward (Taichi autodiff is wrong for this loop shape, see TAICHI_NOTES.md;
   derived by hand, formulas in ``_SplatFunction.backward``): the same waves, fill
   and voxel factors; D = u[bin] @ G[block]^T and dL/du[bin] = (k e) @ G[block]
