@@ -28,3 +28,12 @@ def test_benchmark_runs_and_writes_json(tool, tmp_path):
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     data = json.loads(out.read_text())
     assert data, f"{tool} wrote an empty JSON"
+    if tool == "bench_splat":
+        # The floors are derived consistently from what the script measured (no times asserted).
+        row = data["results"]["small"]
+        assert row["roofline_floor_s"] == max(row["bandwidth_floor_s"], row["pair_gemm_floor_s"])
+        assert row["arithmetic_intensity_flop_per_byte"] == pytest.approx(
+            2.0 * row["pairs"] * row["C"] / row["output_bytes"])
+        assert row["ratios"]["taichi_forward_over_roofline_floor"] == pytest.approx(
+            row["taichi"]["forward_s"] / row["roofline_floor_s"])
+        assert row["coefficient_slots"] >= row["pairs"] > 0
