@@ -24,7 +24,7 @@ model:
   fusion: {channels: 64, mid_channels: 16}
   decoder: {layers: 2, dim: 64, heads: 4, instance_queries: 48, semantic_queries: 16, deform_points: 4,
             ffn_ratio: 2.0}
-  loss: {num_points: 4096, voxel_semantic_weight: 5.0}   # dense CE on the fused volume: mIoU 17.9 -> 20.1
+  loss: {num_points: 4096, voxel_semantic_weight: 5.0}   # dense CE on the fused volume: mIoU 17.9 -> 20.1 (one run each)
 train:
   batch_size: 1
   num_workers: 0              # loading a frame costs ~0.03 s CPU: no worker process
