@@ -229,11 +229,12 @@ def bench_scale(name, arch, repeats, ref_repeats, seed):
     fresh = fresh_write_seconds(out_bytes, dev)
     flops = gemm_flops(dev, c)
     slots = coefficient_slots(lo, hi, grid, c)
+    pair_flop = 2.0 * pairs * c  # one multiply-add per (pair, channel)
     row = {"K": k, "C": c, "grid_shape": list(grid.shape), "pairs": pairs, "output_bytes": out_bytes,
            "copy_bandwidth_Bps": bw, "bandwidth_floor_s": floor, "fresh_output_write_s": fresh,
-           "gemm_flops": flops, "pair_gemm_floor_s": 2.0 * pairs * c / flops,
+           "gemm_flops": flops, "pair_gemm_floor_s": pair_flop / flops,
            "coefficient_slots": slots, "slot_gemm_s": 2.0 * slots * c / flops,
-           "arithmetic_intensity_flop_per_byte": 2.0 * pairs * c / out_bytes, "ridge_flop_per_byte": flops / bw}
+           "arithmetic_intensity_flop_per_byte": pair_flop / out_bytes, "ridge_flop_per_byte": flops / bw}
     row["roofline_floor_s"] = max(floor, row["pair_gemm_floor_s"])
     row["taichi"] = bench_backend(field, grid, "taichi", repeats, gf, go)
     row["torch"] = bench_backend(field, grid, "torch", ref_repeats, gf, go)
