@@ -187,9 +187,9 @@ def test_bf16_autocast_keeps_losses_in_float32():
     in about one full-suite run in four during one session (the whole coarsest pyramid
     level, 4 x 4 x 1 here, came out non-finite and sample_new rejected the priority),
     then in none of 19 suite runs the next (6 of them of its engine, data and model
-    parts), on another host (AVX2 only), with the code of either session. The likely cause, found afterwards: PyTorch issue 169688 (bf16
-    conv3d through oneDNN on AVX512-bf16/AMX CPUs is wrong when the innermost output
-    is 1 at stride > 1), which is exactly this tiny grid's last stage (z: 2 -> 1 at
+    parts), on another host (AVX2 only), with the code of either session. The likely
+    cause, found afterwards: PyTorch issue 169688 (bf16 conv3d through oneDNN on
+    AVX512-bf16/AMX CPUs is wrong when the innermost output is 1 at stride > 1), which is exactly this tiny grid's last stage (z: 2 -> 1 at
     stride 2); the pyramid's StridedConv3d now runs that case in float32. The fresh
     interpreter stays until a run on such a CPU confirms it."""
     env = {**os.environ, "TI_SKIP_VERSION_CHECK": "ON",
