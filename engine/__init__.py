@@ -21,8 +21,8 @@ from .field import GaussianField
 from .grid import VoxelGrid
 from .raster import render_depth
 from .splat import splat
-from . import losses, state
+from . import export, losses, state  # export imports open3d only when it writes a file
 from .state import GaussianState
 
 __all__ = ["init", "current_arch", "BackendUnavailableError", "VoxelGrid", "GaussianField", "Cameras",
-           "splat", "render_depth", "losses", "state", "GaussianState"]
+           "splat", "render_depth", "export", "losses", "state", "GaussianState"]

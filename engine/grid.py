@@ -1,9 +1,31 @@
 """Axis-aligned dense voxel grids indexed [x, y, z]."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
+
+
+def _three(values, name: str, kind) -> tuple:
+    """``values`` as a 3-tuple of ``kind`` (float or int); errors name the argument.
+
+    Ints must be integral: a shape of 2.7 is refused rather than truncated to 2."""
+    try:
+        items = list(values)
+    except TypeError:
+        raise TypeError(f"VoxelGrid: {name} must be a sequence of 3 numbers, got {values!r}") from None
+    if len(items) != 3:
+        raise ValueError(f"VoxelGrid: {name} must have 3 values, got {values!r}")
+    try:
+        out = tuple(float(v) for v in items)
+    except (TypeError, ValueError):
+        raise TypeError(f"VoxelGrid: {name} must be a sequence of 3 numbers, got {values!r}") from None
+    if kind is int:
+        if not all(math.isfinite(v) and v == int(v) for v in out):
+            raise ValueError(f"VoxelGrid: {name} must be 3 positive ints, got {values!r}")
+        out = tuple(int(v) for v in out)
+    return out
 
 
 @dataclass(frozen=True)
@@ -19,17 +41,21 @@ class VoxelGrid:
     shape: tuple[int, int, int]
 
     def __post_init__(self):
-        origin = tuple(float(v) for v in self.origin)
-        shape = tuple(int(v) for v in self.shape)
-        if len(origin) != 3:
-            raise ValueError(f"VoxelGrid: origin must have 3 values, got {self.origin!r}")
-        if len(shape) != 3 or min(shape) < 1:
+        origin = _three(self.origin, "origin", float)
+        if not all(math.isfinite(v) for v in origin):
+            raise ValueError(f"VoxelGrid: origin must be finite, got {self.origin!r}")
+        shape = _three(self.shape, "shape", int)
+        if min(shape) < 1:
             raise ValueError(f"VoxelGrid: shape must be 3 positive ints, got {self.shape!r}")
-        if not float(self.voxel_size) > 0:
-            raise ValueError(f"VoxelGrid: voxel_size must be positive, got {self.voxel_size!r}")
+        try:
+            voxel_size = float(self.voxel_size)
+        except (TypeError, ValueError):
+            raise TypeError(f"VoxelGrid: voxel_size must be a number, got {self.voxel_size!r}") from None
+        if not (math.isfinite(voxel_size) and voxel_size > 0):
+            raise ValueError(f"VoxelGrid: voxel_size must be finite and positive, got {self.voxel_size!r}")
         object.__setattr__(self, "origin", origin)
         object.__setattr__(self, "shape", shape)
-        object.__setattr__(self, "voxel_size", float(self.voxel_size))
+        object.__setattr__(self, "voxel_size", voxel_size)
 
     @classmethod
     def occ3d(cls) -> "VoxelGrid":

@@ -1,5 +1,6 @@
 """engine.export: .ply files read back with open3d (counts, positions, colours)."""
 import builtins
+import os
 import sys
 
 import numpy as np
@@ -10,7 +11,13 @@ from engine import VoxelGrid
 from engine.export import ellipsoid_mesh, export_gaussians, export_voxels, pca_colors
 from engine.geometry import quaternion_to_rotation, random_rotations
 
-o3d = pytest.importorskip("open3d", reason="open3d (the export extra) is not installed")
+try:
+    import open3d as o3d
+except (ImportError, OSError) as err:  # not installed, or libusb-1.0 missing
+    # CI sets SGETAICHI_REQUIRE_EXPORT=1: there the export tests must run, not skip.
+    if os.environ.get("SGETAICHI_REQUIRE_EXPORT") == "1":
+        raise
+    pytest.skip(f"open3d (the export extra) cannot be imported: {err}", allow_module_level=True)
 
 GRID = VoxelGrid((-1.0, 0.0, 2.0), 0.5, (4, 3, 2))
 

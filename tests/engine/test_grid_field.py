@@ -27,12 +27,29 @@ def test_from_range_matches_occ3d():
     assert VoxelGrid.from_range([-40, -40, -1, 40, 40, 5.4], 0.4) == VoxelGrid.occ3d()
 
 
-@pytest.mark.parametrize("kw, msg", [(dict(origin=(0, 0)), "origin"), (dict(shape=(0, 1, 1)), "shape"), (dict(voxel_size=0), "voxel_size")])
-def test_bad_grid(kw, msg):
+@pytest.mark.parametrize("kw, exc, msg", [
+    (dict(origin=(0, 0)), ValueError, "origin must have 3 values"),
+    (dict(origin=5), TypeError, "origin must be a sequence"),
+    (dict(origin=(0, "a", 0)), TypeError, "origin must be a sequence"),
+    (dict(origin=(0, float("nan"), 0)), ValueError, "origin must be finite"),
+    (dict(shape=(0, 1, 1)), ValueError, "shape must be 3 positive ints"),
+    (dict(shape=(2.7, 2, 2)), ValueError, "shape must be 3 positive ints"),
+    (dict(shape=5), TypeError, "shape must be a sequence"),
+    (dict(voxel_size=0), ValueError, "voxel_size must be finite and positive"),
+    (dict(voxel_size=float("inf")), ValueError, "voxel_size must be finite and positive"),
+    (dict(voxel_size="a"), TypeError, "voxel_size must be a number"),
+])
+def test_bad_grid(kw, exc, msg):
     args = dict(origin=(0, 0, 0), voxel_size=1.0, shape=(2, 2, 2))
     args.update(kw)
-    with pytest.raises(ValueError, match=msg):
+    with pytest.raises(exc, match=msg):
         VoxelGrid(**args)
+
+
+def test_grid_takes_integral_floats_and_numpy_style_ints():
+    g = VoxelGrid(origin=torch.tensor([0.0, 1.0, 2.0]), voxel_size=torch.tensor(0.5), shape=(2.0, torch.tensor(3), 4))
+    assert g.shape == (2, 3, 4) and all(type(v) is int for v in g.shape)
+    assert g.origin == (0.0, 1.0, 2.0) and g.voxel_size == 0.5
 
 
 def test_covariance_is_r_s_st_rt():
@@ -69,6 +86,15 @@ def _field_args(k=4, c=2, dtype=torch.float32):
         ("features", torch.ones(4, 2, dtype=torch.int32), TypeError, "features must be float32"),
         ("means", [[0, 0, 0]] * 4, TypeError, "means must be a torch.Tensor"),
         ("features", torch.ones(4, 0), ValueError, "at least one channel"),
+        ("means", torch.full((4, 3), float("inf")), ValueError, "means contains NaN or infinite"),
+        ("scales", torch.full((4, 3), float("inf")), ValueError, "scales contains NaN or infinite"),
+        ("rotations", torch.ones(4, 3), ValueError, "rotations must have shape"),
+        ("rotations", torch.ones(4, 4, dtype=torch.float64), TypeError, "rotations has dtype"),
+        ("opacities", torch.full((4, 1), 0.5), ValueError, "opacities must have shape"),
+        ("features", torch.ones(3, 2), ValueError, "features must have shape"),
+        ("features", torch.full((4, 2), float("-inf")), ValueError, "features contains NaN or infinite"),
+        ("scales", torch.ones(4, 3, device="meta"), ValueError, "scales is on meta but the other inputs are on cpu"),
+        ("opacities", torch.ones(4, device="meta"), ValueError, "opacities is on meta"),
     ],
 )
 def test_field_validation_names_argument(name, value, exc, msg):

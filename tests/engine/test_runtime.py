@@ -25,7 +25,8 @@ def test_bad_arch_name():
 
 def test_switching_arch_is_an_error():
     other = "cuda" if engine.current_arch() == "cpu" else "cpu"
-    with pytest.raises((RuntimeError, engine.BackendUnavailableError)):
+    # Refused as a switch of arch (on a machine without a GPU too, not as a missing GPU).
+    with pytest.raises(RuntimeError, match=f"already initialised on '{engine.current_arch()}'.*new process"):
         engine.init(other)
 
 
@@ -42,10 +43,31 @@ def test_cuda_without_gpu_says_what_to_do():
 
 
 def test_ops_before_init_use_auto():
+    """A splat before any init starts the runtime as "auto" would: CUDA where torch sees a GPU."""
+    r = run_py("""
+        import torch
+        import engine
+        assert engine.current_arch() is None
+        field = engine.GaussianField(torch.zeros(1, 3), torch.ones(1, 3), torch.tensor([[1.0, 0, 0, 0]]),
+                                     torch.ones(1), torch.ones(1, 2))
+        try:
+            feats, _ = field.splat(engine.VoxelGrid((-1, -1, -1), 0.5, (4, 4, 4)))
+            print('SUM', round(float(feats.sum()), 3))
+        except engine.BackendUnavailableError:
+            print('REFUSED')  # the runtime went to CUDA and the CPU tensors are refused
+        print('ARCH', engine.current_arch())
+    """)
+    want = "cuda" if torch.cuda.is_available() else "cpu"
+    assert f"ARCH {want}" in r.stdout, r.stdout + r.stderr
+    assert ("REFUSED" if want == "cuda" else "SUM") in r.stdout, r.stdout + r.stderr
+
+
+def test_public_api_resolves_after_import_engine():
+    """Every name in engine.__all__ is there after a plain ``import engine`` (export included:
+    it imports open3d only when a file is written)."""
     r = run_py("""
         import engine
-        from engine._runtime import ensure_init
-        assert engine.current_arch() is None
-        print('ARCH', ensure_init())
+        missing = [n for n in engine.__all__ if not hasattr(engine, n)]
+        print('MISSING', missing, callable(engine.export.export_voxels))
     """)
-    assert "ARCH cpu" in r.stdout or "ARCH cuda" in r.stdout, r.stdout + r.stderr
+    assert "MISSING [] True" in r.stdout, r.stdout + r.stderr

@@ -8,13 +8,15 @@ import engine
 from engine import GaussianField, VoxelGrid
 from engine.geometry import random_rotations
 from engine.splat import splat
-from tests.conftest import requires_cuda
+from tests.conftest import DEVICE, requires_cuda
 
 MODES = ("probabilistic", "sum")
+# Every test runs on the engine's device (SGETAICHI_TEST_ARCH=cuda: the GPU).
+F64 = dict(dtype=torch.float64, device=DEVICE)
 GRID = VoxelGrid((-1.0, -2.0, 0.5), 0.5, (7, 6, 5))
 
 
-def random_field(gen, k=24, c=3, dtype=torch.float64, grid=GRID, margin=1.5, device="cpu"):
+def random_field(gen, k=24, c=3, dtype=torch.float64, grid=GRID, margin=1.5, device=DEVICE):
     """Anisotropic Gaussians, some straddling the border and some wholly outside."""
     lo = torch.tensor(grid.origin, dtype=dtype) - margin
     hi = torch.tensor(grid.upper, dtype=dtype) + margin
@@ -30,7 +32,7 @@ def random_field(gen, k=24, c=3, dtype=torch.float64, grid=GRID, margin=1.5, dev
 def test_forward_matches_torch_reference_float64(mode, gen):
     means, scales, rot, op, feats = random_field(gen)
     op[:3] = 0.0  # skipped Gaussians
-    means[3] = torch.tensor([-30.0, 40.0, 2.0], dtype=torch.float64)  # far outside: reaches the border voxel
+    means[3] = torch.tensor([-30.0, 40.0, 2.0], **F64)  # far outside: reaches the border voxel
     field = GaussianField(means, scales, rot, op, feats)
     f_ti, o_ti = splat(field, GRID, mode=mode)
     f_ref, o_ref = splat(field, GRID, mode=mode, backend="torch")
@@ -79,11 +81,11 @@ def test_gradients_match_torch_reference(mode, gen):
     # Means exactly on voxel centres: e = 1 there, a zero factor in the product; two of
     # them on one centre give two zero factors.
     with torch.no_grad():
-        params[0][0] = torch.tensor(GRID.origin, dtype=torch.float64) + 2.5 * GRID.voxel_size
-        params[0][1] = torch.tensor(GRID.origin, dtype=torch.float64) + 4.5 * GRID.voxel_size
+        params[0][0] = torch.tensor(GRID.origin, **F64) + 2.5 * GRID.voxel_size
+        params[0][1] = torch.tensor(GRID.origin, **F64) + 4.5 * GRID.voxel_size
         params[0][2] = params[0][1]
-    wf = torch.randn(7, 6, 5, 4, generator=gen, dtype=torch.float64)
-    wo = torch.randn(7, 6, 5, generator=gen, dtype=torch.float64)
+    wf = torch.randn(7, 6, 5, 4, generator=gen, dtype=torch.float64).to(DEVICE)
+    wo = torch.randn(7, 6, 5, generator=gen, dtype=torch.float64).to(DEVICE)
     grads = {}
     for backend in ("taichi", "torch"):
         f, o = splat(GaussianField(*params), GRID, mode=mode, backend=backend)
@@ -100,8 +102,8 @@ def test_block_layouts_match_torch_reference(shape, gen):
     than BLOCK_VOXELS: values and gradients as the reference."""
     grid = VoxelGrid((-1.0, -2.0, 0.5), 0.5, shape)
     params = [t.requires_grad_() for t in random_field(gen, k=10, c=3, grid=grid)]
-    wf = torch.randn(*shape, 3, generator=gen, dtype=torch.float64)
-    wo = torch.randn(*shape, generator=gen, dtype=torch.float64)
+    wf = torch.randn(*shape, 3, generator=gen, dtype=torch.float64).to(DEVICE)
+    wo = torch.randn(*shape, generator=gen, dtype=torch.float64).to(DEVICE)
     got = {}
     for backend in ("taichi", "torch"):
         f, o = splat(GaussianField(*params), grid, backend=backend)
@@ -114,11 +116,10 @@ def test_block_layouts_match_torch_reference(shape, gen):
 def test_truncation_and_min_radius_hand_made():
     """One isotropic Gaussian on a 1D row of voxels: known values, exact zeros past the cube."""
     grid = VoxelGrid((0.0, 0.0, 0.0), 1.0, (11, 1, 1))
-    dt = torch.float64
-    mean = torch.tensor([[5.5, 0.5, 0.5]], dtype=dt)  # on voxel 5's centre
-    field = GaussianField(mean, torch.full((1, 3), 0.5, dtype=dt), torch.tensor([[1.0, 0, 0, 0]], dtype=dt),
-                          torch.tensor([0.8], dtype=dt), torch.tensor([[2.0]], dtype=dt))
-    j = torch.arange(11, dtype=dt)
+    mean = torch.tensor([[5.5, 0.5, 0.5]], **F64)  # on voxel 5's centre
+    field = GaussianField(mean, torch.full((1, 3), 0.5, **F64), torch.tensor([[1.0, 0, 0, 0]], **F64),
+                          torch.tensor([0.8], **F64), torch.tensor([[2.0]], **F64))
+    j = torch.arange(11, **F64)
     dense = 0.8 * torch.exp(-0.5 * (j - 5) ** 2 / 0.25)
     for backend in ("taichi", "torch"):
         # r = ceil(0.5 * 3 / 1) = 2: voxels 3..7
@@ -143,16 +144,58 @@ def test_truncation_and_min_radius_hand_made():
 
 def test_gaussian_outside_reaches_the_clamped_border_voxels():
     grid = VoxelGrid((0.0, 0.0, 0.0), 1.0, (6, 1, 1))
-    dt = torch.float64
-    field = GaussianField(torch.tensor([[-2.0, 0.5, 0.5]], dtype=dt), torch.full((1, 3), 1.0, dtype=dt),
-                          torch.tensor([[1.0, 0, 0, 0]], dtype=dt), torch.tensor([1.0], dtype=dt),
-                          torch.ones(1, 1, dtype=dt))
+    field = GaussianField(torch.tensor([[-2.0, 0.5, 0.5]], **F64), torch.full((1, 3), 1.0, **F64),
+                          torch.tensor([[1.0, 0, 0, 0]], **F64), torch.tensor([1.0], **F64), torch.ones(1, 1, **F64))
     for backend in ("taichi", "torch"):
         # centre clamps to voxel 0; r = 3: voxels 0..3
         _, occ = splat(field, grid, mode="sum", backend=backend)
-        j = torch.arange(6, dtype=dt)
+        j = torch.arange(6, **F64)
         want = torch.where(j <= 3, torch.exp(-0.5 * (j + 0.5 + 2.0) ** 2), torch.zeros_like(j))
         torch.testing.assert_close(occ[:, 0, 0], want, rtol=1e-12, atol=0)
+
+
+def test_features_vanish_where_the_density_sum_is_at_most_1e_9():
+    """probabilistic: F = 0 where sum_i p_i <= 1e-9 even though alpha > 0 there (issue 2's rule).
+
+    One Gaussian of unit scale (|Sigma| = 1) and opacity 1e-6: p = 1e-6 (2 pi)^(-3/2) e,
+    at most 1e-9 exactly where e <= 1e-3 (2 pi)^(3/2) = 0.0157, i.e. at voxels 3 or more
+    from the mean (e = exp(-4.5) = 0.011 there; 0.135 at 2 voxels)."""
+    grid = VoxelGrid((0.0, 0.0, 0.0), 1.0, (11, 1, 1))
+    field = GaussianField(torch.tensor([[5.5, 0.5, 0.5]], **F64), torch.ones(1, 3, **F64),
+                          torch.tensor([[1.0, 0, 0, 0]], **F64), torch.tensor([1e-6], **F64),
+                          torch.tensor([[3.0]], **F64))
+    j = torch.arange(11, **F64)
+    e = torch.where((j >= 2) & (j <= 8), torch.exp(-0.5 * (j - 5) ** 2), torch.zeros_like(j))  # r = 3
+    for backend in ("taichi", "torch"):
+        feats, occ = splat(field, grid, backend=backend)
+        torch.testing.assert_close(occ[:, 0, 0], e, rtol=1e-12, atol=0)
+        want = torch.where((j >= 3) & (j <= 7), 3.0 * e, torch.zeros_like(j))
+        torch.testing.assert_close(feats[:, 0, 0, 0], want, rtol=1e-12, atol=0)
+        assert occ[2, 0, 0] > 0.01 and feats[2, 0, 0, 0] == 0, backend
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_torch_reference_chunks_equal_one_chunk(mode, gen, monkeypatch):
+    """The reference split into many checkpointed chunks over Gaussians (as at paper scale)
+    is the same function as one chunk: values and the gradients to all five inputs."""
+    from engine.splat import _torch
+
+    calls = []
+    one_chunk = _torch._chunk
+    monkeypatch.setattr(_torch, "_chunk", lambda *a: calls.append(len(a[0])) or one_chunk(*a))
+    params = [t.requires_grad_() for t in random_field(gen, k=12, c=4)]
+    wf = torch.randn(7, 6, 5, 4, generator=gen, dtype=torch.float64).to(DEVICE)
+    wo = torch.randn(7, 6, 5, generator=gen, dtype=torch.float64).to(DEVICE)
+    got = []
+    for budget in (_torch.PAIR_BUDGET, 4 * 60):  # 60 pairs of 4 channels: a Gaussian or two per chunk
+        calls.clear()
+        f, o = _torch.splat_torch(GaussianField(*params), GRID, mode, 3.0, 1, pair_budget=budget)
+        got.append((f, o) + torch.autograd.grad((f * wf).sum() + (o * wo).sum(), params))
+        chunks = len(calls)
+    assert chunks >= 6 and max(calls) <= 2  # forward and checkpoint recomputations, all small
+    assert got[0][1].abs().max() > 0.1
+    for name, a, b in zip(("features", "occupancy") + NAMES, *got):
+        torch.testing.assert_close(b, a, rtol=1e-10, atol=1e-12, msg=name)
 
 
 @pytest.mark.parametrize("mode", MODES)
@@ -176,9 +219,8 @@ def test_zero_opacity_is_skipped(mode, gen):
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("backend", ["taichi", "torch"])
 def test_empty_field(mode, backend):
-    params = [torch.zeros(0, n, dtype=torch.float64, requires_grad=True) for n in (3, 3, 4)]
-    params += [torch.zeros(0, dtype=torch.float64, requires_grad=True),
-               torch.zeros(0, 5, dtype=torch.float64, requires_grad=True)]
+    params = [torch.zeros(0, n, **F64, requires_grad=True) for n in (3, 3, 4)]
+    params += [torch.zeros(0, **F64, requires_grad=True), torch.zeros(0, 5, **F64, requires_grad=True)]
     f, o = splat(GaussianField(*params), GRID, mode=mode, backend=backend)
     assert f.shape == (7, 6, 5, 5) and o.shape == (7, 6, 5)
     assert not f.any() and not o.any()
@@ -187,9 +229,8 @@ def test_empty_field(mode, backend):
 
 
 def _one_field():
-    dt = torch.float64
-    return GaussianField(torch.zeros(1, 3, dtype=dt), torch.ones(1, 3, dtype=dt),
-                         torch.tensor([[1.0, 0, 0, 0]], dtype=dt), torch.ones(1, dtype=dt), torch.ones(1, 2, dtype=dt))
+    return GaussianField(torch.zeros(1, 3, **F64), torch.ones(1, 3, **F64), torch.tensor([[1.0, 0, 0, 0]], **F64),
+                         torch.ones(1, **F64), torch.ones(1, 2, **F64))
 
 
 @pytest.mark.parametrize("kwargs, error, match", [
@@ -247,7 +288,7 @@ def test_bins_hold_each_touched_block_once(gen):
     from engine.splat._prepare import reach_cubes
     from engine.splat._taichi import bin_gaussians, block_counts
 
-    means, scales, *_ = random_field(gen, k=30)
+    means, scales, *_ = random_field(gen, k=30, device="cpu")  # binning is torch work: CPU suffices
     lo, hi = reach_cubes(means, scales, GRID, 3.0, 1)
     block = (2, 4, 3)  # partial blocks on every axis of the 7 x 6 x 5 grid
     entry, start = bin_gaussians(lo, hi, GRID.shape, block)

@@ -37,3 +37,17 @@ def test_benchmark_runs_and_writes_json(tool, tmp_path):
         assert row["ratios"]["taichi_forward_over_roofline_floor"] == pytest.approx(
             row["taichi"]["forward_s"] / row["roofline_floor_s"])
         assert row["coefficient_slots"] >= row["pairs"] > 0
+        # Both backends measured in the one run, and the ratios are taken between them.
+        for backend in ("taichi", "torch"):
+            got = row[backend]
+            for key in ("forward", "forward_backward"):
+                assert got[f"{key}_s"] > 0
+                assert got[f"{key}_pairs_per_s"] == pytest.approx(row["pairs"] / got[f"{key}_s"])
+                assert got[f"{key}_peak_over_output"] == pytest.approx(got[f"{key}_peak_bytes"] / row["output_bytes"])
+        assert row["ratios"]["forward_backward_speedup_vs_torch"] == pytest.approx(
+            row["torch"]["forward_backward_s"] / row["taichi"]["forward_backward_s"])
+        assert row["ratios"]["taichi_forward_over_bandwidth_floor"] == pytest.approx(
+            row["taichi"]["forward_s"] / row["bandwidth_floor_s"])
+        table = [line.split() for line in r.stdout.splitlines()]
+        assert ["small", "taichi"] in [t[:2] for t in table] and ["small", "torch"] in [t[:2] for t in table]
+        assert any(t[:3] == ["small", "ratios", ":"] for t in table), r.stdout[-2000:]
