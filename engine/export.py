@@ -26,7 +26,7 @@ def _open3d():
     except (ImportError, OSError) as err:  # OSError: libusb-1.0 missing
         raise ImportError(
             "engine.export needs open3d: install the project's `export` extra "
-            "(pip install -e '.[export]', which brings open3d-cpu) and the system library "
+            "(pip install -e '.[export]', which brings open3d) and the system library "
             "libusb-1.0 (Debian/Ubuntu: apt-get install libusb-1.0-0). "
             f"Import failed with: {err}"
         ) from err

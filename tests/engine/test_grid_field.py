@@ -107,3 +107,19 @@ def test_field_validation_names_argument(name, value, exc, msg):
 def test_empty_field_is_valid():
     f = GaussianField(**_field_args(k=0))
     assert len(f) == 0 and f.num_channels == 2
+
+
+def test_quaternions_are_w_x_y_z():
+    """(cos t/2, 0, 0, sin t/2) turns x towards y by t about z; (cos t/2, sin t/2, 0, 0) turns y
+    towards z about x. A field stretched along x and turned 90 degrees about z is long in y."""
+    t = torch.tensor(0.7, dtype=torch.float64)
+    c, s = torch.cos(t / 2), torch.sin(t / 2)
+    rz = quaternion_to_rotation(torch.stack([c, 0 * c, 0 * c, s]))
+    rx = quaternion_to_rotation(torch.stack([c, s, 0 * c, 0 * c]))
+    torch.testing.assert_close(rz @ torch.tensor([1.0, 0, 0], dtype=torch.float64),
+                               torch.stack([torch.cos(t), torch.sin(t), 0 * t]))
+    torch.testing.assert_close(rx @ torch.tensor([0.0, 1, 0], dtype=torch.float64),
+                               torch.stack([0 * t, torch.cos(t), torch.sin(t)]))
+    q90 = torch.tensor([[2 ** -0.5, 0, 0, 2 ** -0.5]], dtype=torch.float64)
+    cov = covariance(torch.tensor([[2.0, 0.5, 0.5]], dtype=torch.float64), q90)[0]
+    torch.testing.assert_close(torch.diagonal(cov), torch.tensor([0.25, 4.0, 0.25], dtype=torch.float64))
