@@ -43,6 +43,39 @@ def test_forward_matches_torch_reference_float64(mode, gen):
     torch.testing.assert_close(o_ti, o_ref, rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.parametrize("mode", MODES)
+def test_forward_matches_the_issue_formulas_written_out(mode, gen):
+    """An independent dense evaluation of the specification (the torch reference shares the
+    reach cubes, precisions and weights of ``_prepare`` with the Taichi backend; this shares
+    nothing): every (Gaussian, voxel) of the grid, masked to the cube of the spec."""
+    means, scales, rot, op, feats = random_field(gen, k=9, c=2)
+    op[0] = 0.0
+    field = GaussianField(means, scales, rot, op, feats)
+    x = GRID.centers(torch.float64, DEVICE).reshape(-1, 3)  # (V, 3)
+    cov = field.covariances()  # R S S^T R^T
+    d = x[None] - means[:, None]  # (K, V, 3)
+    e = torch.exp(-0.5 * torch.einsum("kvi,kij,kvj->kv", d, torch.linalg.inv(cov), d))
+    size, shape = GRID.voxel_size, torch.tensor(GRID.shape, device=DEVICE)
+    centre = torch.minimum(torch.floor((means - torch.tensor(GRID.origin, **F64)) / size).clamp(min=0), shape - 1)
+    radius = torch.ceil(scales.max(1).values * 3.0 / size).clamp(min=1)
+    index = torch.floor((x - torch.tensor(GRID.origin, **F64)) / size)  # (V, 3)
+    inside = ((index[None] - centre[:, None]).abs() <= radius[:, None, None]).all(2) & (op[:, None] != 0)
+    e = torch.where(inside, e, torch.zeros_like(e))
+    if mode == "sum":
+        occ = (op[:, None] * e).sum(0)
+        want = (op[:, None, None] * e[:, :, None] * feats[:, None]).sum(0)
+    else:
+        occ = 1.0 - torch.prod(1.0 - e, 0)
+        p = op[:, None] * (2 * math.pi) ** -1.5 / torch.linalg.det(cov).sqrt()[:, None] * e
+        total = p.sum(0)
+        want = occ[:, None] * (p[:, :, None] * feats[:, None]).sum(0) / total.clamp_min(1e-300)[:, None]
+        want = torch.where((total > 1e-9)[:, None], want, torch.zeros_like(want))
+    f_ti, o_ti = splat(field, GRID, mode=mode)
+    assert occ.max() > 0.1
+    torch.testing.assert_close(o_ti.reshape(-1), occ, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(f_ti.reshape(-1, 2), want, rtol=1e-10, atol=1e-12)
+
+
 @pytest.mark.parametrize("c", [1, 512])
 def test_float32_and_channel_extremes(c, gen):
     params = [t.float() for t in random_field(gen, k=16, c=c)]
