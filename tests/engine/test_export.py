@@ -37,11 +37,11 @@ def test_voxels_by_label_with_palette(tmp_path):
     np.testing.assert_allclose(cols[order], [[0, 0, 1], [1, 0, 0]], atol=1e-3)
 
 
-def test_voxels_by_occupancy_pca_and_cubes(tmp_path, gen):
+def test_voxels_by_occupancy_pca_and_cubes(tmp_path, gen, device):
     occ = torch.rand(GRID.shape, generator=gen)
     feats = torch.randn(*GRID.shape, 5, generator=gen)
     keep = occ > 0.3
-    n = export_voxels(tmp_path / "o.ply", GRID, occupancy=occ, features=feats, threshold=0.3)
+    n = export_voxels(tmp_path / "o.ply", GRID, occupancy=occ.to(device), features=feats.to(device), threshold=0.3)
     assert n == int(keep.sum())
     pc = o3d.io.read_point_cloud(str(tmp_path / "o.ply"))
     pts = np.asarray(pc.points)
@@ -55,20 +55,21 @@ def test_voxels_by_occupancy_pca_and_cubes(tmp_path, gen):
     np.testing.assert_allclose(np.asarray(mesh.vertices).min(axis=0), want.min(axis=0) - 0.25, atol=1e-6)
 
 
-def test_gaussians_points_and_ellipsoids(tmp_path, gen):
+def test_gaussians_points_and_ellipsoids(tmp_path, gen, device):
     k = 5
     means = torch.randn(k, 3, generator=gen, dtype=torch.float64) * 3
     scales = 0.1 + torch.rand(k, 3, generator=gen, dtype=torch.float64)
     rot = random_rotations(k, gen, torch.float64)
     labels = torch.tensor([0, 1, 2, 1, 0])
-    assert export_gaussians(tmp_path / "g.ply", means, labels=labels) == k
+    assert export_gaussians(tmp_path / "g.ply", means.to(device), labels=labels.to(device)) == k
     pc = o3d.io.read_point_cloud(str(tmp_path / "g.ply"))
     np.testing.assert_allclose(np.asarray(pc.points), means.numpy(), atol=1e-6)
     cols = np.asarray(pc.colors)
     np.testing.assert_allclose(cols[0], cols[4], atol=1e-6)
     assert np.abs(cols[0] - cols[1]).max() > 0.1
 
-    export_gaussians(tmp_path / "e.ply", means, scales, rot, features=torch.randn(k, 4, generator=gen),
+    export_gaussians(tmp_path / "e.ply", means.to(device), scales.to(device), rot.to(device),
+                     features=torch.randn(k, 4, generator=gen).to(device),
                      ellipsoids=True, sigma=2.0, resolution=6)
     mesh = o3d.io.read_triangle_mesh(str(tmp_path / "e.ply"))
     verts = np.asarray(mesh.vertices).reshape(k, -1, 3)
