@@ -220,9 +220,10 @@ def bench_scale(name, arch, repeats, ref_repeats, seed):
               (field.means, field.scales, field.rotations, field.opacities, field.features)]
     f, o = splat(GaussianField(*params), grid)
     torch.autograd.backward((f, o), (gf, go))
-    # The reference's first call in a process pays one-off start-up costs (measured 2.4 s
-    # against 0.5 s for later forwards at the small scale): warm it on a few Gaussians.
-    f, o = splat(GaussianField(*(p[:64] for p in params)), grid, backend="torch")
+    # The reference's first call in a process pays one-off start-up costs (small scale: 2.4 s
+    # cold against 0.5 s warm; a warm-up on 64 Gaussians left 1.0 s): warm it on up to 1024
+    # Gaussians, the whole small scene and an eighth of the paper one.
+    f, o = splat(GaussianField(*(p[:1024] for p in params)), grid, backend="torch")
     torch.autograd.backward((f, o), (gf, go))
     del f, o, params
     bw = copy_bandwidth(out_bytes, dev)
