@@ -11,6 +11,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 CASES = {
     "bench_splat": ["--scale", "small", "--repeats", "1", "--ref-repeats", "1", "--out"],
+    "bench_plain_scatter": ["--scale", "small", "--repeats", "1", "--out"],
     "bench_raster": ["--k", "64", "--repeat", "1", "--ref-repeat", "1", "--out"],
     "bench_state": ["--slots", "512", "--new", "128", "--repeat", "2", "--out"],
     "bench_metrics": ["--frames", "2", "--repeats", "1", "--out"],
@@ -28,6 +29,13 @@ def test_benchmark_runs_and_writes_json(tool, tmp_path):
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     data = json.loads(out.read_text())
     assert data, f"{tool} wrote an empty JSON"
+    if tool == "bench_plain_scatter":
+        # The baseline is the same function as the engine's sum-mode splat, and its ratios are consistent.
+        row = data["results"]["small"]
+        assert row["max_relative_difference"] < 1e-3
+        assert row["plain_scatter_over_engine"] == pytest.approx(row["plain_scatter_s"] / row["engine_sum_forward_s"])
+        assert row["plain_scatter_over_bandwidth_floor"] == pytest.approx(
+            row["plain_scatter_s"] / row["bandwidth_floor_s"])
     if tool == "bench_splat":
         # The floors are derived consistently from what the script measured (no times asserted).
         row = data["results"]["small"]
