@@ -76,7 +76,7 @@ def bench(name: str, repeats: int, seed: int) -> dict:
     field = random_field(grid, k, c, torch.Generator().manual_seed(seed))
     lo, hi = bench_splat.reach(field, grid)
     pairs = int((hi - lo + 1).prod(dim=1).sum())
-    out_bytes = grid.num_voxels * (c + 1) * 4
+    out_bytes = bench_splat.output_bytes(grid, c)
     with torch.no_grad():
         f_s, o_s = plain_scatter(field, grid)  # compiles the kernel
         f_e, o_e = splat(field, grid, mode="sum")

@@ -160,6 +160,11 @@ def _sync(device):
         torch.cuda.synchronize()
 
 
+def output_bytes(grid: VoxelGrid, channels: int) -> int:
+    """Bytes of the splat's float32 outputs: features (X, Y, Z, C) and occupancy (X, Y, Z)."""
+    return grid.num_voxels * (channels + 1) * 4
+
+
 def reach(field: GaussianField, grid: VoxelGrid):
     """Inclusive reach cubes (lo, hi) of the Gaussians the splat keeps (opacity != 0), at its defaults."""
     keep = field.opacities != 0
@@ -210,7 +215,7 @@ def bench_scale(name, arch, repeats, ref_repeats, seed):
     field = random_field(grid, k, c, gen, device=dev)
     gf = torch.randn(*grid.shape, c, generator=gen).to(dev)
     go = torch.randn(*grid.shape, generator=gen).to(dev)
-    out_bytes = grid.num_voxels * (c + 1) * 4
+    out_bytes = output_bytes(grid, c)
     lo, hi = reach(field, grid)
     pairs = int((hi - lo + 1).prod(dim=1).sum())
     print(f"[{name}] K={k} C={c} grid={grid.shape}: {pairs} (Gaussian, voxel) pairs, "

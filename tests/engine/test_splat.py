@@ -55,10 +55,10 @@ def test_forward_matches_the_issue_formulas_written_out(mode, gen):
     cov = field.covariances()  # R S S^T R^T
     d = x[None] - means[:, None]  # (K, V, 3)
     e = torch.exp(-0.5 * torch.einsum("kvi,kij,kvj->kv", d, torch.linalg.inv(cov), d))
-    size, shape = GRID.voxel_size, torch.tensor(GRID.shape, device=DEVICE)
-    centre = torch.minimum(torch.floor((means - torch.tensor(GRID.origin, **F64)) / size).clamp(min=0), shape - 1)
+    origin, size, shape = torch.tensor(GRID.origin, **F64), GRID.voxel_size, torch.tensor(GRID.shape, device=DEVICE)
+    centre = torch.minimum(torch.floor((means - origin) / size).clamp(min=0), shape - 1)
     radius = torch.ceil(scales.max(1).values * 3.0 / size).clamp(min=1)
-    index = torch.floor((x - torch.tensor(GRID.origin, **F64)) / size)  # (V, 3)
+    index = torch.floor((x - origin) / size)  # (V, 3)
     inside = ((index[None] - centre[:, None]).abs() <= radius[:, None, None]).all(2) & (op[:, None] != 0)
     e = torch.where(inside, e, torch.zeros_like(e))
     if mode == "sum":
