@@ -29,6 +29,19 @@ DEFAULTS = {
         "fine": {"num_queries": 8192, "scale_range": [0.1, 1.5]},
         "point_transformer": {"layers": 4, "dim": 256, "heads": 8, "window": 1024, "curve": "hilbert",
                               "curve_depth": 8, "deform_points": 8, "deform_radius_m": 2.0, "ffn_ratio": 4.0},
+        # SGE (type "streaming"): the fine stream persists in K = fine.num_queries slots
+        "streaming": {
+            "num_new": 2048,          # M: at least this many fresh queries per frame (<= K - M carried)
+            "emc": "feature_aware",   # ego-motion compensation: "none" | "geometric" | "feature_aware"
+            # survivors: "multinomial" M(r) | "opacity" M(alpha) | "topk" top-k(r) | "multinomial_acc" M(r_acc)
+            "policy": "multinomial",
+            "lam": 0.8, "lam_dist": 20.0, "lam_dyn": 0.9,   # confidence gain, its range (m), dynamic decay
+            "tau_rho": 0.01, "tau_alpha": 0.01,             # eligibility thresholds
+            "region": None,            # survivors' box [x0, y0, z0, x1, y1, z1] m; None: grid + region_margin
+            "region_margin": [1.0, 1.0],  # [xy, z] m: Occ3D's V_p = [-41, -41, -2, 41, 41, 6.4]
+            "beta": 0.0,               # density-aware sampling ||f|| exp(-beta d) (the paper tries 2 and 5)
+            "state_backend": "taichi",  # engine.state backend: "taichi" | "torch"
+        },
     },
     "splat": {"mode": "probabilistic", "scale_multiplier": 3.0, "min_radius": 1, "backend": "taichi",
               "embed_dim": 256},
@@ -52,6 +65,10 @@ DEFAULTS = {
         # weighted by free_weight): 0 = off, as LaGS
         "voxel_semantic_weight": 0.0,
         "use_camera_mask": True,  # count only voxels the dataset's mask_camera marks visible
+        # the streaming encoder's own losses (the per-frame encoder has none): depth splatting
+        # against LiDAR (trains opacity to mean visibility), FoV, consistency (an ablation),
+        # the accuracy head of the M(r_acc) policy
+        "depth_splat_weight": 1.0, "fov_weight": 0.1, "consistency_weight": 0.0, "accuracy_weight": 1.0,
         "seed": 0,
     },
 }

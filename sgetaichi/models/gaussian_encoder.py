@@ -1,16 +1,21 @@
 """Gaussian encoders: the swappable stage that turns this frame's 3D features into Gaussians.
 
-The interface every encoder implements (the streaming SGE encoder plugs in here):
+The interface every encoder implements::
 
-    ``encoder(frame_inputs: FrameInputs, state=None) -> (gaussians, query_feats, new_state)``
+    out = encoder(frame: FrameInputs, state=None)       # -> EncoderOutput
+    losses = encoder.losses(out.aux, batch, weights, targets)  # -> {name: unweighted scalar}
+    state = encoder.observe(state, occupancy)             # after the splat (default: unchanged)
 
-``gaussians`` is a :class:`Gaussians` (B, K, ...), ``query_feats`` the (B, K, D)
-refined query features in the same order, ``new_state`` whatever the encoder
-carries to the next frame (None for the per-frame encoder).
+``out.gaussians`` is a :class:`Gaussians` (B, K, ...), ``out.query_feats`` the (B, K, D)
+refined query features in the same order, ``out.state`` what the encoder carries to the
+next frame (None for the per-frame encoder; a state with ``detach()`` and
+``reset(mask)`` otherwise), ``out.aux`` whatever its own losses need. Two encoders:
+``per_frame`` (LaGS: fresh queries every frame) and ``streaming`` (SGE,
+:mod:`.streaming_encoder`).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from torch import nn
@@ -22,11 +27,14 @@ from .query_sampling import feature_priority, gather_voxels, sample_voxels, thin
 
 @dataclass
 class FrameInputs:
-    """One frame's inputs to a Gaussian encoder.
+    """One frame's inputs to a Gaussian encoder (B samples).
 
     levels: 3D pyramid stage outputs, finest first, each (B, C_l, X_l, Y_l, Z_l);
     volume: (B, C, X, Y, Z) full-resolution UNet volume; image: the ImageContext;
-    is_first: (B,) bool; ego_motion: (B, 4, 4) float64 previous ego -> ego.
+    is_first: (B,) bool, a scene starts here (the encoder's state is dropped);
+    ego_motion: (B, 4, 4) float64 on the volume's device, previous ego -> current ego;
+    cameras: B ``engine.Cameras`` of this frame (world = the current ego frame);
+    grid: the ``engine.VoxelGrid`` of ``volume``.
     """
 
     levels: list
@@ -34,13 +42,40 @@ class FrameInputs:
     image: ImageContext
     is_first: torch.Tensor
     ego_motion: torch.Tensor
+    cameras: list = field(default_factory=list)
+    grid: object = None
+
+
+@dataclass
+class EncoderOutput:
+    """What an encoder returns for one frame (see the module docstring)."""
+
+    gaussians: Gaussians
+    query_feats: torch.Tensor
+    state: object = None
+    aux: dict = field(default_factory=dict)
 
 
 class GaussianEncoder(nn.Module):
-    """Base class: ``forward(frame_inputs, state=None) -> (Gaussians, query_feats (B, K, D), new_state)``."""
+    """Base class: ``forward(frame_inputs, state=None) -> EncoderOutput``."""
 
-    def forward(self, frame_inputs: FrameInputs, state=None):  # pragma: no cover - interface
+    def forward(self, frame_inputs: FrameInputs, state=None) -> EncoderOutput:  # pragma: no cover - interface
         raise NotImplementedError
+
+    #: whether :meth:`observe` reads the splatted occupancy (warm-up frames then splat too)
+    needs_occupancy = False
+
+    def losses(self, aux: dict, batch: dict, weights: dict, targets: dict | None = None) -> dict:
+        """The encoder's own losses, unweighted, for the names whose weight is non-zero.
+
+        ``targets``: "sem_index" (B, X, Y, Z) model class indices, "valid" (B, X, Y, Z) bool
+        or None, "free_index".
+        """
+        return {}
+
+    def observe(self, state, occupancy: torch.Tensor):
+        """Let the state see this frame's splatted occupancy (B, X, Y, Z); default: unchanged."""
+        return state
 
 
 class QueryStream(nn.Module):
@@ -85,20 +120,26 @@ class PerFrameGaussianEncoder(GaussianEncoder):
             self.calls += 1
         return torch.Generator(device=device).manual_seed(seed)
 
-    def forward(self, frame_inputs: FrameInputs, state=None):
+    def forward(self, frame_inputs: FrameInputs, state=None) -> EncoderOutput:
         gen = self._generator(frame_inputs.volume.device)
         c_feat, c01 = self.coarse(frame_inputs.levels[-1], gen)
         f_feat, f01 = self.fine(frame_inputs.volume, gen)
         c_feat, f_feat = self.transformer(c_feat, f_feat, c01, f01, frame_inputs.image)
         gaussians = Gaussians.cat([self.coarse_head(c_feat, c01), self.fine_head(f_feat, f01)])
-        return gaussians, torch.cat([c_feat, f_feat], dim=1), None
+        return EncoderOutput(gaussians, torch.cat([c_feat, f_feat], dim=1), None, {})
 
 
-ENCODERS = ("per_frame",)
+ENCODERS = ("per_frame", "streaming")
 
 
-def build_encoder(cfg: dict, coarse_ch: int, fine_ch: int, num_classes: int, embed_dim: int, grid) -> GaussianEncoder:
+def build_encoder(cfg: dict, coarse_ch: int, fine_ch: int, num_classes: int, embed_dim: int, grid,
+                  dynamic_classes=()) -> GaussianEncoder:
+    """The encoder of ``model.encoder.type``; ``dynamic_classes`` are model class indices (streaming)."""
     kind = cfg["type"]
     if kind == "per_frame":
         return PerFrameGaussianEncoder(cfg, coarse_ch, fine_ch, num_classes, embed_dim, grid)
+    if kind == "streaming":
+        from .streaming_encoder import StreamingGaussianEncoder
+
+        return StreamingGaussianEncoder(cfg, coarse_ch, fine_ch, num_classes, embed_dim, grid, dynamic_classes)
     raise ValueError(f"model.encoder.type must be one of {ENCODERS}, got {kind!r}")

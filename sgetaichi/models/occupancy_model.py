@@ -3,8 +3,10 @@
 ``outputs, state = model(batch, state)`` runs one frame for B sequences;
 ``model.losses(outputs, batch, state)`` computes the training losses (and moves the
 training-time query tracking forward); ``model.predict(outputs, state)`` gives
-per-voxel semantics and track ids. The Gaussian encoder is swappable
-(``gaussian_encoder.build_encoder``).
+per-voxel semantics and track ids; ``model.warmup(batch, state)`` runs only the
+encoder (SGE's warm-up frames). The state is a :class:`~.model_state.ModelState`.
+The Gaussian encoder is swappable (``gaussian_encoder.build_encoder``): ``per_frame``
+(LaGS) or ``streaming`` (SGE).
 """
 from __future__ import annotations
 
@@ -20,15 +22,24 @@ from .lifting import Lifting, depth_loss
 from .losses import gaussian_semantic_loss, set_losses, voxel_semantic_loss
 from .mask_decoder import MaskDecoder, mask_logits
 from .matching import build_segments, match_queries, sample_points
+from .model_state import ModelState
 from .neck import FPNNeck
 from .panoptic import panoptic_fusion
 from .point_transformer import ImageContext
 from .position_encoding import CameraRayEncoder
 from .pyramid3d import Pyramid3D
 from .splat_fusion import SplatFusion, splat_gaussians
-from .tracker import init_tracks, reset_tracks, slots_to_instances, update_tracks
+from .tracker import slots_to_instances, update_tracks
 
 _BATCH_KEYS = ("images", "intrinsics", "cam_to_ego", "is_first")
+ENCODER_LOSSES = ("depth_splat", "fov", "consistency", "accuracy")  # weights: model.loss.<name>_weight
+
+
+def frame_cameras(intrinsics: torch.Tensor, cam_to_ego: torch.Tensor, image_hw) -> list:
+    """B ``engine.Cameras`` (world = ego) from (B, N, 3, 3) intrinsics and (B, N, 4, 4) cam_to_ego."""
+    h, w = (int(v) for v in image_hw)
+    w2c = torch.linalg.inv(cam_to_ego.double()).to(intrinsics.dtype)
+    return [engine.Cameras(intrinsics[b], w2c[b], width=w, height=h) for b in range(intrinsics.shape[0])]
 
 
 class ImageTokens(nn.Module):
@@ -67,8 +78,9 @@ class OccupancyModel(nn.Module):
         self.pyramid = Pyramid3D(cfg["lifting"]["context_channels"], cfg["pyramid"])
         ed = cfg["encoder"]["dim"]
         self.encoder_tokens = ImageTokens(nc, ed)
+        dynamic = [int(self.labels.class_to_index[c]) for c in class_table.dynamic_classes]
         self.encoder = build_encoder(cfg["encoder"], cfg["pyramid"]["channels"][-1], cfg["pyramid"]["out_channels"],
-                                     self.labels.num_nonfree, cfg["splat"]["embed_dim"], self.grid)
+                                     self.labels.num_nonfree, cfg["splat"]["embed_dim"], self.grid, dynamic)
         self.fusion = SplatFusion(cfg["pyramid"]["out_channels"], cfg["splat"]["embed_dim"], cfg["fusion"]["channels"],
                                   cfg["fusion"]["mid_channels"])
         dd = cfg["decoder"]["dim"]
@@ -83,35 +95,14 @@ class OccupancyModel(nn.Module):
         self.register_buffer("loss_calls", torch.zeros((), dtype=torch.long))
 
     # ------------------------------------------------------------------ state
-    def init_state(self, batch: int, device) -> dict:
+    def init_state(self, batch: int, device) -> ModelState:
         """Fresh per-sequence state for B sequences."""
-        d = self.cfg["decoder"]["dim"]
-        return {"encoder": None,
-                "queries": torch.zeros(batch, self.num_instance, d, device=device),
-                "carry": torch.zeros(batch, self.num_instance, dtype=torch.bool, device=device),
-                "slot_gt": torch.full((batch, self.num_instance), -1, dtype=torch.long, device=device),
-                "tracks": init_tracks(batch, self.num_instance, device),
-                "carry_set": False}
+        return ModelState.fresh(batch, self.num_instance, self.cfg["decoder"]["dim"], device)
 
-    def _reset(self, state: dict, reset: torch.Tensor) -> dict:
-        r = reset.to(state["carry"].device)
-        state = dict(state)
-        state["carry"] = state["carry"] & ~r[:, None]
-        state["slot_gt"] = torch.where(r[:, None], -1, state["slot_gt"])
-        state["tracks"] = reset_tracks(state["tracks"], r)
-        return state
-
-    def detach_state(self, state):
+    @staticmethod
+    def detach_state(state: ModelState) -> ModelState:
         """The same state with every tensor detached (no gradients across frames)."""
-        if isinstance(state, torch.Tensor):
-            return state.detach()
-        if isinstance(state, dict):
-            return {k: self.detach_state(v) for k, v in state.items()}
-        if isinstance(state, (list, tuple)):
-            return type(state)(self.detach_state(v) for v in state)
-        if hasattr(state, "__dataclass_fields__"):
-            return type(state)(**{k: self.detach_state(getattr(state, k)) for k in state.__dataclass_fields__})
-        return state
+        return state.detach()
 
     # ---------------------------------------------------------------- forward
     def _check_batch(self, batch):
@@ -135,41 +126,67 @@ class OccupancyModel(nn.Module):
         f = self.neck(self.backbone(x))
         return f.reshape(b, n, *f.shape[1:])
 
-    def forward(self, batch: dict, state: dict | None = None):
+    def _frame_inputs(self, batch: dict, state: ModelState | None):
+        """Shared start of forward and warmup: (state after scene resets, features, FrameInputs, extras)."""
         self._check_batch(batch)
         images = batch["images"]
         b, dev = images.shape[0], images.device
         hw = tuple(images.shape[-2:])
         if state is None:
             state = self.init_state(b, dev)
-        state = self._reset(state, batch["is_first"])
+        if not isinstance(state, ModelState):
+            raise TypeError(f"state must be a ModelState (or None), got {type(state).__name__}")
+        state = state.reset(batch["is_first"])
         intr, c2e = batch["intrinsics"].float(), batch["cam_to_ego"].float()
-
         feats = self.image_features(images)
         volume, depth_logits = self.lifting(feats, intr, c2e, hw)
         levels, full = self.pyramid(volume)
         enc_img = self.encoder_tokens(feats, intr, c2e, hw, self.stride, self.grid)
-        ego_motion = batch.get("ego_motion", torch.eye(4, dtype=torch.float64).expand(b, 4, 4))
-        frame = FrameInputs(levels, full, enc_img, batch["is_first"], ego_motion)
-        gaussians, query_feats, enc_state = self.encoder(frame, state["encoder"])
+        ego_motion = batch.get("ego_motion")
+        if ego_motion is None:
+            ego_motion = torch.eye(4, dtype=torch.float64).expand(b, 4, 4)
+        ego_motion = ego_motion.to(device=dev, dtype=torch.float64)
+        if not bool(torch.isfinite(ego_motion).all()):
+            raise ValueError("batch['ego_motion'] contains NaN or infinite values")
+        frame = FrameInputs(levels, full, enc_img, batch["is_first"].to(dev), ego_motion,
+                            frame_cameras(batch["intrinsics"], batch["cam_to_ego"], hw), self.grid)
+        return state, feats, frame, depth_logits, full
+
+    @torch.no_grad()
+    def warmup(self, batch: dict, state: ModelState | None = None) -> ModelState:
+        """A warm-up frame: the encoder only (no decoder, no loss), to build SGE's state."""
+        state, _, frame, _, _ = self._frame_inputs(batch, state)
+        enc = self.encoder(frame, state.encoder)
+        enc_state = enc.state
+        if enc_state is not None and self.encoder.needs_occupancy:
+            _, _, occupancy = splat_gaussians(enc.gaussians, self.grid, self.cfg["splat"])
+            enc_state = self.encoder.observe(enc_state, occupancy)
+        return state.replace(encoder=enc_state)
+
+    def forward(self, batch: dict, state: ModelState | None = None):
+        state, feats, frame, depth_logits, full = self._frame_inputs(batch, state)
+        images = batch["images"]
+        b, hw = images.shape[0], tuple(images.shape[-2:])
+        intr, c2e = batch["intrinsics"].float(), batch["cam_to_ego"].float()
+        enc = self.encoder(frame, state.encoder)
+        gaussians = enc.gaussians
         embed, class_probs, occupancy = splat_gaussians(gaussians, self.grid, self.cfg["splat"])
         vox = self.fusion(full, embed, occupancy)
         dec_img = self.decoder_tokens(feats, intr, c2e, hw, self.stride, self.grid)
         init_q = self.decoder.initial_instance_queries(b)
-        inst_q = torch.where(state["carry"][..., None], state["queries"].to(init_q.dtype), init_q)
+        inst_q = torch.where(state.carry[..., None], state.queries.to(init_q.dtype), init_q)
         dec = self.decoder(vox, dec_img, inst_q)
         outputs = dict(dec)
-        outputs.update({"depth_logits": depth_logits, "gaussians": gaussians, "query_feats": query_feats,
-                        "gauss_class_probs": class_probs, "gauss_occupancy": occupancy})
+        outputs.update({"depth_logits": depth_logits, "gaussians": gaussians, "query_feats": enc.query_feats,
+                        "gauss_class_probs": class_probs, "gauss_occupancy": occupancy,
+                        "encoder_aux": enc.aux})
         if self.voxel_sem_head is not None:
             outputs["voxel_sem_logits"] = self.voxel_sem_head(vox)
-        new_state = dict(state)
-        new_state["encoder"] = enc_state
-        new_state["carry_set"] = False
-        return outputs, new_state
+        enc_state = self.encoder.observe(enc.state, occupancy) if enc.state is not None else None
+        return outputs, state.replace(encoder=enc_state)
 
     # ----------------------------------------------------------------- losses
-    def losses(self, outputs: dict, batch: dict, state: dict):
+    def losses(self, outputs: dict, batch: dict, state: ModelState):
         """Weighted losses (dict of scalars, "loss" = total) and the state with this frame's query tracking."""
         lc = self.cfg["loss"]
         sem, inst = batch["semantics"], batch["instances"]
@@ -192,10 +209,10 @@ class OccupancyModel(nn.Module):
         # match with the last layer; every layer is supervised with that one assignment
         last_pl = mask_logits(outputs["mask_embed"][-1], outputs["mask_feats"], pts)
         matched_q, matched_t, target_cls = [], [], []
-        new_slot_gt = torch.full_like(state["slot_gt"], -1)
+        new_slot_gt = torch.full_like(state.slot_gt, -1)
         for i in range(b):
             a = match_queries(last_cls[i], last_pl[i], seg_pts[i], segments[i], self.num_instance,
-                              state["slot_gt"][i], lc["matcher"])
+                              state.slot_gt[i], lc["matcher"])
             ok = torch.nonzero(a >= 0).squeeze(1)
             q_idx = a[ok].to(sem.device)
             matched_q.append(q_idx)
@@ -227,28 +244,30 @@ class OccupancyModel(nn.Module):
         if "lidar_depth" in batch and lc["depth_weight"] > 0:
             out["loss_depth"] = lc["depth_weight"] * depth_loss(outputs["depth_logits"], batch["lidar_depth"],
                                                                 self.cfg["lifting"], self.stride)
+        out.update(self._encoder_losses(outputs, batch, sem_index, valid))
         out["loss"] = sum(out.values())
-        new_state = dict(state)
-        new_state["slot_gt"] = new_slot_gt
-        new_state["carry"] = new_slot_gt >= 0
-        new_state["queries"] = outputs["query_out"]
-        new_state["carry_set"] = True
-        return out, new_state
+        # training carries the queries matched to objects (inference: those holding a track)
+        return out, state.replace(slot_gt=new_slot_gt, carry=new_slot_gt >= 0, queries=outputs["query_out"])
+
+    def _encoder_losses(self, outputs: dict, batch: dict, sem_index, valid) -> dict:
+        """The encoder's own losses (SGE: depth splatting, FoV, consistency, accuracy), weighted."""
+        lc = self.cfg["loss"]
+        weights = {name: float(lc[f"{name}_weight"]) for name in ENCODER_LOSSES}
+        targets = {"sem_index": sem_index, "valid": valid, "free_index": self.labels.num_nonfree}
+        raw = self.encoder.losses(outputs["encoder_aux"], batch, weights, targets)
+        return {f"loss_{k}": weights[k] * v for k, v in raw.items()}
 
     # ---------------------------------------------------------------- predict
     @torch.no_grad()
-    def predict(self, outputs: dict, state: dict):
+    def predict(self, outputs: dict, state: ModelState):
         """{"semantics": (B, X, Y, Z) class ids, "instances": (B, X, Y, Z) track ids (0 = stuff/free)}."""
         sem, slot, detected = panoptic_fusion(outputs["class_logits"][-1], outputs["mask_embed"][-1],
                                               outputs["mask_feats"], self.labels, self.num_instance,
                                               self.cfg["panoptic"])
-        tracks = update_tracks(state["tracks"], detected, self.cfg["tracker"]["max_missed"])
+        tracks = update_tracks(state.tracks, detected, self.cfg["tracker"]["max_missed"])
         inst = slots_to_instances(slot, tracks["track_ids"])
-        new_state = dict(state)
-        new_state["tracks"] = tracks
-        if not state.get("carry_set", False):  # losses() already set the training-time carry
-            new_state["carry"] = tracks["track_ids"] > 0
-            new_state["queries"] = outputs["query_out"]
+        # inference carries the queries that hold a track (training: losses() carries the matched ones)
+        new_state = state.replace(tracks=tracks, carry=tracks["track_ids"] > 0, queries=outputs["query_out"])
         return {"semantics": sem, "instances": inst}, new_state
 
     # ------------------------------------------------------------- optimiser

@@ -59,15 +59,15 @@ def test_state_carries_tracked_queries_and_resets_on_first_frame(model):
     out, state = model(b0)
     _, state = model.losses(out, b0, state)
     # the car (instance 1) is matched to one instance slot, which carries into the next frame
-    assert int((state["slot_gt"] == 1).sum()) == 1 and int(state["carry"].sum()) == 1
+    assert int((state.slot_gt == 1).sum()) == 1 and int(state.carry.sum()) == 1
     state = model.detach_state(state)
-    assert not state["queries"].requires_grad
+    assert not state.queries.requires_grad
     b1 = make_batch(1, frame=1, car_x=11)
     out1, state1 = model(b1, state)
     _, state1 = model.losses(out1, b1, state1)
-    assert torch.equal(state1["slot_gt"] == 1, state["slot_gt"] == 1)  # same slot keeps the car
+    assert torch.equal(state1.slot_gt == 1, state.slot_gt == 1)  # same slot keeps the car
     out2, state2 = model(make_batch(1, frame=0), model.detach_state(state1))
-    assert not bool(state2["carry"].any())  # is_first: fresh start
+    assert not bool(state2.carry.any())  # is_first: fresh start
 
 
 def test_eval_predictions_keep_track_ids_over_a_scene(model):
@@ -78,8 +78,8 @@ def test_eval_predictions_keep_track_ids_over_a_scene(model):
         _, state = model.predict(out, state)
         out, state = model(make_batch(1, frame=1), state)
         pred, state = model.predict(out, state)
-    assert state["tracks"]["track_ids"].shape == (1, 6)
-    assert pred["instances"].max() <= state["tracks"]["next_id"].max()
+    assert state.tracks["track_ids"].shape == (1, 6)
+    assert pred["instances"].max() <= state.tracks["next_id"].max()
     model.train()
 
 
@@ -156,7 +156,7 @@ def test_predict_keeps_the_track_id_of_a_perfectly_detected_object(model):
         assert bool((pred["instances"][0] > 0).sum() == car_vox.numel())
         ids.append(car_vox.unique().tolist())
     assert ids == [[1], [1], [1], [1]]
-    assert bool(state["carry"][0, 2]) and int(state["carry"].sum()) == 1
+    assert bool(state.carry[0, 2]) and int(state.carry.sum()) == 1
 
 
 BF16_CHECK = """

@@ -1,0 +1,87 @@
+"""The typed state a model carries from one frame to the next (for B sequences at once).
+
+:class:`ModelState` holds the decoder's tracked instance queries and the tracker's
+identities, and the Gaussian encoder's own state (``None`` for the per-frame encoder,
+a :class:`~sgetaichi.models.streaming_encoder.StreamState` for SGE). Every part follows
+one protocol:
+
+- ``detach()``: the same state without autograd history (frames of a clip are
+  back-propagated one at a time);
+- ``reset(mask)``: fresh state for the sequences where ``mask`` (B,) is True (a scene
+  starts there), the others untouched.
+
+The state is immutable: methods return a new one.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import torch
+
+from .tracker import init_tracks, reset_tracks
+
+
+def detach_tree(value):
+    """``value`` with every tensor detached: tensors, dicts, lists, tuples and objects with ``detach()``."""
+    if isinstance(value, torch.Tensor):
+        return value.detach()
+    if isinstance(value, dict):
+        return {k: detach_tree(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(detach_tree(v) for v in value)
+    if hasattr(value, "detach"):
+        return value.detach()
+    return value
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelState:
+    """Per-sequence state of :class:`~sgetaichi.models.OccupancyModel` for B sequences.
+
+    Attributes:
+        queries: (B, Q, D) the decoder's instance-query outputs of the last frame.
+        carry: bool (B, Q): which slots carry their query into the next frame
+            (training: matched to a ground-truth object; inference: holding a live track).
+        slot_gt: int64 (B, Q): the ground-truth instance id a slot was matched to (-1 none);
+            training keeps a matched object on its slot.
+        tracks: the tracker's state (track ids per slot, missed frames, next id).
+        encoder: the Gaussian encoder's state, or None (per-frame encoder, or nothing seen yet).
+    """
+
+    queries: torch.Tensor
+    carry: torch.Tensor
+    slot_gt: torch.Tensor
+    tracks: dict
+    encoder: Any = None
+
+    @classmethod
+    def fresh(cls, batch: int, num_queries: int, dim: int, device) -> "ModelState":
+        """The state before the first frame of B sequences."""
+        return cls(queries=torch.zeros(batch, num_queries, dim, device=device),
+                   carry=torch.zeros(batch, num_queries, dtype=torch.bool, device=device),
+                   slot_gt=torch.full((batch, num_queries), -1, dtype=torch.long, device=device),
+                   tracks=init_tracks(batch, num_queries, device), encoder=None)
+
+    @property
+    def batch(self) -> int:
+        return self.carry.shape[0]
+
+    def replace(self, **changes) -> "ModelState":
+        return dataclasses.replace(self, **changes)
+
+    def detach(self) -> "ModelState":
+        return ModelState(self.queries.detach(), self.carry, self.slot_gt, detach_tree(self.tracks),
+                          None if self.encoder is None else self.encoder.detach())
+
+    def reset(self, mask: torch.Tensor) -> "ModelState":
+        """Fresh state where ``mask`` (B,) bool is True."""
+        if tuple(mask.shape) != (self.batch,):
+            raise ValueError(f"reset mask must have shape ({self.batch},), got {tuple(mask.shape)}")
+        r = mask.to(device=self.carry.device, dtype=torch.bool)
+        if not bool(r.any()):
+            return self
+        encoder = None if self.encoder is None else self.encoder.reset(r)
+        return ModelState(queries=self.queries, carry=self.carry & ~r[:, None],
+                          slot_gt=torch.where(r[:, None], -1, self.slot_gt),
+                          tracks=reset_tracks(self.tracks, r), encoder=encoder)
