@@ -1,0 +1,7 @@
+# SGE on Occ3D-nuScenes with ResNet-50 (see sge_nusc_vov99.yaml for the switches).
+_base_: lags_nusc_r50.yaml
+model:
+  encoder:
+    type: streaming
+    fine: {num_queries: 8192}
+    streaming: {num_new: 2048}

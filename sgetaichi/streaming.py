@@ -1,0 +1,172 @@
+"""Streaming inference: frames through a model in scene order, one JSON line per frame.
+
+:func:`stream` runs the validation scenes (with ``loop``, again and again), carries the
+model's state within a scene and resets it at each scene start, and yields a record
+per frame::
+
+    scene, scene_frame, frame, n_slots, n_kept, n_fresh, mean_confidence, rss_mb, ms, finite
+
+``frame`` counts every frame streamed since the start (over loops). :class:`JsonlLog`
+appends records one whole line at a time and, on resume, drops a torn last line, so
+a killed run continues from the last frame it wrote: :func:`stream` with ``start=N``
+replays the scene that frame N belongs to from its first frame, silently, so the state
+it continues with is exactly the state of an unbroken run (evaluation draws are fixed).
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import torch
+
+from .training.batch import to_device
+from .training.evaluate import scene_sequences
+
+
+def rss_mb() -> float:
+    """Resident memory of this process in MiB (Linux /proc; falls back to the peak from ``resource``)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, ValueError, IndexError):
+        import resource
+
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def state_stats(state, num_slots: int) -> dict:
+    """n_slots, n_kept, n_fresh, mean_confidence of sample 0 of a ModelState (per-frame: all fresh)."""
+    enc = getattr(state, "encoder", None)
+    slots = getattr(enc, "slots", None)
+    if not slots or slots[0] is None:
+        return {"n_slots": num_slots, "n_kept": 0, "n_fresh": num_slots, "mean_confidence": None}
+    st = enc.stats[0]
+    return {"n_slots": len(slots[0]), "n_kept": st["kept"], "n_fresh": st["fresh"],
+            "mean_confidence": round(st["mean_confidence"], 6)}
+
+
+def _finite(outputs: dict, pred: dict) -> bool:
+    g = outputs["gaussians"]
+    tensors = [g.means, g.scales, g.opacities, outputs["class_logits"][-1], outputs["mask_feats"]]
+    return all(bool(torch.isfinite(t).all()) for t in tensors) and \
+        all(bool(torch.isfinite(v.float()).all()) for v in pred.values())
+
+
+def stream(model, dataset, collate, device, frames: int | None = None, loop: bool = False, start: int = 0,
+           amp=None, on_prediction=None):
+    """Yield one record (dict) per frame from frame ``start`` on; see the module docstring.
+
+    Args:
+        model: an OccupancyModel (put in eval mode here).
+        dataset: a frame dataset (clip_len None) of one split.
+        frames: stop after this many frames in all (counting from frame 0), or None: one pass
+            (with ``loop``, forever).
+        start: the first frame to yield; frames of its scene before it are replayed unlogged.
+        on_prediction: optional ``f(item, pred)`` per yielded frame (e.g. save the prediction).
+    """
+    from contextlib import nullcontext
+
+    seqs = [(s, ix) for s, ix in scene_sequences(dataset) if ix]
+    if not seqs:
+        raise ValueError("stream: the dataset has no frames")
+    num_slots = int(model.cfg["encoder"]["fine"]["num_queries"])
+    model.eval()
+    frame = 0
+    while True:
+        for scene, indices in seqs:
+            if frames is not None and frame >= frames:
+                return
+            if frame + len(indices) <= start:  # a whole scene before the resume point
+                frame += len(indices)
+                continue
+            state = None
+            for k, i in enumerate(indices):
+                if frames is not None and frame >= frames:
+                    return
+                item = dataset[i]
+                batch = to_device(collate([item]), device)
+                t0 = time.perf_counter()
+                with torch.no_grad(), (amp() if amp is not None else nullcontext()):
+                    outputs, state = model(batch, state)
+                    pred, state = model.predict(outputs, state)
+                ms = (time.perf_counter() - t0) * 1000.0
+                if frame >= start:
+                    if on_prediction is not None:
+                        on_prediction(item, pred)
+                    yield {"scene": scene, "scene_frame": k, "frame": frame, **state_stats(state, num_slots),
+                           "rss_mb": round(rss_mb(), 2), "ms": round(ms, 3), "finite": _finite(outputs, pred)}
+                frame += 1
+        if not loop:
+            return
+
+
+class JsonlLog:
+    """An append-only JSON-lines file that survives a kill: whole lines, flushed and fsynced.
+
+    ``JsonlLog(path, resume=True)`` keeps the complete lines already there (a torn last
+    line, from a kill mid-write, is cut off) and reports how many (:attr:`count`);
+    ``resume=False`` refuses to overwrite a non-empty file.
+    """
+
+    def __init__(self, path, resume: bool = False):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.count = 0
+        if self.path.exists() and self.path.stat().st_size > 0:
+            if not resume:
+                raise FileExistsError(f"{self.path} exists and is not empty: pass --resume to continue it, "
+                                      "or choose another --out")
+            self.count = self._repair()
+        self._f = open(self.path, "a", encoding="utf-8")
+
+    def _repair(self) -> int:
+        data = self.path.read_bytes()
+        keep = data[: data.rfind(b"\n") + 1]
+        good, lines = 0, keep.splitlines(keepends=True)
+        for line in lines:
+            try:
+                json.loads(line)
+            except ValueError:
+                break
+            good += 1
+        keep = b"".join(lines[:good])
+        if len(keep) != len(data):
+            with open(self.path, "r+b") as f:
+                f.truncate(len(keep))
+        return good
+
+    def write(self, record: dict) -> None:
+        self._f.write(json.dumps(record, separators=(",", ":")) + "\n")
+        self._f.flush()
+        os.fsync(self._f.fileno())
+        self.count += 1
+
+    def close(self) -> None:
+        self._f.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def read_log(path) -> list[dict]:
+    """The records of a stream log."""
+    with open(path, encoding="utf-8") as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def memory_summary(records: list[dict], early: int = 100) -> dict:
+    """RSS after frame ``early`` against the last frame, slot counts and finiteness over a log."""
+    if not records:
+        raise ValueError("memory_summary: no records")
+    first = records[min(early, len(records) - 1)]
+    last = records[-1]
+    return {"frames": len(records), "rss_mb_at": {str(first["frame"]): first["rss_mb"], str(last["frame"]): last["rss_mb"]},
+            "rss_growth_pct": 100.0 * (last["rss_mb"] - first["rss_mb"]) / first["rss_mb"],
+            "slots_constant": len({r["n_slots"] for r in records}) == 1,
+            "all_finite": all(r["finite"] for r in records),
+            "median_ms": sorted(r["ms"] for r in records)[len(records) // 2]}

@@ -1,0 +1,111 @@
+#!/usr/bin/env python
+"""Stream a split's frames through a model, one JSON line per frame, with the state carried.
+
+    python tools/stream.py configs/cpu_tiny_sge.yaml checkpoints/cpu_tiny_sge.pth --root data/synthetic_tiny \\
+        --split val --out out/stream
+    python tools/stream.py CONFIG none --root data/synthetic_test --split val --frames 10000 --loop --out DIR \\
+        model.grid.pc_range=[-16,-16,-1,16,16,5.4]       # random weights: a memory / soak run
+    python tools/stream.py ... --resume                  # continue a killed run from its last line
+
+Writes ``DIR/stream.jsonl`` (scene, scene_frame, frame, n_slots, n_kept, n_fresh,
+mean_confidence, rss_mb, ms, finite per frame; see ``sgetaichi.streaming``) and
+``DIR/summary.json`` (memory growth after frame 100, constant slot count, all finite).
+``--save-preds`` also writes ``DIR/preds/<scene>/<sample_token>.npz``. CHECKPOINT
+``none`` streams a randomly initialised model (``--seed``).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from sgetaichi import cli
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("config", help="YAML config of the model")
+    p.add_argument("checkpoint", help="checkpoint file (.pth), or 'none' for random weights")
+    p.add_argument("overrides", nargs="*", help="key=value config overrides")
+    p.add_argument("--root", help="dataset root (default: the config's data.root)")
+    p.add_argument("--split", default="val", help="split to stream (default val)")
+    p.add_argument("--frames", type=int, help="stop after this many frames in all")
+    p.add_argument("--loop", action="store_true", help="stream the split again and again (with --frames)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--resume", action="store_true", help="continue DIR/stream.jsonl from its last complete line")
+    p.add_argument("--save-preds", action="store_true", help="write DIR/preds/<scene>/<token>.npz")
+    p.add_argument("--seed", type=int, default=0, help="initialisation seed for CHECKPOINT none")
+    p.add_argument("--ti-arch", choices=("cpu", "cuda", "auto"), default="auto", help="Taichi / torch device")
+    cli.add_debug_flag(p)
+    args = p.parse_intermixed_args(argv)
+    if args.frames is not None and args.frames < 1:
+        raise cli.CommandError(f"--frames must be >= 1, got {args.frames}")
+    if args.loop and args.frames is None:
+        raise cli.CommandError("--loop needs --frames (how many frames in all)")
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    from sgetaichi.training import launch
+
+    ctx = launch.start(args.ti_arch)
+    import torch
+
+    from sgetaichi import config as config_mod
+    from sgetaichi import streaming
+    from sgetaichi.metrics import prediction_path, save_prediction
+    from sgetaichi.training import Components
+    from sgetaichi.training.checkpoint import load_checkpoint
+    from sgetaichi.training.components import class_table_for
+
+    comp = Components.default()
+    overrides = list(args.overrides) + ([f"data.root={args.root}"] if args.root else [])
+    cfg = config_mod.load_config(args.config, overrides, comp.model_defaults, comp.build_dataset)
+    cfg["data"].setdefault("val", {})["split"] = args.split
+    kwargs = config_mod.data_kwargs(cfg, "val")
+    if "clip_len" in config_mod.data_schema(comp.build_dataset):
+        kwargs["clip_len"] = None
+    dataset = comp.build_dataset(**kwargs)
+    table = class_table_for(dataset, cfg["data"])
+    torch.manual_seed(args.seed)
+    model = comp.build_model(cfg["model"], table).to(ctx.device)
+    if args.checkpoint != "none":
+        ckpt = load_checkpoint(args.checkpoint)
+        missing, unexpected = model.load_state_dict(ckpt["model"], strict=False)
+        if missing or unexpected:
+            raise cli.CommandError(f"checkpoint {args.checkpoint} does not fit the model of {args.config} "
+                                   f"(model.encoder.type {cfg['model']['encoder']['type']!r}): missing "
+                                   f"{list(missing)[:4]}, unexpected {list(unexpected)[:4]}")
+    out = Path(args.out)
+    log = streaming.JsonlLog(out / "stream.jsonl", resume=args.resume)
+    start = log.count
+    cli.on_failure(lambda: f"stream.py: {log.count} frames in {log.path} (continue with --resume)")
+    save = None
+    if args.save_preds:
+        def save(item, pred):
+            token = str(item.get("sample_token", f"{int(item['frame_index']):06d}"))
+            save_prediction(prediction_path(out / "preds", str(item["scene"]), token),
+                            pred["semantics"][0].cpu().numpy(), pred["instances"][0].cpu().numpy())
+    if start:
+        print(f"stream.py: resuming after frame {start - 1} ({log.path})")
+    total = args.frames
+    with log:
+        for rec in streaming.stream(model, dataset, comp.collate, ctx.device, frames=total, loop=args.loop,
+                                    start=start, on_prediction=save):
+            log.write(rec)
+            if rec["frame"] % 100 == 0 or (total is not None and rec["frame"] == total - 1):
+                print(f"frame {rec['frame']}{'/' + str(total) if total else ''}  {rec['scene']}  "
+                      f"kept {rec['n_kept']} fresh {rec['n_fresh']}  rss {rec['rss_mb']:.0f} MiB  "
+                      f"{rec['ms']:.0f} ms", flush=True)
+    records = streaming.read_log(out / "stream.jsonl")
+    summary = streaming.memory_summary(records)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    cli.run_main(main)
