@@ -106,3 +106,21 @@ class VoxelGrid:
         """Row-major flat indices (...,) of integer indices (..., 3) inside the grid."""
         _, y, z = self.shape
         return (index[..., 0] * y + index[..., 1]) * z + index[..., 2]
+
+    def unflat_index(self, flat: torch.Tensor) -> torch.Tensor:
+        """Integer indices int64 (..., 3) [x, y, z] of row-major flat indices (...,): the inverse of
+        :meth:`flat_index`.
+
+        Raises TypeError for a non-integer tensor and ValueError for an index outside
+        ``[0, num_voxels)`` (a wrapped index would silently name another voxel).
+        """
+        if not isinstance(flat, torch.Tensor):
+            raise TypeError(f"flat must be a torch.Tensor, got {type(flat).__name__}")
+        if flat.is_floating_point() or flat.is_complex() or flat.dtype == torch.bool:
+            raise TypeError(f"flat must be an integer tensor, got {flat.dtype}")
+        flat = flat.long()
+        if flat.numel() and bool(((flat < 0) | (flat >= self.num_voxels)).any()):
+            raise ValueError(f"flat indices must lie in [0, {self.num_voxels}) for grid shape {self.shape}, "
+                             f"got values in [{int(flat.min())}, {int(flat.max())}]")
+        _, y, z = self.shape
+        return torch.stack([flat // (y * z), (flat // z) % y, flat % z], dim=-1)

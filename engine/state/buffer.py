@@ -243,9 +243,7 @@ class GaussianState:
                   dtype, device, backend):
         k, m = config.num_slots, voxels.shape[0]
         if backend == "torch":
-            x, y, z = grid.shape
-            index = torch.stack([voxels // (y * z), (voxels // z) % y, voxels % z], dim=-1)
-            centres = grid.index_to_world(index, dtype)
+            centres = grid.index_to_world(grid.unflat_index(voxels), dtype)
             fill = dict(dtype=dtype, device=device)
             out = (torch.cat([ref[keep], centres]), torch.cat([means[keep], centres]),
                    torch.cat([opac[keep], torch.zeros(m, **fill)]),

@@ -38,6 +38,33 @@ def gen_on(device, seed):
     return torch.Generator(device=device).manual_seed(seed)
 
 
+# ---------------------------------------------------------------- VoxelGrid.unflat_index
+
+def test_unflat_index_inverts_flat_index():
+    grid = VoxelGrid((0.0, 0.0, 0.0), 1.0, (3, 5, 2))
+    idx = torch.stack(torch.meshgrid(*(torch.arange(n) for n in grid.shape), indexing="ij"), -1).reshape(-1, 3)
+    flat = grid.flat_index(idx)
+    assert torch.equal(flat, torch.arange(grid.num_voxels))  # row-major [x, y, z]
+    back = grid.unflat_index(flat)
+    assert back.dtype == torch.int64 and torch.equal(back, idx)
+    # batch dimensions are kept; int32 input is accepted
+    assert torch.equal(grid.unflat_index(flat.reshape(5, 6).int()), idx.reshape(5, 6, 3))
+    assert grid.unflat_index(torch.tensor(7)).tolist() == [0, 3, 1]
+    assert grid.unflat_index(torch.zeros(0, dtype=torch.int64)).shape == (0, 3)
+
+
+@pytest.mark.parametrize("flat, exc, msg", [
+    (torch.tensor([0, 30]), ValueError, r"\[0, 30\)"),
+    (torch.tensor([-1]), ValueError, "flat indices"),
+    (torch.tensor([1.0]), TypeError, "integer"),
+    (torch.tensor([True]), TypeError, "integer"),
+    ([1, 2], TypeError, "flat must be a torch.Tensor"),
+])
+def test_unflat_index_bad_input(flat, exc, msg):
+    with pytest.raises(exc, match=msg):
+        VoxelGrid((0.0, 0.0, 0.0), 1.0, (3, 5, 2)).unflat_index(flat)
+
+
 # ---------------------------------------------------------------- propagate / in_fov
 
 def test_propagate_is_rigid_transform_and_differentiable():
@@ -356,9 +383,7 @@ def _check_refresh(old, new, info, motion, cams, cfg):
     assert bool((new.rho[s:] == 0).all()) and bool((new.age[s:] == 0).all())
     assert bool((new.classes[s:] == NO_CLASS).all()) and bool((new.opacities[s:] == 0).all())
     assert torch.equal(new.slot_id[s:], torch.arange(old.next_id, old.next_id + m, device=keep.device))
-    x, y, z = GRID.shape
-    idx = torch.stack([vox // (y * z), (vox // z) % y, vox % z], -1)
-    assert torch.allclose(new.ref_positions[s:], GRID.index_to_world(idx), atol=1e-6)
+    assert torch.allclose(new.ref_positions[s:], GRID.index_to_world(GRID.unflat_index(vox)), atol=1e-6)
     assert torch.equal(new.means[s:], new.ref_positions[s:])
     assert new.slot_id.unique().numel() == k and new.next_id == old.next_id + m
 
