@@ -3,7 +3,12 @@
 Occ3D-nuScenes ids follow the released labels.npz files (17 = free). Occ3D-Waymo
 ids follow the Occ3D-Waymo / TrackOcc definition (15 = free). "thing" classes are
 those that carry instance ids in 4D panoptic tracking; "dynamic" classes are the
-ones whose Gaussians the streaming state decays (they may have moved).
+ones whose Gaussians the streaming state decays (they may have moved): every class
+of a road user that moves on its own, parked or not (SGE's confidence rule). On
+Occ3D-nuScenes: bicycle, bus, car, construction_vehicle, motorcycle, pedestrian,
+trailer, truck (not barrier or traffic_cone). On Occ3D-Waymo: vehicle, pedestrian,
+cyclist, and also bicycle and motorcycle (two-wheelers move between frames like the
+others, although this table gives them no instance ids).
 """
 from __future__ import annotations
 
@@ -105,8 +110,8 @@ OCC3D_WAYMO = _table(
         ("traffic_light", False, False, (255, 120, 50)),
         ("pole", False, False, (135, 60, 0)),
         ("construction_cone", False, False, (255, 255, 0)),
-        ("bicycle", False, False, (200, 180, 0)),
-        ("motorcycle", False, False, (160, 32, 240)),
+        ("bicycle", False, True, (200, 180, 0)),
+        ("motorcycle", False, True, (160, 32, 240)),
         ("building", False, False, (230, 230, 250)),
         ("vegetation", False, False, (0, 175, 0)),
         ("tree_trunk", False, False, (100, 60, 30)),

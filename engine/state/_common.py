@@ -99,6 +99,35 @@ def region_bounds(region, dtype: torch.dtype, device) -> tuple[torch.Tensor, tor
     return (torch.tensor(lo, dtype=dtype, device=device), torch.tensor(hi, dtype=dtype, device=device))
 
 
+def pruning_region(grid, margin_xy: float = 1.0, margin_z: float = 1.0) -> torch.Tensor:
+    """The pruning box V_p: a grid's extent grown by ``margin_xy`` metres in x and y and by
+    ``margin_z`` metres below and above.
+
+    ``grid`` is a :class:`engine.VoxelGrid` or its range as six numbers
+    ``[x0, y0, z0, x1, y1, z1]`` metres. Returns a float64 (2, 3) tensor ``[lo, hi]`` (what the
+    ``region`` arguments take). For the Occ3D grid [-40, -40, -1, 40, 40, 5.4] with the default
+    margins this is the paper's V_p = [-41, -41, -2, 41, 41, 6.4]. Slots whose centre leaves it
+    are pruned; the margin keeps Gaussians that straddle the grid's border, whose splat still
+    reaches voxels inside.
+    """
+    from ..grid import VoxelGrid
+
+    margin_xy, margin_z = check_real(margin_xy, "margin_xy", lo=0.0), check_real(margin_z, "margin_z", lo=0.0)
+    if isinstance(grid, VoxelGrid):
+        lo, hi = list(grid.origin), list(grid.upper)
+    else:
+        try:
+            vals = [float(v) for v in (grid.flatten().tolist() if isinstance(grid, torch.Tensor) else grid)]
+        except (TypeError, ValueError):
+            raise TypeError(f"grid must be a VoxelGrid or six numbers [x0, y0, z0, x1, y1, z1], got {grid!r}") from None
+        if len(vals) != 6 or not all(math.isfinite(v) for v in vals) or any(a >= b for a, b in zip(vals[:3], vals[3:])):
+            raise ValueError(f"grid must be a VoxelGrid or six finite numbers [x0, y0, z0, x1, y1, z1] with lo < hi, "
+                             f"got {grid!r}")
+        lo, hi = vals[:3], vals[3:]
+    grow = [margin_xy, margin_xy, margin_z]
+    return torch.tensor([[a - m for a, m in zip(lo, grow)], [b + m for b, m in zip(hi, grow)]], dtype=torch.float64)
+
+
 def dynamic_class_tensor(dynamic_classes, device) -> torch.Tensor:
     """The caller's dynamic class ids as an int64 tensor (D,)."""
     if isinstance(dynamic_classes, torch.Tensor):
@@ -126,4 +155,4 @@ def camera_arrays(cameras, dtype: torch.dtype, device) -> tuple[torch.Tensor, to
 
 
 __all__ = ["validate_tensor", "check_backend", "ti_real", "check_int_tensor", "check_generator",
-           "check_real", "check_count", "region_bounds", "dynamic_class_tensor", "camera_arrays"]
+           "check_real", "check_count", "region_bounds", "pruning_region", "dynamic_class_tensor", "camera_arrays"]

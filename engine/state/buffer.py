@@ -1,61 +1,77 @@
 """``GaussianState``: the fixed budget of K slots that SGE carries from frame to frame.
 
-A refresh composes the state operations::
+One frame of the paper's state step, split where the model's decoder sits::
 
-    propagate (ego motion) -> confidence_step (FoV, observation, update, dynamic decay,
-    eligibility) -> select_survivors (budget K - M) -> sample_new (the rest) -> assemble
+    refresh:      EMC (p = T mu, decoded centres) -> eligibility (rho, alpha, region)
+                  -> select_survivors (at most K - M) -> sample_new (the rest) -> assemble
+    (the model refines and decodes all K queries)
+    with_decoded: store decoded centres, opacities, classes; confidence_step from this
+                  frame's opacities and cameras (read by the next refresh's eligibility)
 
-and returns index tensors, so the model gathers its own torch query features the same
-way (:meth:`Refresh.gather`). The slot buffers are plain tensors; the state is immutable
-(every step returns a new one).
+``refresh`` returns index tensors, so the model gathers its own torch query features the
+same way (:meth:`Refresh.gather`). The slot buffers are plain tensors; the state is
+immutable (every step returns a new one).
 """
 import dataclasses
 import functools
 import math
+import numbers
 from typing import NamedTuple
 
 import taichi as ti
 import torch
 
 from ..grid import VoxelGrid
-from ._common import check_backend, check_int_tensor, ti_real, validate_tensor
-from .confidence import confidence_step
-from .motion import propagate
+from ._common import (check_backend, check_generator, check_int_tensor, pruning_region, region_bounds, ti_real,
+                      validate_tensor)
+from .confidence import confidence_step, eligible
+from .motion import _check_motion, propagate
 from .sampling import sample_new
-from .selection import POLICIES, select_from_eligible
+from .selection import POLICIES, SCORED, check_score, select_from_eligible
 
 NO_CLASS = -1  # class of a slot that has not been decoded yet
 
 
 @dataclasses.dataclass(frozen=True)
 class StateConfig:
-    """The state's hyper-parameters (data; defaults as in the ``engine.state`` functions)."""
+    """The state's hyper-parameters (data; defaults are the paper's)."""
 
     num_slots: int = 8192     # K
-    num_new: int = 2048       # M: at least this many new slots per refresh
+    num_new: int = 2048       # M: at least this many new slots per refresh (K - M may survive)
     lam: float = 0.8          # confidence gain per observation
     lam_dist: float = 20.0    # metres; observations at this range count half
     lam_dyn: float = 0.9      # per-frame decay of dynamic-class slots
-    tau_rho: float = 0.01     # eligibility thresholds
+    tau_rho: float = 0.01     # eligibility thresholds (both must hold)
     tau_alpha: float = 0.01
     policy: str = "multinomial"
     beta: float = 0.0         # density penalty of new-slot sampling
+    margin_xy: float = 1.0    # metres the pruning region V_p extends beyond the grid in x and y
+    margin_z: float = 1.0     # ... and below and above it
 
     def __post_init__(self):
-        if not (isinstance(self.num_slots, int) and self.num_slots >= 1):
-            raise ValueError(f"StateConfig.num_slots must be a positive int, got {self.num_slots!r}")
-        if not (isinstance(self.num_new, int) and 0 <= self.num_new <= self.num_slots):
-            raise ValueError(f"StateConfig.num_new must be an int in [0, num_slots], got {self.num_new!r}")
+        for name in ("num_slots", "num_new"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral):
+                raise TypeError(f"StateConfig.{name} must be an int, got {v!r}")
+        if self.num_slots < 1:
+            raise ValueError(f"StateConfig.num_slots (K) must be a positive int, got {self.num_slots!r}")
+        if not 0 <= self.num_new <= self.num_slots:
+            raise ValueError(f"StateConfig.num_new (M) must be an int in [0, num_slots]: K < M is not a budget, "
+                             f"got K = {self.num_slots}, M = {self.num_new}")
         if self.policy not in POLICIES:
             raise ValueError(f"StateConfig.policy must be one of {POLICIES}, got {self.policy!r}")
+        for name in ("lam", "lam_dist", "lam_dyn", "tau_rho", "tau_alpha", "beta", "margin_xy", "margin_z"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v):
+                raise ValueError(f"StateConfig.{name} must be a finite number, got {v!r}")
         for name in ("lam", "lam_dyn"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"StateConfig.{name} must lie in [0, 1], got {getattr(self, name)!r}")
         if not self.lam_dist > 0:
             raise ValueError(f"StateConfig.lam_dist must be positive, got {self.lam_dist!r}")
-        for name in ("tau_rho", "tau_alpha", "beta"):
-            if not math.isfinite(getattr(self, name)):
-                raise ValueError(f"StateConfig.{name} must be finite, got {getattr(self, name)!r}")
+        for name in ("margin_xy", "margin_z"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"StateConfig.{name} must be >= 0 metres, got {getattr(self, name)!r}")
 
 
 class Refresh(NamedTuple):
@@ -64,17 +80,16 @@ class Refresh(NamedTuple):
     - ``keep_idx``: int64 (S,), ascending indices into the OLD slots; new slot j < S is old
       slot ``keep_idx[j]``.
     - ``new_voxels``: int64 (M',), flat indices into the priority volume (row-major [x, y, z],
-      as ``VoxelGrid.flat_index``) in draw order; new slot S + j starts at the centre of
-      voxel ``new_voxels[j]``.
-    - ``displacement``: (K, 3) metres, per OLD slot, the ego-motion displacement of its
-      reference position (the feature-aware EMC reads ``displacement[keep_idx]``).
-    - ``fov``: bool (K,), per OLD slot, whether a camera saw its propagated centre.
+      as ``VoxelGrid.flat_index``; ``VoxelGrid.unflat_index`` inverts it) in draw order; new
+      slot S + j starts at the centre of voxel ``new_voxels[j]``.
+    - ``displacement``: (K, 3) metres, per OLD slot, p - mu: the compensated decoded centre
+      p = T mu minus the decoded centre mu of the previous frame (coordinate difference; the
+      feature-aware EMC reads ``displacement[keep_idx]``).
     """
 
     keep_idx: torch.Tensor
     new_voxels: torch.Tensor
     displacement: torch.Tensor
-    fov: torch.Tensor
 
     def gather(self, old: torch.Tensor, new: torch.Tensor) -> torch.Tensor:
         """Per-slot tensor of the new state: ``cat([old[keep_idx], new])``.
@@ -86,6 +101,28 @@ class Refresh(NamedTuple):
             raise ValueError(f"new must have {self.new_voxels.shape[0]} rows (one per new voxel), "
                              f"got {new.shape[0]}")
         return torch.cat([old[self.keep_idx], new], dim=0)
+
+
+@functools.cache
+def _emc_kernel(real):
+    r1, r2 = ti.types.ndarray(dtype=real, ndim=1), ti.types.ndarray(dtype=real, ndim=2)
+
+    @ti.kernel
+    def emc(means: r2, rho: r1, opac: r1, t: ti.types.ndarray(dtype=ti.f64, ndim=1), box: r1, tau_rho: real,
+            tau_alpha: real, o_pos: r2, o_disp: r2, elig: ti.types.ndarray(dtype=ti.u8, ndim=1)):
+        # t: the top three rows of T, row-major; the product runs in float64 as in propagate
+        for i in range(means.shape[0]):
+            p = ti.Vector([ti.cast(means[i, 0], ti.f64), ti.cast(means[i, 1], ti.f64), ti.cast(means[i, 2], ti.f64)])
+            inside = 1
+            for c in ti.static(range(3)):
+                x = t[4 * c] * p[0] + t[4 * c + 1] * p[1] + t[4 * c + 2] * p[2] + t[4 * c + 3]
+                xr = ti.cast(x, real)
+                o_pos[i, c], o_disp[i, c] = xr, ti.cast(x - p[c], real)
+                if not (xr >= box[c] and xr < box[3 + c]):
+                    inside = 0
+            elig[i] = ti.cast(inside and rho[i] >= tau_rho and opac[i] >= tau_alpha, ti.u8)
+
+    return emc
 
 
 @functools.cache
@@ -122,20 +159,24 @@ class GaussianState:
     """K slots of the streaming scene state (all tensors on one device, one float dtype).
 
     Attributes (K = ``config.num_slots``):
-        ref_positions: (K, 3) metres, current ego frame: where each slot's query is anchored.
-        means: (K, 3) metres: the decoded Gaussian centres (equal to ``ref_positions`` until decoded).
+        ref_positions: (K, 3) metres, current ego frame: where each slot's query is anchored
+            (a new slot's voxel centre; a survivor's compensated decoded centre T mu).
+        means: (K, 3) metres: the decoded Gaussian centres (after a refresh, T mu like
+            ``ref_positions`` until :meth:`with_decoded` stores this frame's).
         opacities: (K,) decoded alpha in [0, 1] (0 until decoded).
-        classes: int64 (K,) predicted class ids (``NO_CLASS`` = -1 until decoded).
-        rho: (K,) confidence in [0, 1].
+        classes: int64 (K,) argmax class ids (``NO_CLASS`` = -1 until decoded).
+        rho: (K,) confidence in [0, 1], updated by :meth:`with_decoded`.
         age: int64 (K,) refreshes survived (0 for a new slot).
         slot_id: int64 (K,) persistent id, unique over the life of the state.
         next_id: the id the next new slot gets.
+        fov: bool (K,) whether a camera saw the decoded centre in the last :meth:`with_decoded`
+            (None before it).
     """
 
     _SLOTS = ("ref_positions", "means", "opacities", "classes", "rho", "age", "slot_id")
 
     def __init__(self, grid: VoxelGrid, config: StateConfig, ref_positions, means, opacities, classes,
-                 rho, age, slot_id, next_id: int):
+                 rho, age, slot_id, next_id: int, fov=None):
         if not isinstance(grid, VoxelGrid):
             raise TypeError(f"grid must be an engine.VoxelGrid, got {type(grid).__name__}")
         if not isinstance(config, StateConfig):
@@ -148,10 +189,13 @@ class GaussianState:
             validate_tensor(t, name, (k,), dtype, device)
         for name, t in (("classes", classes), ("age", age), ("slot_id", slot_id)):
             check_int_tensor(t, name, (k,), device)
+        if fov is not None and (not isinstance(fov, torch.Tensor) or fov.dtype != torch.bool or fov.shape != (k,)):
+            raise ValueError(f"fov must be None or a bool tensor of shape ({k},)")
         self.grid, self.config = grid, config
         self.ref_positions, self.means, self.opacities = ref_positions, means, opacities
         self.classes, self.rho, self.age, self.slot_id = classes, rho, age, slot_id
         self.next_id = int(next_id)
+        self.fov = fov
 
     def __len__(self) -> int:
         return self.config.num_slots
@@ -170,49 +214,72 @@ class GaussianState:
     @classmethod
     def fresh(cls, priority: torch.Tensor, grid: VoxelGrid, generator: torch.Generator,
               config: StateConfig = StateConfig(), density=None, backend: str = "taichi"):
-        """A state of K new slots sampled from ``priority`` (X, Y, Z) = ``grid.shape``.
+        """A state of K new slots sampled from ``priority`` (X, Y, Z) = ``grid.shape`` (dtype and
+        device of the state), for the first frame of a scene.
 
-        Returns ``(state, Refresh)`` with an empty ``keep_idx``.
+        Returns ``(state, Refresh)`` with an empty ``keep_idx`` and a (0, 3) ``displacement``.
         """
         _check_volume(priority, grid)
+        if not isinstance(config, StateConfig):
+            raise TypeError(f"config must be a StateConfig, got {type(config).__name__}")
         k, dtype, device = config.num_slots, priority.dtype, priority.device
         voxels = sample_new(priority, k, generator, density, config.beta, backend)
         empty = torch.zeros(0, dtype=torch.int64, device=device)
         zeros = torch.zeros(0, 3, dtype=dtype, device=device)
-        blank = cls._assemble(grid, config, empty, voxels, zeros, zeros, zeros[:, 0], empty, zeros[:, 0],
+        blank = cls._assemble(grid, config, empty, voxels, zeros, zeros[:, 0], empty, zeros[:, 0],
                               empty, empty, 0, dtype, device, backend)
-        return blank, Refresh(empty, voxels, zeros, torch.zeros(0, dtype=torch.bool, device=device))
+        return blank, Refresh(empty, voxels, zeros)
 
-    def with_decoded(self, means: torch.Tensor, opacities: torch.Tensor, classes: torch.Tensor) -> "GaussianState":
-        """The same slots with the decoder's centres (K, 3), opacities (K,) and classes (K,) (detached)."""
-        k = len(self)
+    def with_decoded(self, means: torch.Tensor, opacities: torch.Tensor, classes: torch.Tensor, cameras,
+                     dynamic_classes=(), backend: str = "taichi") -> "GaussianState":
+        """The same slots after this frame's decoder, with confidence updated from what it decoded.
+
+        Args:
+            means: (K, 3) decoded centres, metres in the current ego frame (= the cameras' world).
+            opacities: (K,) decoded alpha in [0, 1].
+            classes: int (K,) argmax classes.
+            cameras: :class:`engine.Cameras` of this frame.
+            dynamic_classes: class ids whose slots decay (the engine knows no classes).
+            backend: "taichi" (one fused pass) or "torch" (the reference).
+
+        Returns:
+            A new state holding the detached centres, opacities and classes, ``rho`` after
+            :func:`confidence_step` (obs = alpha / (1 + |c| / lam_dist) * in_fov(c),
+            rho + lam * obs * (1 - rho), times lam_dyn for a dynamic class) and ``fov``.
+        """
+        k, cfg = len(self), self.config
         validate_tensor(means, "means", (k, 3), self.dtype, self.device)
         validate_tensor(opacities, "opacities", (k,), self.dtype, self.device)
         check_int_tensor(classes, "classes", (k,), self.device)
-        if bool(((opacities < 0) | (opacities > 1)).any()):
-            raise ValueError("opacities must lie in [0, 1]")
-        return GaussianState(self.grid, self.config, self.ref_positions, means.detach(), opacities.detach(),
-                             classes.to(torch.int64), self.rho, self.age, self.slot_id, self.next_id)
+        means, opacities, classes = means.detach(), opacities.detach(), classes.detach().to(torch.int64)
+        with torch.no_grad():
+            rho, _, fov = confidence_step(self.rho, opacities, means, classes, cameras, dynamic_classes,
+                                          cfg.lam, cfg.lam_dist, cfg.lam_dyn, backend)
+        return GaussianState(self.grid, cfg, self.ref_positions, means, opacities, classes, rho, self.age,
+                             self.slot_id, self.next_id, fov)
 
-    def refresh(self, ego_motion: torch.Tensor, cameras, priority: torch.Tensor, generator: torch.Generator,
-                dynamic_classes=(), density=None, score=None, region="grid", backend: str = "taichi"):
-        """One frame: move, update confidence, keep at most K - M slots, fill the rest with new ones.
+    def refresh(self, ego_motion: torch.Tensor, priority: torch.Tensor, generator: torch.Generator,
+                density=None, score=None, region="pruning", backend: str = "taichi"):
+        """One frame's state step before decoding: EMC, prune, keep at most K - M, fill the rest.
 
         Args:
-            ego_motion: (4, 4) previous-to-current ego transform.
-            cameras: :class:`engine.Cameras` of the current frame, world = current ego frame; the FoV
-                and region tests use the propagated decoded centres (``means``).
-            priority: (X, Y, Z) = ``grid.shape`` non-negative sampling weights for new slots.
+            ego_motion: (4, 4) previous-to-current ego transform T (float64 recommended).
+            priority: (X, Y, Z) = ``grid.shape`` non-negative sampling weights for new slots
+                (the state's dtype and device).
             generator: torch.Generator on the state's device (all randomness).
-            dynamic_classes: class ids whose slots decay (the engine knows no classes).
             density: optional (X, Y, Z) for ``priority * exp(-beta * density)``.
-            score: (K,) per-slot score for the "score" policy.
-            region: survivors' box; "grid" (default) is the grid's extent, None is unbounded.
+            score: (K,) per-slot score (acc) for the "multinomial_acc" and "score" policies.
+            region: the pruning box a survivor's compensated centre must lie in: "pruning"
+                (default: the paper's V_p, the grid grown by ``config.margin_xy`` /
+                ``margin_z``, see :func:`pruning_region`), "grid" (the grid's extent), None
+                (unbounded), six numbers [x0, y0, z0, x1, y1, z1] metres or a (2, 3) tensor.
             backend: "taichi" or "torch" for every step.
 
         Returns:
-            ``(new_state, Refresh)``. Survivors keep slot id and (updated, decayed) confidence,
-            and their age grows by one; new slots have rho = 0, age = 0, fresh ids.
+            ``(new_state, Refresh)``. Survivors (rho >= tau_rho, alpha >= tau_alpha, inside the
+            region; then the policy) sit at p = T mu (``ref_positions`` and ``means``), keep
+            slot id, confidence, opacity and class, and grow one frame older; new slots have
+            rho = 0, alpha = 0, class ``NO_CLASS``, age 0 and fresh ids.
         """
         cfg, k = self.config, len(self)
         _check_volume(priority, self.grid)
@@ -220,32 +287,39 @@ class GaussianState:
             raise ValueError(f"priority must be {self.dtype} on {self.device} like the state, "
                              f"got {priority.dtype} on {priority.device}")
         check_backend(backend, (self.rho, "state"))
+        check_generator(generator, self.device)
+        check_score(score, cfg.policy, k, self.device)
+        box = _region(region, self.grid, cfg)
         with torch.no_grad():
-            ref, disp = propagate(self.ref_positions, ego_motion)
-            means, _ = propagate(self.means, ego_motion)
-            rho, _, fov, elig = confidence_step(
-                self.rho, self.opacities, means, self.classes, cameras, dynamic_classes,
-                _region(region, self.grid), cfg.lam, cfg.lam_dist, cfg.lam_dyn,
-                cfg.tau_rho, cfg.tau_alpha, backend)
-            if cfg.policy == "score":
-                if score is None:
-                    raise ValueError("policy 'score' needs a score tensor (K,)")
-                validate_tensor(score, "score", (k,), device=self.device)
-            keep = select_from_eligible(elig, rho, self.opacities, k - cfg.num_new, cfg.policy, generator,
+            if backend == "torch":
+                pos, disp = propagate(self.means, ego_motion)
+                elig = eligible(self.rho, self.opacities, pos, box, cfg.tau_rho, cfg.tau_alpha)
+            else:
+                t = _check_motion(ego_motion)[:3].reshape(12).to(self.device).contiguous()
+                lo, hi = region_bounds(box, self.dtype, self.device)
+                pos, disp = torch.empty_like(self.means), torch.empty_like(self.means)
+                elig = torch.empty(k, dtype=torch.uint8, device=self.device)
+                _emc_kernel(ti_real(self.dtype))(self.means.contiguous(), self.rho.contiguous(),
+                                                 self.opacities.contiguous(), t, torch.cat([lo, hi]),
+                                                 cfg.tau_rho, cfg.tau_alpha, pos, disp, elig)
+                elig = elig.view(torch.bool)
+            keep = select_from_eligible(elig, self.rho, self.opacities, k - cfg.num_new, cfg.policy, generator,
                                         score, backend)
             voxels = sample_new(priority, k - keep.shape[0], generator, density, cfg.beta, backend)
-            state = self._assemble(self.grid, cfg, keep, voxels, ref, means, self.opacities, self.classes,
-                                   rho, self.age, self.slot_id, self.next_id, self.dtype, self.device, backend)
-        return state, Refresh(keep, voxels, disp, fov)
+            state = self._assemble(self.grid, cfg, keep, voxels, pos, self.opacities, self.classes, self.rho,
+                                   self.age, self.slot_id, self.next_id, self.dtype, self.device, backend)
+        return state, Refresh(keep, voxels, disp)
 
     @classmethod
-    def _assemble(cls, grid, config, keep, voxels, ref, means, opac, classes, rho, age, ids, next_id,
-                  dtype, device, backend):
+    def _assemble(cls, grid, config, keep, voxels, pos, opac, classes, rho, age, ids, next_id, dtype, device,
+                  backend):
+        """Survivors' rows (``pos`` becomes both ref_positions and means) then the new voxels' slots."""
         k, m = config.num_slots, voxels.shape[0]
         if backend == "torch":
             centres = grid.index_to_world(grid.unflat_index(voxels), dtype)
             fill = dict(dtype=dtype, device=device)
-            out = (torch.cat([ref[keep], centres]), torch.cat([means[keep], centres]),
+            ref = torch.cat([pos[keep], centres])
+            out = (ref, ref.clone(),
                    torch.cat([opac[keep], torch.zeros(m, **fill)]),
                    torch.cat([classes[keep].to(torch.int64), torch.full((m,), NO_CLASS, dtype=torch.int64, device=device)]),
                    torch.cat([rho[keep], torch.zeros(m, **fill)]),
@@ -257,16 +331,20 @@ class GaussianState:
                    torch.empty(k, dtype=dtype, device=device), torch.empty(k, dtype=torch.int64, device=device),
                    torch.empty(k, dtype=torch.int64, device=device))
             g = torch.tensor([*grid.origin, grid.voxel_size], dtype=dtype, device=device)
-            srcs = [t.contiguous() for t in (ref, means, opac, classes.to(torch.int64), rho, age, ids)]
-            _assemble_kernel(ti_real(dtype), device.type == "cpu")(keep, voxels, *srcs, g, grid.shape[1], grid.shape[2], next_id, *out)
+            srcs = [t.contiguous() for t in (pos, pos, opac, classes.to(torch.int64), rho, age, ids)]
+            _assemble_kernel(ti_real(dtype), device.type == "cpu")(keep, voxels, *srcs, g, grid.shape[1],
+                                                                   grid.shape[2], next_id, *out)
         return cls(grid, config, *out, next_id + m)
 
 
-def _region(region, grid):
+def _region(region, grid, config):
+    """The pruning box of a ``region`` argument (see :meth:`GaussianState.refresh`)."""
     if isinstance(region, str):
-        if region != "grid":
-            raise ValueError(f"region must be 'grid', None, six numbers or a (2, 3) tensor, got {region!r}")
-        return grid
+        if region == "pruning":
+            return pruning_region(grid, config.margin_xy, config.margin_z)
+        if region == "grid":
+            return grid
+        raise ValueError(f"region must be 'pruning', 'grid', None, six numbers or a (2, 3) tensor, got {region!r}")
     return region
 
 

@@ -1,13 +1,17 @@
 """Confidence: how often a slot was seen, weighted by its opacity (a visibility proxy).
 
-Per frame and slot k:
+After decoding frame t, per slot k with decoded centre c_k (current ego frame),
+opacity alpha_k and argmax class:
 
-- observation  o_k = alpha_k / (1 + |mu_k| / lam_dist) * 1[in FoV]
+- observation  o_k = alpha_k / (1 + |c_k| / lam_dist) * 1[c_k in this frame's FoV]
 - update       rho_k <- rho_k + lam * o_k * (1 - rho_k)
-- decay        rho_k <- lam_dyn * rho_k where the predicted class is dynamic
-- eligible     (rho_k >= tau_rho or alpha_k >= tau_alpha) and lo <= mu_k < hi
+- decay        rho_k <- lam_dyn * rho_k where the argmax class is dynamic
 
-The four small functions are plain torch. :func:`confidence_step` fuses all four
+and at the refresh of frame t+1, on the ego-motion-compensated centre p_k:
+
+- eligible     rho_k >= tau_rho and alpha_k >= tau_alpha and lo <= p_k < hi
+
+The small functions are plain torch. :func:`confidence_step` fuses the first three
 (and the FoV test over N cameras) into one Taichi pass over the slots; its torch
 backend composes the small functions, and tests hold the two together.
 None of this is differentiable: confidence is bookkeeping, not a learned quantity.
@@ -69,7 +73,7 @@ def dynamic_decay(rho: torch.Tensor, classes: torch.Tensor, dynamic_classes, lam
 
 def eligible(rho: torch.Tensor, opacities: torch.Tensor, positions: torch.Tensor, region=None,
              tau_rho: float = 0.01, tau_alpha: float = 0.01) -> torch.Tensor:
-    """bool (K,): (rho >= tau_rho or alpha >= tau_alpha) and lo <= position < hi.
+    """bool (K,): rho >= tau_rho and alpha >= tau_alpha and lo <= position < hi.
 
     ``region``: None, a VoxelGrid, six numbers [x0, y0, z0, x1, y1, z1] metres or a (2, 3) tensor.
     """
@@ -80,7 +84,7 @@ def eligible(rho: torch.Tensor, opacities: torch.Tensor, positions: torch.Tensor
     tau_rho, tau_alpha = check_real(tau_rho, "tau_rho"), check_real(tau_alpha, "tau_alpha")
     lo, hi = region_bounds(region, positions.dtype, positions.device)
     inside = ((positions >= lo) & (positions < hi)).all(dim=-1)
-    return ((rho >= tau_rho) | (opacities >= tau_alpha)) & inside
+    return (rho >= tau_rho) & (opacities >= tau_alpha) & inside
 
 
 @functools.cache
@@ -91,48 +95,39 @@ def _step_kernel(real):
     @ti.kernel
     def step(means: arr2, opac: arr1, rho: arr1, classes: ti.types.ndarray(dtype=ti.i64, ndim=1),
              dyn: ti.types.ndarray(dtype=ti.i64, ndim=1), num_dyn: ti.i32, intr: arr3, w2c: arr3,
-             ncam: ti.i32, width: real, height: real, box: arr1, par: arr1,
-             rho_out: arr1, obs_out: arr1, fov_out: ti.types.ndarray(dtype=ti.u8, ndim=1),
-             elig_out: ti.types.ndarray(dtype=ti.u8, ndim=1)):
-        # par: lam, lam_dist, lam_dyn, tau_rho, tau_alpha; box: lo x y z, hi x y z
+             ncam: ti.i32, width: real, height: real, lam: real, lam_dist: real, lam_dyn: real,
+             rho_out: arr1, obs_out: arr1, fov_out: ti.types.ndarray(dtype=ti.u8, ndim=1)):
         for i in range(means.shape[0]):
             px, py, pz = means[i, 0], means[i, 1], means[i, 2]
             f = seen(px, py, pz, intr, w2c, ncam, width, height)
-            a = opac[i]
-            o = a / (1 + ti.sqrt(px * px + py * py + pz * pz) / par[1]) * ti.cast(f, real)
-            r = rho[i] + par[0] * o * (1 - rho[i])
+            o = opac[i] / (1 + ti.sqrt(px * px + py * py + pz * pz) / lam_dist) * ti.cast(f, real)
+            r = rho[i] + lam * o * (1 - rho[i])
             c = classes[i]
             is_dyn = 0
             for d in range(num_dyn):
                 if dyn[d] == c:
                     is_dyn = 1
             if is_dyn:
-                r = r * par[2]
-            inside = (px >= box[0] and px < box[3] and py >= box[1] and py < box[4]
-                      and pz >= box[2] and pz < box[5])
-            keep = (r >= par[3] or a >= par[4]) and inside
-            rho_out[i], obs_out[i] = r, o
-            fov_out[i], elig_out[i] = ti.cast(f, ti.u8), ti.cast(keep, ti.u8)
+                r = r * lam_dyn
+            rho_out[i], obs_out[i], fov_out[i] = r, o, ti.cast(f, ti.u8)
 
     return step
 
 
 def confidence_step(rho: torch.Tensor, opacities: torch.Tensor, means: torch.Tensor, classes: torch.Tensor,
-                    cameras, dynamic_classes=(), region=None, lam: float = 0.8, lam_dist: float = 20.0,
-                    lam_dyn: float = 0.9, tau_rho: float = 0.01, tau_alpha: float = 0.01,
+                    cameras, dynamic_classes=(), lam: float = 0.8, lam_dist: float = 20.0, lam_dyn: float = 0.9,
                     backend: str = "taichi"):
-    """One frame of bookkeeping for K slots, fused: FoV -> observation -> update -> decay -> eligibility.
+    """One frame's confidence update for K decoded slots, fused: FoV -> observation -> update -> decay.
 
     Args:
-        rho: (K,) confidence in [0, 1]. opacities: (K,) in [0, 1].
-        means: (K, 3) decoded centres (metres, current ego frame = the cameras' world frame).
-        classes: (K,) int predicted classes (any id; -1 for "none yet").
-        cameras: :class:`engine.Cameras`. dynamic_classes: ids whose slots decay.
-        region: the box a slot must stay inside (see :func:`eligible`).
+        rho: (K,) confidence in [0, 1] before this frame. opacities: (K,) this frame's decoded alpha in [0, 1].
+        means: (K, 3) this frame's decoded centres (metres, current ego frame = the cameras' world frame).
+        classes: (K,) int argmax classes (any id; -1 for "none yet").
+        cameras: :class:`engine.Cameras` of this frame. dynamic_classes: ids whose slots decay.
+        lam, lam_dist (metres, > 0), lam_dyn: see the module docstring.
 
     Returns:
-        ``(rho_new (K,), obs (K,), fov bool (K,), eligible bool (K,))``; ``eligible`` is
-        computed from ``rho_new``.
+        ``(rho_new (K,), obs (K,), fov bool (K,))``.
     """
     validate_tensor(rho, "rho", (None,))
     k, dtype, device = rho.shape[0], rho.dtype, rho.device
@@ -142,26 +137,20 @@ def confidence_step(rho: torch.Tensor, opacities: torch.Tensor, means: torch.Ten
     _check_unit(rho, "rho")
     _check_unit(opacities, "opacities")
     check_backend(backend, (rho, "rho"))
+    lam, lam_dyn = check_real(lam, "lam", 0.0, 1.0), check_real(lam_dyn, "lam_dyn", 0.0, 1.0)
+    lam_dist = check_real(lam_dist, "lam_dist", 0.0, lo_open=True)
     if backend == "torch":
         fov = _in_fov(means, cameras, backend="torch")
         obs = observation(opacities, means, fov, lam_dist)
-        new = dynamic_decay(update_confidence(rho, obs, lam), classes, dynamic_classes, lam_dyn)
-        return new, obs, fov, eligible(new, opacities, means, region, tau_rho, tau_alpha)
+        return dynamic_decay(update_confidence(rho, obs, lam), classes, dynamic_classes, lam_dyn), obs, fov
 
-    par = torch.tensor([check_real(lam, "lam", 0.0, 1.0), check_real(lam_dist, "lam_dist", 0.0, lo_open=True),
-                        check_real(lam_dyn, "lam_dyn", 0.0, 1.0), check_real(tau_rho, "tau_rho"),
-                        check_real(tau_alpha, "tau_alpha")], dtype=dtype, device=device)
-    lo, hi = region_bounds(region, dtype, device)
     intr, w2c = camera_arrays(cameras, dtype, device)
-    ncam = len(cameras)
     dyn = dynamic_class_tensor(dynamic_classes, device)
-    num_dyn = dyn.numel()
     rho_new, obs = torch.empty_like(rho), torch.empty_like(rho)
     fov = torch.empty(k, dtype=torch.uint8, device=device)
-    elig = torch.empty(k, dtype=torch.uint8, device=device)
     if k:
         _step_kernel(ti_real(dtype))(means.contiguous(), opacities.contiguous(), rho.contiguous(),
-                                     classes.to(torch.int64).contiguous(), dyn, num_dyn, intr, w2c, ncam,
-                                     float(cameras.width), float(cameras.height), torch.cat([lo, hi]), par,
-                                     rho_new, obs, fov, elig)
-    return rho_new, obs, fov.view(torch.bool), elig.view(torch.bool)
+                                     classes.to(torch.int64).contiguous(), dyn, dyn.numel(), intr, w2c, len(cameras),
+                                     float(cameras.width), float(cameras.height), lam, lam_dist, lam_dyn,
+                                     rho_new, obs, fov)
+    return rho_new, obs, fov.view(torch.bool)

@@ -1,6 +1,7 @@
 """Moving the state with the ego vehicle, and which slots the cameras see.
 
-``propagate`` is plain torch (differentiable w.r.t. positions and the transform);
+``propagate`` (positions) and ``propagate_rotations`` (quaternions) are plain torch in
+float64, differentiable w.r.t. what they move;
 ``in_fov`` runs one Taichi thread per point over all N cameras, with a torch
 twin built on :meth:`engine.Cameras.project`.
 """
@@ -13,26 +14,91 @@ import torch
 from ._common import camera_arrays, check_backend, ti_real, validate_tensor
 
 
+def _check_motion(ego_motion: torch.Tensor) -> torch.Tensor:
+    """The (4, 4) transform as float64 on the host side of the check; raises naming ``ego_motion``."""
+    validate_tensor(ego_motion, "ego_motion", (4, 4))
+    t = ego_motion.detach().double()
+    last = t[3].cpu()
+    if not torch.allclose(last, torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64)):
+        raise ValueError(f"ego_motion must be homogeneous (last row 0 0 0 1), got {last.tolist()}")
+    return t
+
+
 def propagate(positions: torch.Tensor, ego_motion: torch.Tensor):
-    """Move positions by a rigid ego motion.
+    """Move positions by a rigid ego motion (Eq. 1's geometric part: p = T mu).
 
     Args:
         positions: (K, 3) metres in the previous ego frame.
-        ego_motion: (4, 4) ``prev_to_current`` homogeneous transform (any float dtype;
-            applied in the positions' dtype).
+        ego_motion: (4, 4) ``prev_to_current`` homogeneous transform, any float dtype.
 
     Returns:
-        ``(new_positions (K, 3), displacement (K, 3))``: T·p in the current frame and
-        ``new_positions - positions`` (what the feature-aware EMC reads). Differentiable.
+        ``(new_positions (K, 3), displacement (K, 3))`` in the positions' dtype: T·p in the
+        current frame and ``new_positions - positions``, both computed in float64 (a float32
+        transform of points 40 m out would already lose millimetres) and then rounded once.
+        Differentiable w.r.t. the positions (and a transform that requires grad).
     """
     validate_tensor(positions, "positions", (None, 3))
-    validate_tensor(ego_motion, "ego_motion", (4, 4))
-    last = ego_motion[3].detach().double().cpu()
-    if not torch.allclose(last, torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64)):
-        raise ValueError(f"ego_motion must be homogeneous (last row 0 0 0 1), got {last.tolist()}")
-    t = ego_motion.to(device=positions.device, dtype=positions.dtype)
-    new = positions @ t[:3, :3].T + t[:3, 3]
-    return new, new - positions
+    _check_motion(ego_motion)
+    t = ego_motion.to(device=positions.device, dtype=torch.float64)
+    p = positions.double()
+    new = p @ t[:3, :3].T + t[:3, 3]
+    return new.to(positions.dtype), (new - p).to(positions.dtype)
+
+
+def _matrix_to_quaternion(r: torch.Tensor) -> torch.Tensor:
+    """Unit quaternion (4,) wxyz, w >= 0, of a float64 rotation matrix (3, 3).
+
+    Shepperd's method: divide by the largest of the four candidate components, so no
+    branch divides by a number near zero.
+    """
+    tr = r[0, 0] + r[1, 1] + r[2, 2]
+    cand = torch.stack([tr, r[0, 0], r[1, 1], r[2, 2]])
+    i = int(torch.argmax(cand))
+    if i == 0:
+        s = 2.0 * torch.sqrt(1.0 + tr)
+        q = torch.stack([0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s])
+    elif i == 1:
+        s = 2.0 * torch.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2])
+        q = torch.stack([(r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s])
+    elif i == 2:
+        s = 2.0 * torch.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2])
+        q = torch.stack([(r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s])
+    else:
+        s = 2.0 * torch.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
+        q = torch.stack([(r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s])
+    q = q / q.norm()
+    return q if q[0] >= 0 else -q
+
+
+def propagate_rotations(quats: torch.Tensor, ego_motion: torch.Tensor) -> torch.Tensor:
+    """Rotate Gaussian orientations with the ego motion: q' = q_T ⊗ q (left multiplication).
+
+    Args:
+        quats: (K, 4) quaternions (w, x, y, z) in the previous ego frame (need not be unit).
+        ego_motion: (4, 4) ``prev_to_current`` rigid transform; its rotation block must be
+            orthonormal with determinant +1 (within 1e-6).
+
+    Returns:
+        (K, 4) unit quaternions in the dtype of ``quats``, so that R(q') = R_T · R(q). The
+        product and the normalisation run in float64. Differentiable w.r.t. ``quats``.
+    """
+    validate_tensor(quats, "quats", (None, 4))
+    t = _check_motion(ego_motion).cpu()
+    r = t[:3, :3]
+    if not (torch.allclose(r @ r.T, torch.eye(3, dtype=torch.float64), atol=1e-6)
+            and abs(float(torch.det(r)) - 1.0) < 1e-6):
+        raise ValueError("ego_motion's rotation block must be a rotation (orthonormal, det +1)")
+    if quats.numel() and bool((quats.detach().norm(dim=-1) == 0).any()):
+        raise ValueError("quats contains a zero quaternion")
+    a = _matrix_to_quaternion(r).to(quats.device)
+    b = quats.double()
+    aw, ax, ay, az = a.unbind()
+    bw, bx, by, bz = b.unbind(-1)
+    out = torch.stack([aw * bw - ax * bx - ay * by - az * bz,
+                       aw * bx + ax * bw + ay * bz - az * by,
+                       aw * by - ax * bz + ay * bw + az * bx,
+                       aw * bz + ax * by - ay * bx + az * bw], dim=-1)
+    return (out / out.norm(dim=-1, keepdim=True)).to(quats.dtype)
 
 
 @functools.cache

@@ -4,17 +4,22 @@ Eligible slots (see :func:`engine.state.confidence.eligible`) are ranked 1..n in
 ascending order of a value, ties broken by slot index (a stable sort). With more
 than ``budget`` eligible, the policy keeps ``budget`` of them:
 
-- "multinomial": sampling without replacement, probability proportional to the
-  hybrid rank r = max(rank(rho), rank(alpha));
-- "topk": the ``budget`` largest hybrid ranks (equal ranks: the lower slot index first);
-- "opacity": sampling without replacement proportional to rank(alpha);
+- "multinomial" (the paper's M(r), default): sampling without replacement, probability
+  proportional to the hybrid rank r = max(rank(rho), rank(alpha));
+- "topk" (top-k(r)): the ``budget`` largest hybrid ranks (equal ranks: the lower slot index first);
+- "opacity" (M(alpha)): sampling without replacement proportional to rank(alpha);
+- "multinomial_acc" (M(r_acc)): proportional to r_acc = max(rank(acc), rank(alpha)), where
+  acc is the caller's per-slot ``score`` (an accuracy head's prediction);
 - "score": sampling without replacement proportional to rank(score).
 
 Sampling is exact: Gumbel-top-k keys log(r) - log(E), E = -log(1 - u) ~ Exp(1) with
 one float64 uniform u per slot from the caller's torch.Generator; the keys' order is
-that of sequential sampling without replacement. The Taichi kernel scatters both ranks
-(from stable sorts of all K slots with the ineligible ones moved last, so nothing is
-gathered) and forms the keys in one launch; the sorts and the top-k stay in torch.
+that of sequential sampling without replacement. The Taichi path sorts both value rows
+in one stable torch sort over all K slots with the ineligible ones moved last (so
+nothing is gathered), scatters the ranks and forms the keys in one kernel, takes
+torch.topk of the keys and returns the picked slots ascending through a mask (no
+second sort). "topk" uses the integer key hybrid * K + (K - 1 - slot), unique, so
+torch.topk is exact there too.
 """
 import functools
 
@@ -24,7 +29,8 @@ import torch
 from ._common import check_backend, check_count, check_generator, validate_tensor
 from .confidence import eligible as _eligible
 
-POLICIES = ("multinomial", "topk", "opacity", "score")
+POLICIES = ("multinomial", "topk", "opacity", "multinomial_acc", "score")
+SCORED = ("multinomial_acc", "score")  # policies that read the per-slot score
 
 
 def ranks(values: torch.Tensor) -> torch.Tensor:
@@ -47,41 +53,46 @@ def _rank_key_kernel(serial: bool):
 
     @ti.kernel
     def rank_keys(order_a: i64, order_b: i64, n: ti.i32, elig: ti.types.ndarray(dtype=ti.u8, ndim=1), u: f64,
-                  with_keys: ti.i32, rank_a: i64, rank_b: i64, hybrid: i64, keys: f64):
+                  sampled: ti.i32, rank_a: i64, rank_b: i64, keys: f64):
         # order_* sort all K slots with the ineligible ones pushed last, so the first n entries
         # are the eligible slots in stable ascending order: rank = position + 1
         ti.loop_config(serialize=serial)
         for j in range(n):
             rank_a[order_a[j]] = j + 1
-        ti.loop_config(serialize=serial)
-        for j in range(n):
             rank_b[order_b[j]] = j + 1
         ti.loop_config(serialize=serial)
         for s in range(elig.shape[0]):
-            r = ti.cast(-1, ti.i64)
-            k = ti.cast(-ti.math.inf, ti.f64)
+            key = ti.cast(-ti.math.inf, ti.f64)
             if elig[s]:
                 r = ti.max(rank_a[s], rank_b[s])
-                if with_keys:
-                    k = ti.log(ti.cast(r, ti.f64)) - ti.log(-ti.log(1.0 - u[s]))
-            hybrid[s] = r
-            keys[s] = k
+                if sampled:
+                    key = ti.log(ti.cast(r, ti.f64)) - ti.log(-ti.log(1.0 - u[s]))
+                else:  # unique integers (exact in float64 below 2**53): larger rank, then lower slot
+                    key = ti.cast(r * elig.shape[0] + (elig.shape[0] - 1 - s), ti.f64)
+            keys[s] = key
 
     return rank_keys
+
+
+def _policy_values(policy, rho, opacities, score):
+    return {"multinomial": (rho, opacities), "topk": (rho, opacities), "opacity": (opacities, opacities),
+            "multinomial_acc": (score, opacities), "score": (score, score)}[policy]
 
 
 def select_from_eligible(eligible: torch.Tensor, rho: torch.Tensor, opacities: torch.Tensor, budget: int,
                          policy: str, generator: torch.Generator, score=None, backend: str = "taichi"):
     """:func:`select_survivors` given the eligibility mask (K,) bool already computed (checks skipped).
 
-    Random numbers: one uniform per slot (K of them, float64), whatever the backend.
+    Random numbers: none when at most ``budget`` slots are eligible (all are kept), else one
+    float64 uniform per slot (K of them) for the sampled policies, whatever the backend.
     """
     k, device = eligible.shape[0], eligible.device
     n = int(eligible.sum())
     if n <= budget:
         return torch.nonzero(eligible).flatten()
-    a, b = {"multinomial": (rho, opacities), "topk": (rho, opacities),
-            "opacity": (opacities, opacities), "score": (score, score)}[policy]
+    if score is not None:  # ranked in the state's dtype by both backends
+        score = score.to(rho.dtype)
+    a, b = _policy_values(policy, rho, opacities, score)
     sampled = policy != "topk"
     u = torch.rand(k, generator=generator, dtype=torch.float64, device=device) if sampled else None
     if backend == "torch":
@@ -93,18 +104,24 @@ def select_from_eligible(eligible: torch.Tensor, rho: torch.Tensor, opacities: t
             pick = torch.sort(hybrid, descending=True, stable=True).indices[:budget]
         return torch.sort(idx[pick]).values
     # Taichi: no gathers; sort all K with the ineligible slots moved to the end (values are finite)
-    inf = torch.tensor(float("inf"), dtype=a.dtype, device=device)
-    order_a = torch.sort(torch.where(eligible, a, inf), stable=True).indices
-    order_b = order_a if b is a else torch.sort(torch.where(eligible, b, inf.to(b.dtype)), stable=True).indices
-    rank_a, rank_b, hybrid = (torch.empty(k, dtype=torch.int64, device=device) for _ in range(3))
+    rows = a[None] if b is a else torch.stack([a, b])
+    order = torch.sort(torch.where(eligible, rows, torch.full_like(rows[:1], float("inf"))), dim=1, stable=True).indices
+    rank_a, rank_b = torch.empty(k, dtype=torch.int64, device=device), torch.empty(k, dtype=torch.int64, device=device)
     keys = torch.empty(k, dtype=torch.float64, device=device)
-    _rank_key_kernel(device.type == "cpu")(order_a, order_b, n, eligible.view(torch.uint8), u if sampled else keys, int(sampled),
-                       rank_a, rank_b, hybrid, keys)
-    if sampled:
-        pick = torch.topk(keys, budget, sorted=False).indices
-    else:  # ineligible slots have hybrid -1; equal ranks keep the lower slot index
-        pick = torch.sort(hybrid, descending=True, stable=True).indices[:budget]
-    return torch.sort(pick).values
+    _rank_key_kernel(device.type == "cpu")(order[0], order[-1], n, eligible.view(torch.uint8),
+                                            u if sampled else keys, int(sampled), rank_a, rank_b, keys)
+    pick = torch.topk(keys, budget, sorted=False).indices
+    mask = torch.zeros(k, dtype=torch.bool, device=device)
+    mask[pick] = True  # back to ascending slot order without a sort
+    return torch.nonzero(mask).flatten()
+
+
+def check_score(score, policy: str, k: int, device) -> None:
+    """The per-slot score a scored policy needs: (K,) finite, on the state's device."""
+    if policy in SCORED:
+        if score is None:
+            raise ValueError(f"policy {policy!r} needs a score tensor (K,) = ({k},)")
+        validate_tensor(score, "score", (k,), device=device)
 
 
 def select_survivors(rho: torch.Tensor, opacities: torch.Tensor, positions: torch.Tensor, region, budget: int,
@@ -117,10 +134,10 @@ def select_survivors(rho: torch.Tensor, opacities: torch.Tensor, positions: torc
         region: box a survivor must lie in, lo <= p < hi: None, a VoxelGrid, six numbers
             [x0, y0, z0, x1, y1, z1] or a (2, 3) tensor.
         budget: how many may survive (K - M in a refresh).
-        policy: "multinomial", "topk", "opacity" or "score" (see the module docstring).
+        policy: one of :data:`POLICIES` (see the module docstring).
         generator: torch.Generator on the inputs' device (the only randomness).
         tau_rho, tau_alpha: eligibility thresholds.
-        score: (K,) per-slot score, required by the "score" policy.
+        score: (K,) per-slot score (acc), required by "multinomial_acc" and "score".
         backend: "taichi" (ranks and keys in one kernel) or "torch" (the reference).
 
     Returns:
@@ -132,10 +149,7 @@ def select_survivors(rho: torch.Tensor, opacities: torch.Tensor, positions: torc
     budget = check_count(budget, "budget")
     if policy not in POLICIES:
         raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
-    if policy == "score":
-        if score is None:
-            raise ValueError("policy 'score' needs a score tensor (K,)")
-        validate_tensor(score, "score", (k,), device=device)
+    check_score(score, policy, k, device)
     check_generator(generator, device)
     check_backend(backend, (rho, "rho"))
     elig = _eligible(rho, opacities, positions, region, tau_rho, tau_alpha)

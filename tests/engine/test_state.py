@@ -1,4 +1,5 @@
 """engine.state: propagation, FoV, confidence, survivor selection, new-slot sampling, GaussianState."""
+import dataclasses
 import itertools
 import math
 
@@ -8,8 +9,9 @@ from scipy.stats import chi2
 
 import engine
 from engine import Cameras, GaussianState, VoxelGrid
-from engine.state import (NO_CLASS, StateConfig, confidence_step, dynamic_decay, eligible, in_fov, observation,
-                          propagate, ranks, sample_new, select_survivors, update_confidence)
+from engine.state import (NO_CLASS, POLICIES, StateConfig, confidence_step, dynamic_decay, eligible, in_fov,
+                          observation, propagate, propagate_rotations, pruning_region, ranks, sample_new,
+                          select_survivors, update_confidence)
 from tests.conftest import requires_cuda
 
 F64 = torch.float64
@@ -81,6 +83,55 @@ def test_propagate_is_rigid_transform_and_differentiable():
     assert torch.autograd.gradcheck(lambda x: propagate(x, t), (pr,))
 
 
+def _quat_to_matrix(q):
+    """Rotation matrix (3, 3) of a unit quaternion (w, x, y, z), float64 (the test's own reference)."""
+    w, x, y, z = (float(v) for v in q)
+    return torch.tensor([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]], dtype=F64)
+
+
+def _axis_angle(axis, angle):
+    a = torch.tensor(axis, dtype=F64)
+    a = a / a.norm()
+    k = torch.tensor([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]], dtype=F64)
+    return torch.eye(3, dtype=F64) + math.sin(angle) * k + (1 - math.cos(angle)) * (k @ k)  # Rodrigues
+
+
+@pytest.mark.parametrize("axis, angle", [((0, 0, 1), math.pi / 2), ((0, 0, 1), -0.3), ((1, 2, -0.5), 2.9),
+                                         ((1, 0, 0), math.pi), ((0.2, -1, 0.1), 0.0)])
+def test_propagate_rotations_left_multiplies_by_ego_rotation(axis, angle):
+    g = torch.Generator().manual_seed(1)
+    q = torch.randn(9, 4, dtype=F64, generator=g)
+    t = torch.eye(4, dtype=F64)
+    t[:3, :3] = _axis_angle(axis, angle)
+    t[:3, 3] = torch.tensor([3.0, -1.0, 0.5])  # the translation does not rotate anything
+    out = propagate_rotations(q, t)
+    assert out.shape == (9, 4) and out.dtype == F64
+    assert torch.allclose(out.norm(dim=-1), torch.ones(9, dtype=F64), atol=1e-15)
+    for a, b in zip(q / q.norm(dim=-1, keepdim=True), out):
+        assert torch.allclose(_quat_to_matrix(b), t[:3, :3] @ _quat_to_matrix(a), atol=1e-13, rtol=0)
+    # float32 in, float32 out (the math runs in float64)
+    assert propagate_rotations(q.float(), t).dtype == torch.float32
+    assert torch.autograd.gradcheck(lambda x: propagate_rotations(x, t), (q[:3].clone().requires_grad_(),))
+
+
+def test_propagate_rotations_90_degree_yaw_by_hand():
+    yaw = yaw_motion(math.pi / 2, 0.0, 0.0)
+    ident = torch.tensor([[1.0, 0, 0, 0]], dtype=F64)
+    c = math.sqrt(0.5)
+    assert torch.allclose(propagate_rotations(ident, yaw), torch.tensor([[c, 0, 0, c]], dtype=F64), atol=1e-15)
+    # a Gaussian whose long axis pointed along x now points along y
+    r = _quat_to_matrix(propagate_rotations(ident, yaw)[0])
+    assert torch.allclose(r @ torch.tensor([1.0, 0, 0], dtype=F64), torch.tensor([0.0, 1, 0], dtype=F64), atol=1e-15)
+    # four quarter turns come back to the start (up to the quaternion's sign)
+    q = torch.tensor([[0.3, -0.2, 0.9, 0.1]], dtype=F64)
+    q4 = q
+    for _ in range(4):
+        q4 = propagate_rotations(q4, yaw)
+    assert torch.allclose(q4.abs(), (q / q.norm()).abs(), atol=1e-14)
+
+
 def test_in_fov_hand_made_boundaries():
     # camera 0 at the origin looking along +z of the world; camera 1 looking along -z
     intr = torch.tensor([[10.0, 0, 5], [0, 10, 5], [0, 0, 1]], dtype=F64).repeat(2, 1, 1)
@@ -142,10 +193,30 @@ def test_eligible_thresholds_and_region_box():
     rho = torch.tensor([0.02, 0.001, 0.001, 0.5, 0.5, 0.5], dtype=F64)
     opac = torch.tensor([0.0, 0.5, 0.001, 0.5, 0.5, 0.5], dtype=F64)
     pos = torch.tensor([[0, 0, 0], [0, 0, 0], [0, 0, 0], [-1, -1, -1], [1, 0, 0], [0.999, 0.999, 0.999]], dtype=F64)
-    region = [-1, -1, -1, 1, 1, 1]  # lo <= p < hi
-    assert eligible(rho, opac, pos, region, 0.01, 0.01).tolist() == [True, True, False, True, False, True]
-    assert eligible(rho, opac, pos, None, 0.01, 0.01).tolist() == [True, True, False, True, True, True]
+    region = [-1, -1, -1, 1, 1, 1]  # lo <= p < hi; both thresholds must hold
+    assert eligible(rho, opac, pos, region, 0.01, 0.01).tolist() == [False, False, False, True, False, True]
+    assert eligible(rho, opac, pos, None, 0.01, 0.01).tolist() == [False, False, False, True, True, True]
+    assert eligible(rho, opac, pos, None, 0.0, 0.0).tolist() == [True] * 6
+    assert eligible(rho, opac, pos, None, 0.001, 0.0).tolist() == [True] * 6
+    assert eligible(rho, opac, pos, None, 0.002, 0.0).tolist() == [True, False, False, True, True, True]
     assert eligible(rho, opac, pos, torch.tensor([[-1.0, -1, -1], [1, 1, 1]]), 0.6, 0.6).tolist() == [False] * 6
+
+
+def test_pruning_region_is_the_papers_box():
+    vp = pruning_region(VoxelGrid.occ3d())
+    assert vp.shape == (2, 3) and vp.dtype == F64
+    assert torch.allclose(vp, torch.tensor([[-41.0, -41, -2], [41, 41, 6.4]], dtype=F64), atol=1e-12)
+    assert torch.allclose(pruning_region([-40, -40, -1, 40, 40, 5.4], 0.0, 0.5),
+                          torch.tensor([[-40.0, -40, -1.5], [40, 40, 5.9]], dtype=F64), atol=1e-12)
+    # the box is what the region arguments take: a slot 0.5 m outside the grid stays eligible
+    pos = torch.tensor([[40.5, 0, 0], [41.5, 0, 0], [0, 0, 6.3], [0, 0, -2.1]], dtype=F64)
+    one = torch.ones(4, dtype=F64)
+    assert eligible(one, one, pos, vp).tolist() == [True, False, True, False]
+    assert eligible(one, one, pos, VoxelGrid.occ3d()).tolist() == [False, False, False, False]
+    for bad, msg in (((VoxelGrid.occ3d(), -1.0), "margin_xy"), ((VoxelGrid.occ3d(), 1.0, float("nan")), "margin_z"),
+                     (([0, 0, 0, 1, 1],), "six"), (("grid",), "VoxelGrid")):
+        with pytest.raises((ValueError, TypeError), match=msg):
+            pruning_region(*bad)
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
@@ -154,16 +225,56 @@ def test_confidence_step_taichi_equals_torch(device, dtype):
     k = 2000
     means = (torch.rand(k, 3, dtype=dtype, generator=g, device=device) - 0.5) * torch.tensor([90.0, 90, 8], dtype=dtype, device=device)
     rho = torch.rand(k, dtype=dtype, generator=g, device=device) * 0.05
-    opac = torch.rand(k, dtype=dtype, generator=g, device=device) * 0.05
+    opac = torch.rand(k, dtype=dtype, generator=g, device=device)
     classes = torch.randint(-1, 17, (k,), generator=g, device=device)
-    kw = dict(cameras=rig(6, dtype, device), dynamic_classes=[2, 3, 4, 10], region=VoxelGrid.occ3d(),
-              lam=0.7, lam_dist=15.0, lam_dyn=0.85, tau_rho=0.02, tau_alpha=0.03)
+    kw = dict(cameras=rig(6, dtype, device), dynamic_classes=[2, 3, 4, 10], lam=0.7, lam_dist=15.0, lam_dyn=0.85)
     a = confidence_step(rho, opac, means, classes, **kw)
     b = confidence_step(rho, opac, means, classes, backend="torch", **kw)
     tol = 1e-12 if dtype == torch.float64 else 1e-6
     assert torch.allclose(a[0], b[0], atol=tol, rtol=0) and torch.allclose(a[1], b[1], atol=tol, rtol=0)
-    assert torch.equal(a[2], b[2]) and torch.equal(a[3], b[3])
-    assert 0 < int(a[3].sum()) < k and 0 < int(a[2].sum()) < k
+    assert torch.equal(a[2], b[2])
+    assert 0 < int(a[2].sum()) < k and bool((a[0] > rho).any()) and bool((a[0] < rho).any())
+
+
+def _one_camera():
+    """One camera at the ego origin looking along +x (ego x forward, OpenCV: z forward, x right, y down)."""
+    w2c = torch.eye(4, dtype=F64)
+    w2c[:3, :3] = torch.tensor([[0.0, -1, 0], [0, 0, -1], [1, 0, 0]], dtype=F64)
+    intr = torch.tensor([[[10.0, 0, 10], [0, 10, 10], [0, 0, 1]]], dtype=F64)
+    return Cameras(intr, w2c[None], 20, 20)
+
+
+@pytest.mark.parametrize("backend", ["taichi", "torch"])
+def test_with_decoded_confidence_hand_made(backend):
+    cfg = StateConfig(num_slots=6, num_new=2)
+    state, _ = GaussianState.fresh(torch.ones(GRID.shape, dtype=F64), GRID, torch.Generator().manual_seed(0), cfg,
+                                   backend=backend)
+    state = GaussianState(GRID, cfg, state.ref_positions, state.means, state.opacities, state.classes,
+                          torch.tensor([0.0, 0.5, 0.5, 0.2, 0.2, 0.9], dtype=F64), state.age, state.slot_id,
+                          state.next_id)
+    means = torch.tensor([[20.0, 0, 0],   # in view, 20 m: counts half
+                          [20.0, 0, 0],   # same, rho starts at 0.5
+                          [-20.0, 0, 0],  # behind the camera: no observation
+                          [5.0, 0, 0],    # in view, 5 m, dynamic class
+                          [0.0, 30, 0],   # out of view, dynamic class: only the decay
+                          [60.0, 0, 0]],  # in view, 60 m
+                         dtype=F64)
+    alpha = torch.tensor([1.0, 0.6, 1.0, 0.5, 1.0, 0.8], dtype=F64)
+    classes = torch.tensor([0, 1, 0, 7, 7, NO_CLASS])
+    new = state.with_decoded(means, alpha, classes, _one_camera(), dynamic_classes=[7], backend=backend)
+    obs = [1.0 * 0.5, 0.6 * 0.5, 0.0, 0.5 / 1.25, 0.0, 0.8 / 4.0]
+    rho0 = [0.0, 0.5, 0.5, 0.2, 0.2, 0.9]
+    want = [r + 0.8 * o * (1 - r) for r, o in zip(rho0, obs)]
+    want[3] *= 0.9
+    want[4] *= 0.9
+    assert new.rho.tolist() == pytest.approx(want, abs=1e-15)
+    assert new.fov.tolist() == [True, True, False, True, False, True]
+    assert torch.equal(new.means, means) and torch.equal(new.opacities, alpha) and torch.equal(new.classes, classes)
+    # ids, ages and anchors are untouched; the next refresh's pruning reads this rho
+    assert torch.equal(new.slot_id, state.slot_id) and torch.equal(new.ref_positions, state.ref_positions)
+    # decoded tensors are stored detached
+    m = means.clone().requires_grad_()
+    assert not state.with_decoded(m * 1, alpha, classes, _one_camera(), backend=backend).means.requires_grad
 
 
 # ---------------------------------------------------------------- selection
@@ -183,14 +294,15 @@ def test_topk_keeps_largest_hybrid_ranks_ties_by_index(backend, gen):
     assert keep.tolist() == [0, 1, 3]
     assert select_survivors(rho, opac, pos, None, 2, "topk", gen, backend=backend).tolist() == [0, 3]
     # at most budget eligible: all of them, in ascending order, whatever the policy
-    for policy in ("multinomial", "topk", "opacity"):
-        assert select_survivors(rho, opac, pos, None, 4, policy, gen, backend=backend).tolist() == [0, 1, 2, 3]
-        assert select_survivors(rho, opac, pos, None, 0, policy, gen, backend=backend).tolist() == []
+    for policy in POLICIES:
+        kw = dict(score=rho) if policy in ("score", "multinomial_acc") else {}
+        assert select_survivors(rho, opac, pos, None, 4, policy, gen, backend=backend, **kw).tolist() == [0, 1, 2, 3]
+        assert select_survivors(rho, opac, pos, None, 0, policy, gen, backend=backend, **kw).tolist() == []
     # region and thresholds apply before the budget
     pos[0] = torch.tensor([5.0, 0, 0])
     assert select_survivors(rho, opac, pos, [-1, -1, -1, 1, 1, 1], 9, "topk", gen, backend=backend).tolist() == [1, 2, 3]
-    assert select_survivors(rho, opac, pos, None, 9, "topk", gen, tau_rho=0.35, tau_alpha=0.35,
-                            backend=backend).tolist() == [0, 3]
+    assert select_survivors(rho, opac, pos, None, 9, "topk", gen, tau_rho=0.15, tau_alpha=0.15,
+                            backend=backend).tolist() == [1, 2]
 
 
 def _exact_subset_probs(weights, n):
@@ -221,14 +333,16 @@ def _subset_counts(draw_fn, draws):
     return counts
 
 
-@pytest.mark.parametrize("policy, backend", [("multinomial", "taichi"), ("opacity", "torch"), ("score", "taichi")])
+@pytest.mark.parametrize("policy, backend", [("multinomial", "taichi"), ("opacity", "torch"), ("score", "taichi"),
+                                             ("multinomial_acc", "taichi"), ("multinomial_acc", "torch")])
 def test_survivor_frequencies_match_sequential_sampling(policy, backend):
     # six slots, slot 2 ineligible; ranks among the five eligible (slots 0 1 3 4 5):
     rho = torch.tensor([0.1, 0.2, 0.0, 0.5, 0.4, 0.3], dtype=F64)      # ranks 1 2 5 4 3
     opac = torch.tensor([0.5, 0.1, 0.0, 0.2, 0.3, 0.4], dtype=F64)     # ranks 5 1 2 3 4
     score = torch.tensor([3.0, 1.0, 9.0, 2.0, 5.0, 4.0], dtype=F64)    # ranks 3 1 2 5 4
     slots = [0, 1, 3, 4, 5]
-    weights = {"multinomial": [5, 2, 5, 4, 4], "opacity": [5, 1, 2, 3, 4], "score": [3, 1, 2, 5, 4]}[policy]
+    weights = {"multinomial": [5, 2, 5, 4, 4], "opacity": [5, 1, 2, 3, 4], "score": [3, 1, 2, 5, 4],
+               "multinomial_acc": [5, 1, 2, 5, 4]}[policy]  # max(rank(score), rank(alpha))
     probs = {tuple(slots[i] for i in s): p for s, p in _exact_subset_probs(weights, 2).items()}
     assert sum(probs.values()) == pytest.approx(1.0)
     g, draws = torch.Generator().manual_seed(11), 2000
@@ -249,11 +363,11 @@ def test_select_same_seed_same_result_and_backends_agree(device):
     pos = torch.randn(k, 3, dtype=F64, generator=g, device=device) * 30
     out = {}
     for backend in ("taichi", "torch"):
-        for policy in ("multinomial", "opacity", "score", "topk"):
+        for policy in POLICIES:
             for seed in (5, 5, 6):
                 out[backend, policy, seed] = select_survivors(rho, opac, pos, [-70, -70, -70, 70, 70, 70], 1000, policy,
                                                               gen_on(device, seed), score=rho * opac, backend=backend)
-    for policy in ("multinomial", "opacity", "score", "topk"):
+    for policy in POLICIES:
         a = out["taichi", policy, 5]
         assert a.shape == (1000,) and torch.equal(a, torch.unique(a))
         assert torch.equal(a, out["torch", policy, 5])
@@ -338,30 +452,39 @@ def test_sample_new_taichi_equals_torch_and_reproducible(device, dtype):
 # ---------------------------------------------------------------- GaussianState
 
 GRID = VoxelGrid((-4.0, -4.0, -1.0), 0.5, (16, 16, 4))
+DYN = [2, 3, 4]
 
 
-def _run_refreshes(steps, backend, seed, cfg, device="cpu", check=True):
+def _decode(state, g, device, spread=0.3):
+    """A stand-in decoder: centres near the anchors, random opacities and classes."""
+    k, dtype = len(state), state.dtype
+    return (state.ref_positions + spread * torch.randn(k, 3, generator=g, device=device, dtype=dtype),
+            torch.rand(k, generator=g, device=device, dtype=dtype) ** 2,
+            torch.randint(-1, 17, (k,), generator=g, device=device))
+
+
+def _run_refreshes(steps, backend, seed, cfg, device="cpu", check=True, dtype=torch.float32):
     g = gen_on(device, seed)
-    cams = rig(3, torch.float32, device)
-    prio = torch.rand(GRID.shape, generator=g, device=device)
+    cams = rig(3, dtype, device)
+    prio = torch.rand(GRID.shape, generator=g, device=device, dtype=dtype)
     state, info = GaussianState.fresh(prio, GRID, g, cfg, backend=backend)
     k = cfg.num_slots
-    assert info.new_voxels.shape == (k,) and info.keep_idx.numel() == 0
+    assert info.new_voxels.shape == (k,) and info.keep_idx.numel() == 0 and info.displacement.shape == (0, 3)
     for step in range(steps):
-        prio = torch.rand(GRID.shape, generator=g, device=device) * (torch.rand(GRID.shape, generator=g, device=device) > 0.3)
-        state = state.with_decoded(state.ref_positions + 0.3 * torch.randn(k, 3, generator=g, device=device),
-                                   torch.rand(k, generator=g, device=device) ** 2,
-                                   torch.randint(-1, 17, (k,), generator=g, device=device))
+        prio = torch.rand(GRID.shape, generator=g, device=device, dtype=dtype) * \
+            (torch.rand(GRID.shape, generator=g, device=device, dtype=dtype) > 0.3)
+        state = state.with_decoded(*_decode(state, g, device), cams, DYN, backend=backend)
         motion = yaw_motion(0.2 * (float(torch.rand(1, generator=g, device=device)) - 0.5),
                             float(torch.rand(1, generator=g, device=device)), 0.1)
-        new, info = state.refresh(motion, cams, prio, g, dynamic_classes=[2, 3, 4], backend=backend)
+        score = torch.rand(k, generator=g, device=device, dtype=dtype)
+        new, info = state.refresh(motion, prio, g, score=score, backend=backend)
         if check:
-            _check_refresh(state, new, info, motion, cams, cfg)
+            _check_refresh(state, new, info, motion, cfg)
         state = new
     return state
 
 
-def _check_refresh(old, new, info, motion, cams, cfg):
+def _check_refresh(old, new, info, motion, cfg):
     k, keep, vox = cfg.num_slots, info.keep_idx, info.new_voxels
     s, m = keep.shape[0], vox.shape[0]
     assert len(new) == k and s + m == k and m >= cfg.num_new
@@ -370,40 +493,128 @@ def _check_refresh(old, new, info, motion, cams, cfg):
         assert t.shape[0] == k
         assert not t.is_floating_point() or bool(torch.isfinite(t).all()), name
     assert torch.equal(keep, torch.unique(keep)) and vox.unique().numel() == m
-    # survivors keep id, confidence (updated and decayed this frame) and grow one frame older
-    means, _ = propagate(old.means, motion)
-    rho, _, fov, elig = confidence_step(old.rho, old.opacities, means, old.classes, cams, [2, 3, 4], GRID,
-                                        cfg.lam, cfg.lam_dist, cfg.lam_dyn, cfg.tau_rho, cfg.tau_alpha, backend="torch")
-    assert bool(elig[keep].all()) and torch.equal(fov, info.fov)
+    # EMC: survivors sit at T applied to the DECODED centre, and the displacement is per old slot
+    p, disp = propagate(old.means, motion)
+    elig = eligible(old.rho, old.opacities, p, pruning_region(GRID), cfg.tau_rho, cfg.tau_alpha)
+    assert bool(elig[keep].all())
+    if int(elig.sum()) <= k - cfg.num_new:
+        assert torch.equal(keep, torch.nonzero(elig).flatten())
+    assert torch.allclose(new.ref_positions[:s], p[keep], atol=1e-5) and torch.equal(new.means[:s], new.ref_positions[:s])
+    assert torch.allclose(info.displacement, disp, atol=1e-5) and info.displacement.shape == (k, 3)
+    # survivors keep id, confidence (no update in refresh), opacity and class, and grow one frame older
     assert torch.equal(new.slot_id[:s], old.slot_id[keep]) and torch.equal(new.age[:s], old.age[keep] + 1)
-    assert torch.allclose(new.rho[:s], rho[keep], atol=1e-6, rtol=0)
-    assert torch.allclose(new.ref_positions[:s], propagate(old.ref_positions, motion)[0][keep], atol=1e-5)
-    assert torch.allclose(info.displacement, propagate(old.ref_positions, motion)[1], atol=1e-5)
+    assert torch.equal(new.rho[:s], old.rho[keep]) and torch.equal(new.opacities[:s], old.opacities[keep])
+    assert torch.equal(new.classes[:s], old.classes[keep])
     # new slots: rho 0, age 0, fresh ids, at the centres of their voxels
     assert bool((new.rho[s:] == 0).all()) and bool((new.age[s:] == 0).all())
     assert bool((new.classes[s:] == NO_CLASS).all()) and bool((new.opacities[s:] == 0).all())
     assert torch.equal(new.slot_id[s:], torch.arange(old.next_id, old.next_id + m, device=keep.device))
-    assert torch.allclose(new.ref_positions[s:], GRID.index_to_world(GRID.unflat_index(vox)), atol=1e-6)
+    assert torch.allclose(new.ref_positions[s:], GRID.index_to_world(GRID.unflat_index(vox), new.dtype), atol=1e-6)
     assert torch.equal(new.means[s:], new.ref_positions[s:])
     assert new.slot_id.unique().numel() == k and new.next_id == old.next_id + m
 
 
 def test_refresh_invariants_over_many_steps(device):
-    cfg = StateConfig(num_slots=48, num_new=12, tau_rho=0.05, tau_alpha=0.05)
-    state = _run_refreshes(200, "taichi", 21, cfg, device)
+    cfg = StateConfig(num_slots=48, num_new=12, tau_rho=0.02, tau_alpha=0.02)
+    state = _run_refreshes(150, "taichi", 21, cfg, device)
     assert int(state.age.max()) > 3  # some slots do survive many frames
+    _run_refreshes(20, "torch", 22, dataclasses.replace(cfg, policy="multinomial_acc"), device)
 
 
 def test_refresh_backends_agree_and_seed_reproduces(device):
-    for cfg in (StateConfig(num_slots=40, num_new=10), StateConfig(num_slots=40, num_new=10, policy="topk")):
-        a = _run_refreshes(12, "taichi", 5, cfg, device, check=False)
-        b = _run_refreshes(12, "torch", 5, cfg, device, check=False)
-        c = _run_refreshes(12, "taichi", 5, cfg, device, check=False)
-        for name in GaussianState._SLOTS:
-            assert torch.allclose(getattr(a, name).double(), getattr(b, name).double(), atol=1e-5), name
-            assert torch.equal(getattr(a, name), getattr(c, name)), name
+    for cfg in (StateConfig(num_slots=40, num_new=10), StateConfig(num_slots=40, num_new=10, policy="topk"),
+                StateConfig(num_slots=40, num_new=10, policy="multinomial_acc")):
+        for dtype in (torch.float64, torch.float32):
+            a = _run_refreshes(12, "taichi", 5, cfg, device, check=False, dtype=dtype)
+            b = _run_refreshes(12, "torch", 5, cfg, device, check=False, dtype=dtype)
+            c = _run_refreshes(12, "taichi", 5, cfg, device, check=False, dtype=dtype)
+            for name in GaussianState._SLOTS:
+                tol = 1e-12 if dtype == torch.float64 else 1e-5
+                assert torch.allclose(getattr(a, name).double(), getattr(b, name).double(), atol=tol, rtol=0), name
+                assert torch.equal(getattr(a, name), getattr(c, name)), name
+            assert int(a.age.max()) > 0
     d = _run_refreshes(12, "taichi", 6, cfg, device, check=False)
     assert not torch.equal(a.ref_positions, d.ref_positions)
+
+
+def _decoded_state(k, m, device, backend, seed=0):
+    """A float64 state whose K slots were all decoded inside the grid with high alpha (all eligible)."""
+    cfg = StateConfig(num_slots=k, num_new=m)
+    g = gen_on(device, seed)
+    state, _ = GaussianState.fresh(torch.rand(GRID.shape, dtype=F64, generator=g, device=device), GRID, g, cfg,
+                                   backend=backend)
+    means = state.ref_positions + 0.2 * torch.randn(k, 3, dtype=F64, generator=g, device=device)
+    alpha = 0.5 + 0.5 * torch.rand(k, dtype=F64, generator=g, device=device)
+    return state.with_decoded(means, alpha, torch.zeros(k, dtype=torch.int64, device=device), rig(6, F64, device),
+                              backend=backend), g
+
+
+@pytest.mark.parametrize("backend", ["taichi", "torch"])
+def test_static_world_keeps_carried_centres_exactly(device, backend):
+    state, g = _decoded_state(30, 10, device, backend)
+    prio = torch.rand(GRID.shape, dtype=F64, generator=g, device=device)
+    new, info = state.refresh(torch.eye(4, dtype=F64), prio, g, region=None, backend=backend)
+    s = info.keep_idx.numel()
+    assert s == 20
+    assert torch.equal(new.means[:s], state.means[info.keep_idx])  # exactly, not approximately
+    assert torch.equal(new.ref_positions[:s], state.means[info.keep_idx])
+    assert bool((info.displacement == 0).all())
+
+
+def _numpy_rigid(points, motion):
+    import numpy as np
+
+    p = points.detach().cpu().numpy().astype(np.float64)
+    t = motion.numpy()
+    return torch.from_numpy(p @ t[:3, :3].T + t[:3, 3])
+
+
+@pytest.mark.parametrize("backend", ["taichi", "torch"])
+@pytest.mark.parametrize("motion", ["translation", "rotation", "both"])
+def test_rigid_motion_moves_carried_centres_exactly_by_t(device, backend, motion):
+    t = {"translation": yaw_motion(0.0, 1.25, -0.5), "rotation": yaw_motion(math.pi / 2, 0.0, 0.0),
+         "both": yaw_motion(0.37, 2.0, 0.3)}[motion]
+    if motion == "both":
+        t[:3, :3] = t[:3, :3] @ _axis_angle((1, 0, 0), 0.05)
+        t[2, 3] = 0.1
+    state, g = _decoded_state(30, 10, device, backend, seed=3)
+    new, info = state.refresh(t, torch.rand(GRID.shape, dtype=F64, generator=g, device=device), g, region=None,
+                              backend=backend)
+    s, keep = info.keep_idx.numel(), info.keep_idx
+    want = _numpy_rigid(state.means, t)
+    assert torch.allclose(new.means[:s].cpu(), want[keep.cpu()], atol=1e-13, rtol=0)
+    assert torch.allclose(info.displacement.cpu(), want - state.means.cpu(), atol=1e-13, rtol=0)
+    if motion == "translation":
+        assert torch.allclose(info.displacement.cpu(), t[:3, 3].expand(30, 3), atol=1e-14, rtol=0)
+    if motion == "rotation":  # a quarter turn left: (x, y) -> (-y, x)
+        m = state.means[keep]
+        assert torch.allclose(new.means[:s], torch.stack([-m[:, 1], m[:, 0], m[:, 2]], -1), atol=1e-13, rtol=0)
+
+
+@pytest.mark.parametrize("backend", ["taichi", "torch"])
+def test_refresh_prunes_by_thresholds_and_region(device, backend):
+    cfg = StateConfig(num_slots=8, num_new=2, tau_rho=0.1, tau_alpha=0.2)
+    g = gen_on(device, 0)
+    state, _ = GaussianState.fresh(torch.ones(GRID.shape, dtype=F64, device=device), GRID, g, cfg, backend=backend)
+    # GRID spans [-4, 4] x [-4, 4] x [-1, 1]; its pruning box V_p [-5, 5] x [-5, 5] x [-2, 2]
+    means = torch.tensor([[0.0, 0, 0], [4.5, 0, 0], [0, 0, 1.5], [5.5, 0, 0], [0, 0, -2.5],
+                          [1.0, 1, 0], [1.0, 1, 0], [-3.9, 4.9, 1.9]], dtype=F64, device=device)
+    rho = torch.tensor([0.5, 0.5, 0.5, 0.5, 0.5, 0.05, 0.5, 0.1], dtype=F64, device=device)
+    alpha = torch.tensor([0.9, 0.9, 0.9, 0.9, 0.9, 0.9, 0.1, 0.2], dtype=F64, device=device)
+    state = GaussianState(GRID, cfg, means, means, alpha, state.classes, rho, state.age, state.slot_id, state.next_id)
+    prio = torch.ones(GRID.shape, dtype=F64, device=device)
+    new, info = state.refresh(torch.eye(4, dtype=F64), prio, g, backend=backend)
+    assert info.keep_idx.tolist() == [0, 1, 2, 7]  # 3, 4 leave V_p; 5 low rho; 6 low alpha
+    assert info.new_voxels.numel() == 4
+    assert state.refresh(torch.eye(4, dtype=F64), prio, g, region="grid", backend=backend)[1].keep_idx.tolist() == [0]
+    assert state.refresh(torch.eye(4, dtype=F64), prio, g, region=None, backend=backend)[1].keep_idx.tolist() == \
+        [0, 1, 2, 3, 4, 7]
+    # the ego moves 1 m forward: everything moves 1 m back, slot 1 (4.5 -> 3.5) now inside the grid too
+    assert state.refresh(yaw_motion(0.0, -1.0, 0.0), prio, g, region="grid",
+                         backend=backend)[1].keep_idx.tolist() == [0, 1]
+    wide = dataclasses.replace(cfg, margin_xy=2.0, margin_z=1.2)  # slot 3 comes in, slot 4 (z = -2.5) stays out
+    state = GaussianState(GRID, wide, means, means, alpha, state.classes, rho, state.age, state.slot_id, state.next_id)
+    assert state.refresh(torch.eye(4, dtype=F64), prio, g, backend=backend)[1].keep_idx.tolist() == [0, 1, 2, 3, 7]
 
 
 def test_refresh_gather_indexes_model_features():
@@ -412,8 +623,10 @@ def test_refresh_gather_indexes_model_features():
     prio = torch.rand(GRID.shape, generator=g)
     state, info = GaussianState.fresh(prio, GRID, g, cfg)
     feats = torch.randn(20, 4, requires_grad=True)
-    state = state.with_decoded(state.ref_positions, torch.full((20,), 0.5), torch.zeros(20, dtype=torch.int64))
-    new, info = state.refresh(torch.eye(4, dtype=F64), rig(3, torch.float32), prio, g)
+    state = state.with_decoded(state.ref_positions, torch.full((20,), 0.5), torch.zeros(20, dtype=torch.int64),
+                               rig(3, torch.float32))
+    new, info = state.refresh(torch.eye(4, dtype=F64), prio, g)
+    assert info.keep_idx.numel() > 0
     fresh = torch.zeros(info.new_voxels.shape[0], 4)
     out = info.gather(feats, fresh)
     assert out.shape == (20, 4) and torch.equal(out[: info.keep_idx.numel()], feats[info.keep_idx])
@@ -421,6 +634,19 @@ def test_refresh_gather_indexes_model_features():
     assert feats.grad[info.keep_idx].eq(1).all() and int(feats.grad.sum()) == 4 * info.keep_idx.numel()
     with pytest.raises(ValueError, match="new"):
         info.gather(feats, torch.zeros(info.new_voxels.shape[0] + 1, 4))
+
+
+def test_state_config_validates_each_field():
+    for kw, name in ((dict(num_slots=4, num_new=5), "num_new"), (dict(num_slots=0, num_new=0), "num_slots"),
+                     (dict(num_slots=8.0), "num_slots"), (dict(num_new=True), "num_new"),
+                     (dict(policy="random"), "policy"), (dict(lam=1.5), "lam"), (dict(lam_dist=0.0), "lam_dist"),
+                     (dict(lam_dyn=-0.1), "lam_dyn"), (dict(tau_rho=float("nan")), "tau_rho"),
+                     (dict(tau_alpha="0.1"), "tau_alpha"), (dict(beta=float("inf")), "beta"),
+                     (dict(margin_xy=-1.0), "margin_xy"), (dict(margin_z=None), "margin_z")):
+        with pytest.raises((ValueError, TypeError), match=f"StateConfig.{name}"):
+            StateConfig(**kw)
+    with pytest.raises(ValueError, match="K < M"):
+        StateConfig(num_slots=4, num_new=5)
 
 
 # ---------------------------------------------------------------- bad input
@@ -437,6 +663,8 @@ def _bad_cases():
     nanp = prio.clone()
     nanp[1, 1, 1] = float("nan")
     state, _ = GaussianState.fresh(torch.ones(GRID.shape), GRID, torch.Generator(), StateConfig(8, 2))
+    acc_state, _ = GaussianState.fresh(torch.ones(GRID.shape), GRID, torch.Generator(),
+                                       StateConfig(8, 2, policy="multinomial_acc"))
     return [
         (lambda: propagate(torch.zeros(4, 2), torch.eye(4)), "positions"),
         (lambda: propagate(p, nan_motion), "ego_motion"),
@@ -447,6 +675,11 @@ def _bad_cases():
         (lambda: observation(r, p, torch.ones(4, dtype=torch.bool), lam_dist=0), "lam_dist"),
         (lambda: dynamic_decay(r, torch.zeros(4), [1]), "classes"),
         (lambda: confidence_step(r * 3, r, p, torch.zeros(4, dtype=torch.int64), cams), "rho"),
+        (lambda: confidence_step(r, r, p, torch.zeros(4, dtype=torch.int64), cams, lam_dist=-1), "lam_dist"),
+        (lambda: propagate_rotations(torch.ones(4, 3, dtype=F64), torch.eye(4, dtype=F64)), "quats"),
+        (lambda: propagate_rotations(torch.zeros(4, 4, dtype=F64), torch.eye(4, dtype=F64)), "quats"),
+        (lambda: propagate_rotations(torch.ones(4, 4, dtype=F64), 2 * torch.eye(4, dtype=F64)), "ego_motion"),
+        (lambda: propagate_rotations(torch.ones(4, 4, dtype=F64), nan_motion), "ego_motion"),
         (lambda: select_survivors(r, r, p, None, 2, "best", g), "policy"),
         (lambda: select_survivors(r, r, p, None, 2, "score", g), "score"),
         (lambda: select_survivors(r, r, p, None, -1, "topk", g), "budget"),
@@ -462,10 +695,23 @@ def _bad_cases():
         (lambda: sample_new(prio, 2, g, density=torch.ones(2, 2, dtype=F64)), "density"),
         (lambda: sample_new(prio, 2, g, beta=float("inf")), "beta"),
         (lambda: sample_new(prio[0], 2, g), "priority"),
+        (lambda: select_survivors(r, r, p, None, 2, "multinomial_acc", g), "score"),
         (lambda: StateConfig(num_slots=4, num_new=5), "num_new"),
         (lambda: StateConfig(policy="random"), "policy"),
-        (lambda: state.refresh(torch.eye(4), cams.to(torch.float32), torch.ones(3, 3, 3), g), "priority"),
-        (lambda: state.with_decoded(state.means, state.opacities + 2, state.classes), "opacities"),
+        (lambda: state.refresh(torch.eye(4), torch.ones(3, 3, 3), g), "priority"),
+        (lambda: state.refresh(torch.eye(4), torch.ones(GRID.shape, dtype=F64), g), "priority"),
+        (lambda: state.refresh(torch.eye(4)[:3], torch.ones(GRID.shape), g), "ego_motion"),
+        (lambda: state.refresh(torch.eye(4), torch.ones(GRID.shape), g, backend="torch", region="box"), "region"),
+        (lambda: state.refresh(torch.eye(4), torch.ones(GRID.shape), g, region=[1, 2, 3]), "region"),
+        (lambda: state.refresh(torch.eye(4), torch.ones(GRID.shape), 7), "generator"),
+        (lambda: acc_state.refresh(torch.eye(4), torch.ones(GRID.shape), g), "score"),
+        (lambda: acc_state.refresh(torch.eye(4), torch.ones(GRID.shape), g, score=torch.ones(3)), "score"),
+        (lambda: state.with_decoded(state.means, state.opacities + 2, state.classes, cams.to(torch.float32)),
+         "opacities"),
+        (lambda: state.with_decoded(state.means[:3], state.opacities, state.classes, cams.to(torch.float32)), "means"),
+        (lambda: state.with_decoded(state.means, state.opacities, state.classes.float(), cams.to(torch.float32)),
+         "classes"),
+        (lambda: state.with_decoded(state.means, state.opacities, state.classes, "cams"), "cameras"),
     ]
 
 
