@@ -7,3 +7,7 @@ model:
   encoder:
     type: streaming
     streaming: {num_new: 256}
+train:
+  # the clip stage builds the state on 2 warm-up frames (encoder only, no gradient) before
+  # its 2 supervised frames; the single-frame stage is cpu_tiny's (a fresh state per frame)
+  multi: {warmup_frames: 2}

@@ -80,7 +80,10 @@ TRAIN_DEFAULTS: dict = {
         "enabled": True,
         "epochs": 6,
         "max_iters": None,
-        "clip_len": 3,
+        "clip_len": 3,          # supervised frames per clip
+        # frames before the supervised ones that only run the encoder, under no_grad (SGE's
+        # warm-up: the state is built without a loss); a sample is warmup_frames + clip_len frames
+        "warmup_frames": 0,
         "lr_scale": 1.0,        # multiplies optimizer.lr and backbone_lr for this stage
     },
     "log_interval": 10,

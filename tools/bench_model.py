@@ -37,6 +37,7 @@ import engine  # noqa: E402
 from sgetaichi.classes import OCC3D_NUSCENES  # noqa: E402
 from sgetaichi.models import CPU_TINY, build_model, merge, DEFAULTS  # noqa: E402
 from sgetaichi.models.gaussian_encoder import FrameInputs  # noqa: E402
+from sgetaichi.models.occupancy_model import frame_cameras  # noqa: E402
 from sgetaichi.models.splat_fusion import splat_gaussians  # noqa: E402
 
 
@@ -103,9 +104,11 @@ def staged_forward(model, batch, st: Stages):
 
     def encode():
         img = model.encoder_tokens(feats, intr, c2e, hw, model.stride, model.grid)
-        return model.encoder(FrameInputs(levels, full, img, batch["is_first"], batch["ego_motion"]), None)
+        cams = frame_cameras(batch["intrinsics"], batch["cam_to_ego"], hw)
+        return model.encoder(FrameInputs(levels, full, img, batch["is_first"], batch["ego_motion"], cams,
+                                         model.grid), None)
 
-    gaussians, _, _ = st.run("gaussian_encoder", encode)
+    gaussians = st.run("gaussian_encoder", encode).gaussians
     embed, probs, occ = st.run("splatting", splat_gaussians, gaussians, model.grid, model.cfg["splat"])
 
     def decode():
@@ -162,6 +165,121 @@ def bench_cpu(args) -> dict:
             "parameters": sum(p.numel() for p in model.parameters())}
 
 
+class StageClock:
+    """Wall time spent inside named callables while installed (a benchmark-only timing wrapper)."""
+
+    def __init__(self):
+        self.seconds: dict = {}
+        self._undo = []
+
+    def wrap(self, owner, attr: str, name: str):
+        fn = getattr(owner, attr)
+
+        def timed(*a, **k):
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
+
+        setattr(owner, attr, timed)
+        self._undo.append((owner, attr, fn))
+
+    def remove(self):
+        for owner, attr, fn in reversed(self._undo):
+            setattr(owner, attr, fn)
+        self._undo.clear()
+
+
+def moving_frames(cfg, n_frames: int, cams: int, table, speed_m: float = 2.0) -> list:
+    """A sequence of random frames with the ego moving ``speed_m`` forward per frame (first: a scene start)."""
+    frames = []
+    for i in range(n_frames):
+        b = random_batch(cfg, 1, cams, 112, 256, table, seed=i)
+        b["is_first"] = torch.tensor([i == 0])
+        motion = torch.eye(4, dtype=torch.float64)
+        motion[0, 3] = -speed_m if i else 0.0   # the world moves back as the ego drives forward
+        b["ego_motion"] = motion[None]
+        frames.append(b)
+    return frames
+
+
+def bench_sge(args) -> dict:
+    """SGE beside the per-frame model: same CPU config and weights, same frames, in one run.
+
+    Forward (eval, no_grad) over a moving sequence with the state carried; the two models'
+    frames alternate so host noise hits both alike. SGE's extra work is split into the
+    state step (engine.state fresh / refresh / with_decoded), the feature-aware EMC and,
+    in training only, the depth rendering + loss (DS and FoV, forward and backward).
+    """
+    from engine.state import GaussianState
+
+    k = CPU_TINY["encoder"]["fine"]["num_queries"]
+    base = merge(DEFAULTS, copy.deepcopy(CPU_TINY))
+    base["splat"]["backend"] = args.backend
+    sge_cfg = merge(base, {"encoder": {"type": "streaming", "streaming": {"num_new": k // 4}}})
+    torch.manual_seed(0)
+    sge = build_model(sge_cfg, OCC3D_NUSCENES).eval()
+    per_frame = build_model(base, OCC3D_NUSCENES).eval()
+    missing, _ = per_frame.load_state_dict(sge.state_dict(), strict=False)
+    assert not missing, missing
+    frames = moving_frames(base, args.sge_frames + 2, args.cpu_cams, OCC3D_NUSCENES)
+    clock = StageClock()
+    times = {"per_frame": [], "streaming": []}
+    states = {"per_frame": None, "streaming": None}
+    models = {"per_frame": per_frame, "streaming": sge}
+    with torch.no_grad():
+        for i, batch in enumerate(frames):
+            if i == 2:  # frames 0-1 warm up (Taichi compiles); time from here, SGE's stages too
+                clock.wrap(GaussianState, "fresh", "state step")
+                clock.wrap(GaussianState, "refresh", "state step")
+                clock.wrap(GaussianState, "with_decoded", "state step")
+                clock.wrap(sge.encoder.emc, "forward", "feature-aware EMC")
+                clock.seconds.clear()
+            for name in (("per_frame", "streaming") if i % 2 else ("streaming", "per_frame")):
+                t0 = time.perf_counter()
+                _, states[name] = models[name](batch, states[name])
+                if i >= 2:
+                    times[name].append(time.perf_counter() - t0)
+    clock.remove()
+    n = len(times["streaming"])
+    med = {k: sorted(v)[len(v) // 2] for k, v in times.items()}
+    tot = {k: sum(v) for k, v in times.items()}
+    # training only: the depth render + loss of the fine Gaussians (DS) and the FoV loss
+    sge.train()
+    out, st = sge(frames[-1], states["streaming"])
+    g = out["encoder_aux"]["fine"]
+    t0 = time.perf_counter()
+    ds = sge.encoder.losses(out["encoder_aux"], frames[-1], {"depth_splat": 1.0, "fov": 1.0})
+    t1 = time.perf_counter()
+    sum(ds.values()).backward(inputs=[g.means, g.opacities] if g.means.requires_grad else None)
+    t2 = time.perf_counter()
+    stages = {k: v / n for k, v in clock.seconds.items()}
+    return {"config": f"CPU_TINY, K = {k}, M = {k // 4}, {args.cpu_cams} x 256x112, eval forward",
+            "frames": n, "median_seconds": med, "mean_seconds": {k: v / n for k, v in tot.items()},
+            "samples_per_s": {k: n / v for k, v in tot.items()},
+            "overhead_pct_mean": 100.0 * (tot["streaming"] - tot["per_frame"]) / tot["per_frame"],
+            "overhead_pct_median": 100.0 * (med["streaming"] - med["per_frame"]) / med["per_frame"],
+            "sge_stage_seconds_per_frame": stages,
+            "sge_stage_pct_of_per_frame_forward": {k: 100.0 * v / med["per_frame"] for k, v in stages.items()},
+            "training_depth_render_loss_seconds": {"forward": t1 - t0, "backward": t2 - t1}}
+
+
+def sge_table(res: dict) -> str:
+    sps, med = res["samples_per_s"], res["median_seconds"]
+    lines = [res["config"] + f", {res['frames']} frames",
+             f"{'':<28}{'per-frame':>12}{'SGE':>12}",
+             f"{'samples/s':<28}{sps['per_frame']:>12.3f}{sps['streaming']:>12.3f}",
+             f"{'median s/frame':<28}{med['per_frame']:>12.3f}{med['streaming']:>12.3f}",
+             f"overhead: {res['overhead_pct_mean']:+.1f}% (mean), {res['overhead_pct_median']:+.1f}% (median)",
+             "SGE's own stages per frame (s, % of the per-frame forward):"]
+    for k, v in res["sge_stage_seconds_per_frame"].items():
+        lines.append(f"  {k:<26}{v:>10.4f}{res['sge_stage_pct_of_per_frame_forward'][k]:>10.1f}%")
+    tr = res["training_depth_render_loss_seconds"]
+    lines.append(f"  {'depth render+loss (train)':<26}{tr['forward']:>10.4f} fwd {tr['backward']:.4f} bwd")
+    return "\n".join(lines)
+
+
 def table(res: dict) -> str:
     lines = [res["config"], f"{'stage':<28}{'wall s':>10}{'CPU s':>10}{'RSS +MB':>10}"]
     for r in res["stages"]:
@@ -183,6 +301,8 @@ def main(argv=None):
     p.add_argument("--paper-fine-queries", type=int, default=8192, help="cap the paper run's fine queries")
     p.add_argument("--cpu-cams", type=int, default=6)
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--skip-sge", action="store_true", help="skip SGE beside the per-frame model")
+    p.add_argument("--sge-frames", type=int, default=20, help="timed frames of the SGE comparison")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch's default)")
     args = p.parse_args(argv)
     if args.threads:
@@ -193,6 +313,9 @@ def main(argv=None):
     if not args.skip_cpu:
         results["cpu"] = bench_cpu(args)
         print(table(results["cpu"]), flush=True)
+    if not args.skip_sge:
+        results["sge_vs_per_frame"] = bench_sge(args)
+        print(sge_table(results["sge_vs_per_frame"]), flush=True)
     if not args.skip_paper:
         results["paper"] = bench_paper(args)
         print(table(results["paper"]), flush=True)

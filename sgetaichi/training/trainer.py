@@ -167,7 +167,8 @@ class Trainer:
     def _build_dataset(self, stage: str):
         kwargs = config_mod.data_kwargs(self.cfg, "train")
         if "clip_len" in config_mod.data_schema(self.comp.build_dataset):
-            kwargs["clip_len"] = self.tcfg["multi"]["clip_len"] if stage == "multi" else None
+            m = self.tcfg["multi"]
+            kwargs["clip_len"] = int(m["warmup_frames"]) + int(m["clip_len"]) if stage == "multi" else None
         return self.comp.build_dataset(**kwargs)
 
     def _stage_data(self, stage: str):
@@ -229,11 +230,19 @@ class Trainer:
     def _step(self, batch: dict, stage: str, where: str) -> dict:
         frames = [batch] if stage == "single" else None
         T = 1
-        if frames is None:
-            T = clip_length(batch)
-            frames = [frame_of(batch, t, T) for t in range(T)]
-        sums: dict = {}
         state = None
+        if frames is None:
+            clip = clip_length(batch)
+            frames = [frame_of(batch, t, clip) for t in range(clip)]
+            warm = int(self.tcfg["multi"]["warmup_frames"])
+            if clip < warm + 1:
+                raise ValueError(f"{where}: a clip of {clip} frames is shorter than train.multi.warmup_frames "
+                                 f"({warm}) + 1 supervised frame")
+            for frame in frames[:warm]:  # the encoder only, no gradient, no loss
+                state = self.model.warmup(frame, state)
+            frames = frames[warm:]
+            T = len(frames)
+        sums: dict = {}
         for t, frame in enumerate(frames):
             sync = contextlib.nullcontext()
             if self.ctx.enabled and t < T - 1:
