@@ -249,6 +249,7 @@ def bench_sge(args) -> dict:
     sge.train()
     out, st = sge(frames[-1], states["streaming"])
     g = out["encoder_aux"]["fine"]
+    sge.encoder.losses(out["encoder_aux"], frames[-1], {"depth_splat": 1.0, "fov": 1.0})  # compiles the raster
     t0 = time.perf_counter()
     ds = sge.encoder.losses(out["encoder_aux"], frames[-1], {"depth_splat": 1.0, "fov": 1.0})
     t1 = time.perf_counter()
