@@ -80,7 +80,10 @@ def main(argv=None) -> int:
                                    f"(model.encoder.type {cfg['model']['encoder']['type']!r}): missing "
                                    f"{list(missing)[:4]}, unexpected {list(unexpected)[:4]}")
     out = Path(args.out)
-    log = streaming.JsonlLog(out / "stream.jsonl", resume=args.resume)
+    try:
+        log = streaming.JsonlLog(out / "stream.jsonl", resume=args.resume)
+    except FileExistsError as e:
+        raise cli.CommandError(str(e)) from None
     start = log.count
     cli.on_failure(lambda: f"stream.py: {log.count} frames in {log.path} (continue with --resume)")
     save = None

@@ -1,0 +1,98 @@
+"""tools/stream.py: one JSON line per frame, flat slots, scene resets, and an exact resume after a kill."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+ROOT = Path(__file__).resolve().parents[2]
+ENV = {**os.environ, "TI_SKIP_VERSION_CHECK": "ON", "OMP_NUM_THREADS": "1"}
+K, M = 128, 32
+SGE_TEST_MODEL = {  # cpu_tiny_sge on the "test" preset's grid, shrunk to take seconds
+    "grid": {"pc_range": [-16.0, -16.0, -1.0, 16.0, 16.0, 5.4]},
+    "encoder": {"coarse": {"num_queries": 16}, "fine": {"num_queries": K}, "streaming": {"num_new": M}},
+    "decoder": {"instance_queries": 8, "semantic_queries": 8},
+}
+VOLATILE = ("rss_mb", "ms")   # measured, not computed
+
+
+def run(*args, check=True, timeout=600):
+    r = subprocess.run([sys.executable, *args], cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=timeout)
+    if check:
+        assert r.returncode == 0, r.stdout + r.stderr
+    return r
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    base = tmp_path_factory.mktemp("stream")
+    world = base / "world"
+    run("tools/make_synthetic.py", "--preset", "test", "--format", "nuscenes", "--out", str(world), "--seed", "0",
+        "--quiet", "--arch", "cpu")
+    cfg = base / "sge_test.yaml"
+    cfg.write_text(yaml.safe_dump({"_base_": str(ROOT / "configs" / "cpu_tiny_sge.yaml"),
+                                   "data": {"root": str(world)}, "model": SGE_TEST_MODEL,
+                                   "train": {"num_threads": 1}}))
+    return base, world, cfg
+
+
+def stream(cfg, world, out, *extra, check=True):
+    return run("tools/stream.py", str(cfg), "none", "--root", str(world), "--split", "val", "--out", str(out),
+               "--ti-arch", "cpu", *extra, check=check)
+
+
+def records(out):
+    lines = (Path(out) / "stream.jsonl").read_text().splitlines()
+    return [json.loads(x) for x in lines]
+
+
+def test_stream_loops_with_a_constant_budget_and_resets_at_scene_start(setup):
+    base, world, cfg = setup
+    out = base / "clean"
+    stream(cfg, world, out, "--frames", "7", "--loop")
+    recs = records(out)
+    assert [r["frame"] for r in recs] == list(range(7))
+    # the test world has one val scene of 4 frames: the loop restarts it, and the state with it
+    assert [r["scene_frame"] for r in recs] == [0, 1, 2, 3, 0, 1, 2]
+    assert all(r["n_slots"] == K and r["n_kept"] + r["n_fresh"] == K and r["finite"] for r in recs)
+    assert [r["n_kept"] == 0 for r in recs] == [True, False, False, False, True, False, False]
+    assert all(r["n_fresh"] >= M for r in recs)
+    assert all(0.0 <= r["mean_confidence"] <= 1.0 for r in recs)
+    # the second pass over the scene repeats the first exactly (evaluation draws are fixed)
+    strip = [{k: v for k, v in r.items() if k not in VOLATILE + ("frame",)} for r in recs]
+    assert strip[4:7] == strip[0:3]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == 7 and summary["slots_constant"] and summary["all_finite"]
+    # an existing log is not overwritten without --resume
+    r = stream(cfg, world, out, "--frames", "7", "--loop", check=False)
+    assert r.returncode == 2 and "--resume" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_killed_stream_resumes_from_its_last_line(setup):
+    base, world, cfg = setup
+    clean = records(base / "clean")
+    out = base / "killed"
+    cmd = [sys.executable, "tools/stream.py", str(cfg), "none", "--root", str(world), "--split", "val",
+           "--out", str(out), "--ti-arch", "cpu", "--frames", "7", "--loop"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    log = out / "stream.jsonl"
+    deadline = time.time() + 300
+    while time.time() < deadline and (not log.exists() or len(log.read_text().splitlines()) < 2):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = len(log.read_text().splitlines())
+    assert 2 <= done < 7
+    with open(log, "a") as f:   # a kill in the middle of a write leaves a torn line
+        f.write('{"scene": "scene-00')
+    r = stream(cfg, world, out, "--frames", "7", "--loop", "--resume")
+    assert f"resuming after frame {done - 1}" in r.stdout
+    recs = records(out)
+    assert [x["frame"] for x in recs] == list(range(7))
+    strip = lambda rs: [{k: v for k, v in x.items() if k not in VOLATILE} for x in rs]  # noqa: E731
+    assert strip(recs) == strip(clean)
