@@ -56,7 +56,7 @@ def main(argv=None, components=None) -> int:
     from sgetaichi.training.checkpoint import CheckpointError, load_checkpoint
     from sgetaichi.training.components import class_table_for
     from sgetaichi.training.evaluate import build_metrics, evaluate
-    from sgetaichi.training.trainer import autocast_context, set_threads
+    from sgetaichi.training.launch import autocast_context, set_threads
 
     components = components or Components.default()
     try:

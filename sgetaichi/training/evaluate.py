@@ -18,6 +18,7 @@ import torch
 from sgetaichi import config as config_mod
 from . import distributed as dist_mod
 from .batch import to_device
+from .launch import autocast_context
 
 MASK_KEYS = {"camera": "mask_camera", "lidar": "mask_lidar", "none": None}
 
@@ -179,8 +180,6 @@ def evaluate(model, dataset, collate, metrics, eval_cfg: dict, ctx: dist_mod.Dis
 
 def evaluate_config(cfg: dict, model, components, ctx, class_table, save_dir=None) -> dict:
     """Build the validation set of ``cfg`` and :func:`evaluate` ``model`` on it."""
-    from .trainer import autocast_context
-
     kwargs = config_mod.data_kwargs(cfg, "val")
     if "clip_len" in config_mod.data_schema(components.build_dataset):
         kwargs["clip_len"] = None

@@ -1,7 +1,14 @@
-"""Process set-up shared by tools/train.py and tools/test.py: GPU pinning, engine and torch.distributed."""
+"""Process set-up shared by tools/train.py, tools/test.py and the loops.
+
+GPU pinning, engine and torch.distributed start-up, thread count, seeding and the
+autocast context. The trainer and the evaluation both import from here (and not
+from each other).
+"""
 from __future__ import annotations
 
+import contextlib
 import os
+import random
 
 
 def pin_gpu_per_rank(ti_arch: str) -> None:
@@ -33,3 +40,41 @@ def start(ti_arch: str):
 
     arch = engine.init(ti_arch)
     return dist_mod.init_distributed("cuda" if arch == "cuda" else "cpu")
+
+
+def seed_everything(seed: int) -> None:
+    """Seed python, numpy and torch (all devices) global streams."""
+    import numpy as np
+    import torch
+
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def set_threads(num_threads) -> None:
+    """``torch.set_num_threads`` when a count is given.
+
+    On a small shared CPU, one thread per process is often several times faster in
+    wall time than oversubscribed OpenMP threads that spin while waiting.
+    """
+    import torch
+
+    if num_threads:
+        if int(num_threads) < 1:
+            raise ValueError(f"train.num_threads must be >= 1 or null, got {num_threads}")
+        torch.set_num_threads(int(num_threads))
+
+
+def autocast_context(device, amp: str):
+    """bf16 autocast on CUDA for ``amp="auto"`` / ``"bf16"``; ``"bf16"`` also on CPU; else nothing.
+
+    ``device`` is a ``torch.device``.
+    """
+    import torch
+
+    if amp not in ("auto", "bf16", "none"):
+        raise ValueError(f"train.amp must be 'auto', 'bf16' or 'none', got {amp!r}")
+    if amp == "none" or (amp == "auto" and device.type != "cuda"):
+        return contextlib.nullcontext()
+    return torch.autocast(device.type, dtype=torch.bfloat16)

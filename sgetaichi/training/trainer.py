@@ -20,12 +20,9 @@ on the global RNG streams between checkpoints except the model itself.
 from __future__ import annotations
 
 import contextlib
-import math
-import random
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
@@ -36,39 +33,13 @@ from .augment import SceneAugment
 from .batch import batch_size, clip_length, frame_of, to_device
 from .components import Components, class_table_for
 from .ema import ModelEMA
+from .evaluate import evaluate_config
+from .launch import autocast_context, seed_everything, set_threads
 from .logging import TrainLogger
 from .sampler import ResumableSampler
 from .schedule import build_optimizer, build_scheduler
 
 STAGES = ("single", "multi")
-
-
-def seed_everything(seed: int) -> None:
-    """Seed python, numpy and torch (all devices) global streams."""
-    random.seed(seed)
-    np.random.seed(seed % 2**32)
-    torch.manual_seed(seed)
-
-
-def set_threads(num_threads) -> None:
-    """``torch.set_num_threads`` when a count is given.
-
-    On a small shared CPU, one thread per process is often several times faster in
-    wall time than oversubscribed OpenMP threads that spin while waiting.
-    """
-    if num_threads:
-        if int(num_threads) < 1:
-            raise ValueError(f"train.num_threads must be >= 1 or null, got {num_threads}")
-        torch.set_num_threads(int(num_threads))
-
-
-def autocast_context(device: torch.device, amp: str):
-    """bf16 autocast on CUDA for ``amp="auto"`` / ``"bf16"``; ``"bf16"`` also on CPU; else nothing."""
-    if amp not in ("auto", "bf16", "none"):
-        raise ValueError(f"train.amp must be 'auto', 'bf16' or 'none', got {amp!r}")
-    if amp == "none" or (amp == "auto" and device.type != "cuda"):
-        return contextlib.nullcontext()
-    return torch.autocast(device.type, dtype=torch.bfloat16)
 
 
 def grid_geometry(dataset) -> tuple[tuple[float, float, float], float]:
@@ -343,8 +314,6 @@ class Trainer:
         self.logger.close_bar()
         self.save_final()
         if self.tcfg["eval_at_end"]:
-            from .evaluate import evaluate_config
-
             results = evaluate_config(self.cfg, self.eval_model(), self.comp, self.ctx, self.class_table)
             if self.ctx.is_main:
                 import json
