@@ -68,6 +68,9 @@ TRAIN_DEFAULTS: dict = {
     "amp": "auto",              # "auto" (bf16 autocast on CUDA, none on CPU), "bf16", "none"
     "ema": {"enabled": False, "decay": 0.9998, "warmup": True},
     "find_unused_parameters": True,   # DDP: some queries/heads go unused on some frames
+    # A step whose loss or gradients are non-finite: "stop" the run with an error naming the
+    # step and the first bad parameter, or "skip" it (no update); too many skips in a row stop.
+    "nonfinite": {"action": "stop", "max_consecutive_skips": 10},
     # Stage "single": per-frame pre-training with 3D augmentation.
     "single": {
         "enabled": True,

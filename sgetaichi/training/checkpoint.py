@@ -1,4 +1,4 @@
-"""Checkpoints: atomic writes, finding the latest, RNG capture, clear errors on bad files.
+"""Checkpoints: atomic writes, content hashes, finding the latest intact one, RNG capture, clear errors.
 
 A training checkpoint is one ``torch.save`` dict::
 
@@ -8,18 +8,28 @@ A training checkpoint is one ``torch.save`` dict::
      "rng": [per-rank RNG states],          # python, numpy, torch, cuda
      "position": {"stage", "stage_index", "iteration", "epoch", "epoch_iteration",
                   "sampler_order", "global_step", "done"},
-     "config": dict}
+     "config": dict,
+     "sha256": hex}                          # content hash, see content_hash()
 
 It is written to a temporary file in the same directory, flushed and fsync'ed,
 then moved over the final name with ``os.replace`` (atomic on POSIX), and the
 directory is fsync'ed: a run killed at any moment leaves either the previous
 checkpoint or the new one, never a truncated file under a checkpoint name.
+
+A torch file does not notice flipped or zeroed bytes inside its tensor data (the
+zip reader does not check CRCs), so :func:`save_checkpoint` stores a sha256 over
+every tensor and array of the dict and :func:`load_checkpoint` recomputes it.
+Files written before hashes existed load with a :class:`CheckpointWarning`.
+:func:`save_checkpoint` also refuses a dict that holds a non-finite float tensor,
+so a diverged step can never become the newest checkpoint.
 """
 from __future__ import annotations
 
+import hashlib
 import os
 import random
 import re
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -28,10 +38,20 @@ import torch
 FORMAT = "sgetaichi-checkpoint"
 VERSION = 1
 NAME_RE = re.compile(r"^iter_(\d+)\.pth$")
+HASH_KEY = "sha256"
+TEMP_RE = re.compile(r"^\..+\.tmp-\d+$")   # atomic_save's temporary names
 
 
 class CheckpointError(RuntimeError):
-    """A checkpoint file is missing, unreadable, or not a sgetaichi checkpoint."""
+    """A checkpoint file is missing, unreadable, damaged, or not a sgetaichi checkpoint."""
+
+
+class CheckpointWarning(UserWarning):
+    """A checkpoint was loaded without verification (it carries no content hash)."""
+
+
+class NonFiniteError(FloatingPointError):
+    """A tensor about to be saved (or just trained) holds NaN or infinity."""
 
 
 def checkpoint_dir(work_dir) -> Path:
@@ -78,16 +98,74 @@ def latest_checkpoint(work_dir) -> Path | None:
     return found[-1] if found else None
 
 
-def prune_checkpoints(work_dir, keep: int) -> None:
-    """Delete all but the newest ``keep`` checkpoints (keep <= 0 keeps all)."""
-    if keep <= 0:
-        return
-    for p in list_checkpoints(work_dir)[:-keep]:
-        p.unlink(missing_ok=True)
+def _walk_arrays(obj, path: str = ""):
+    """(path, tensor or ndarray) of every array in ``obj``, dict keys in sorted order."""
+    if isinstance(obj, torch.Tensor):
+        yield path, obj
+    elif isinstance(obj, np.ndarray):
+        if obj.dtype != object:
+            yield path, obj
+    elif isinstance(obj, dict):
+        for k in sorted(obj, key=lambda k: (type(k).__name__, repr(k))):
+            if not (path == "" and k == HASH_KEY):
+                yield from _walk_arrays(obj[k], f"{path}.{k}" if path else str(k))
+    elif isinstance(obj, (list, tuple)):
+        for i, v in enumerate(obj):
+            yield from _walk_arrays(v, f"{path}[{i}]")
+
+
+def content_hash(obj) -> str:
+    """sha256 hex digest over every tensor / numpy array in ``obj`` (nested dicts, lists, tuples).
+
+    Each array contributes its path, dtype, shape and raw bytes, dict keys taken in
+    sorted order, so the digest does not depend on insertion order or device; the
+    top-level ``"sha256"`` entry itself is left out.
+    """
+    h = hashlib.sha256()
+    for path, a in _walk_arrays(obj):
+        if isinstance(a, torch.Tensor):
+            t = a.detach().cpu().contiguous()
+            head = f"{path}|{t.dtype}|{tuple(t.shape)}|"
+            data = t.reshape(-1).view(torch.uint8).numpy() if t.numel() else b""
+        else:
+            head = f"{path}|{a.dtype.str}|{a.shape}|"
+            data = np.ascontiguousarray(a).reshape(-1).view(np.uint8)
+        h.update(head.encode())
+        h.update(data)
+    return h.hexdigest()
+
+
+def first_nonfinite(obj) -> str | None:
+    """Path of the first floating tensor / array in ``obj`` that holds NaN or infinity, else None."""
+    for path, a in _walk_arrays(obj):
+        if isinstance(a, torch.Tensor):
+            if (a.is_floating_point() or a.is_complex()) and not bool(torch.isfinite(a.detach()).all()):
+                return path
+        elif np.issubdtype(a.dtype, np.inexact) and not np.isfinite(a).all():
+            return path
+    return None
+
+
+def save_checkpoint(state: dict, path) -> Path:
+    """Write a checkpoint dict with its content hash (atomic); a non-finite tensor raises NonFiniteError.
+
+    Nothing is written (and the file already at ``path`` stays) when a tensor is bad.
+    """
+    bad = first_nonfinite(state)
+    if bad is not None:
+        raise NonFiniteError(f"not writing checkpoint {path}: {bad} holds a non-finite value")
+    state = {k: v for k, v in state.items() if k != HASH_KEY}
+    state[HASH_KEY] = content_hash(state)
+    return atomic_save(state, path)
 
 
 def load_checkpoint(path, map_location="cpu") -> dict:
-    """Read a checkpoint, with an error naming the file if it is missing or not a checkpoint."""
+    """Read and verify a checkpoint; errors name the file.
+
+    Raises CheckpointError if the file is missing, not a torch file, not a sgetaichi
+    checkpoint, fails its content hash, or holds non-finite weights. A file without
+    a hash (written before hashes existed) loads with a CheckpointWarning.
+    """
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint not found: {path}")
@@ -100,7 +178,105 @@ def load_checkpoint(path, map_location="cpu") -> dict:
         raise CheckpointError(f"checkpoint {path} holds no 'model' state dict; not a sgetaichi checkpoint")
     if ckpt.get("format", FORMAT) != FORMAT:
         raise CheckpointError(f"checkpoint {path} has format {ckpt.get('format')!r}, expected {FORMAT!r}")
+    stored = ckpt.get(HASH_KEY)
+    if stored is None:
+        warnings.warn(f"checkpoint {path} carries no content hash (written before hashes existed): "
+                      "loaded unverified", CheckpointWarning, stacklevel=2)
+    else:
+        actual = content_hash(ckpt)
+        if actual != stored:
+            raise CheckpointError(f"checkpoint {path} fails its content hash (stored sha256 {str(stored)[:16]}..., "
+                                  f"its tensors give {actual[:16]}...): the file is damaged")
+    bad = first_nonfinite({k: ckpt.get(k) for k in ("model", "ema")})
+    if bad is not None:
+        raise CheckpointError(f"checkpoint {path}: {bad} holds a non-finite value")
     return ckpt
+
+
+# Files already verified by is_intact, keyed by path -> (size, mtime_ns): pruning
+# then reads each checkpoint once, not at every save.
+_VERIFIED: dict = {}
+
+
+def is_intact(path) -> bool:
+    """True if :func:`load_checkpoint` accepts ``path`` (hash-less files count as intact)."""
+    path = Path(path)
+    try:
+        st = path.stat()
+    except OSError:
+        return False
+    key = (st.st_size, st.st_mtime_ns)
+    if _VERIFIED.get(str(path)) == key:
+        return True
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", CheckpointWarning)
+            load_checkpoint(path)
+    except CheckpointError:
+        return False
+    _VERIFIED[str(path)] = key
+    return True
+
+
+def prune_checkpoints(work_dir, keep: int) -> list[Path]:
+    """Delete the checkpoints older than the newest ``keep`` intact ones (keep <= 0 keeps all).
+
+    A damaged checkpoint is never counted as one of the ``keep``: the last intact
+    checkpoint is not deleted in favour of a bad one. Returns the deleted paths.
+    """
+    if keep <= 0:
+        return []
+    found = list_checkpoints(work_dir)
+    intact, cut = 0, None
+    for i in range(len(found) - 1, -1, -1):
+        if is_intact(found[i]):
+            intact += 1
+            if intact == keep:
+                cut = i
+                break
+    if cut is None:
+        return []
+    for p in found[:cut]:
+        p.unlink(missing_ok=True)
+        _VERIFIED.pop(str(p), None)
+    return found[:cut]
+
+
+def remove_stale_temp_files(work_dir) -> list[Path]:
+    """Delete the temporary files an interrupted :func:`atomic_save` left in ``work_dir`` (and its checkpoints).
+
+    Run at resume, when no other process writes into ``work_dir``. Returns what was removed.
+    """
+    removed = []
+    for d in (Path(work_dir), checkpoint_dir(work_dir)):
+        if d.is_dir():
+            for p in sorted(d.iterdir()):
+                if TEMP_RE.match(p.name) and p.is_file():
+                    p.unlink(missing_ok=True)
+                    removed.append(p)
+    return removed
+
+
+def find_resumable(work_dir) -> tuple[Path, dict, list[str]]:
+    """The newest checkpoint of ``work_dir`` that loads and verifies: (path, checkpoint, notes).
+
+    ``notes`` says which newer checkpoints were passed over and why. Raises
+    CheckpointError when there is none, or none intact (each reason listed).
+    """
+    found = list_checkpoints(work_dir)
+    if not found:
+        raise CheckpointError(f"--resume: no checkpoint in {checkpoint_dir(work_dir)}")
+    notes = []
+    for path in reversed(found):
+        try:
+            ckpt = load_checkpoint(path)
+        except CheckpointError as e:
+            notes.append(f"skipping {path.name}: {e}")
+            continue
+        if notes:
+            notes.append(f"falling back to the newest intact checkpoint, {path.name}")
+        return path, ckpt, notes
+    raise CheckpointError(f"--resume: no intact checkpoint in {checkpoint_dir(work_dir)}: " + "; ".join(notes))
 
 
 # ------------------------------------------------------------------ RNG states

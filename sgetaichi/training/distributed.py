@@ -92,6 +92,15 @@ def mean_scalars(values: dict, ctx: DistContext) -> dict:
     return {k: total / n for k, (total, n) in sorted(sums.items())}
 
 
+def any_rank(flags: list, ctx: DistContext) -> list:
+    """Element-wise OR of a list of bools over the ranks (a collective call); the list itself alone."""
+    if not ctx.enabled:
+        return [bool(f) for f in flags]
+    t = torch.tensor([float(bool(f)) for f in flags], device=ctx.device)
+    dist.all_reduce(t, op=dist.ReduceOp.MAX)
+    return [bool(v) for v in t.tolist()]
+
+
 def shard_scenes(scene_ids: list, ctx: DistContext) -> list:
     """This rank's whole scenes (round robin), so that streaming evaluation keeps each scene on one rank."""
     return list(scene_ids)[ctx.rank::ctx.world_size]

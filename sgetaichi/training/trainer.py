@@ -11,6 +11,15 @@ Each stage has its own AdamW and one-cycle cosine schedule (warm-up then decay
 to ``min_lr_ratio``), like LaGS' separate pre-training and tracking runs. The
 model keeps its weights from one stage to the next.
 
+Finite values: after the backward pass of a step every gradient is checked, and
+after the optimiser step every parameter. A non-finite loss or gradient either
+stops the run with an error naming the step and the first bad parameter
+(``train.nonfinite.action: stop``, the default: a diverging run should be seen,
+not papered over) or skips the step (``skip``: no optimiser or EMA update, the
+schedule moves on; more than ``max_consecutive_skips`` in a row stop the run). A
+non-finite parameter after the step always stops (it cannot be undone), and no
+checkpoint holding a non-finite tensor is ever written (:mod:`.checkpoint`).
+
 Exact resume: a checkpoint holds the model, EMA, optimiser, scheduler, every
 rank's RNG states and the data position (stage, iteration, epoch, the epoch's
 sample order). Sample order and augmentation draws are functions of (seed,
@@ -95,13 +104,30 @@ class Trainer:
             raise ValueError("train.single.enabled and train.multi.enabled are both false: nothing to train")
 
         ckpt = None
+        self.resume_notes: list[str] = []
+        self.resumed_from = None
         if resume:
-            path = ckpt_mod.latest_checkpoint(self.work_dir) if resume is True else Path(resume)
-            if path is None:
+            if self.ctx.is_main:
+                self.resume_notes += [f"removed {p.name}, the temporary file of an interrupted write"
+                                      for p in ckpt_mod.remove_stale_temp_files(self.work_dir)]
+            if resume is True:
+                path, ckpt, notes = ckpt_mod.find_resumable(self.work_dir)
+                self.resume_notes += notes
+            else:
+                path = Path(resume)
+                if path.is_dir():
+                    raise ckpt_mod.CheckpointError(
+                        f"--resume {path} is a directory: give a checkpoint file, or --resume alone for the "
+                        "latest intact checkpoint of the work dir")
+                ckpt = ckpt_mod.load_checkpoint(path)
+            if "position" not in ckpt or "optimizer" not in ckpt:
                 raise ckpt_mod.CheckpointError(
-                    f"--resume: no checkpoint in {ckpt_mod.checkpoint_dir(self.work_dir)}")
-            ckpt = ckpt_mod.load_checkpoint(path)
+                    f"checkpoint {path} holds weights only (no training position / optimizer): it cannot be "
+                    "resumed; resume from a checkpoints/iter_*.pth file")
             self.resumed_from = path
+            if self.ctx.is_main:
+                for note in self.resume_notes:
+                    print(f"[sgetaichi] resume: {note}")
             if ckpt.get("config") not in (None, cfg) and self.ctx.is_main:
                 print(f"[sgetaichi] warning: the config differs from the one saved in {path}; using the new one")
         self._ckpt = ckpt
@@ -133,6 +159,13 @@ class Trainer:
         self.logger = None
         self.optimizer = None
         self.scheduler = None
+        self._param_names = {id(p): n for n, p in self.model.named_parameters()}
+        self._consecutive_skips = 0
+
+    @property
+    def complete(self) -> bool:
+        """True when every stage has been trained (a resumed finished run has nothing left to do)."""
+        return bool(self.position.get("done"))
 
     # ------------------------------------------------------------- building
     def _build_dataset(self, stage: str):
@@ -183,7 +216,7 @@ class Trainer:
                      "ema": self.ema.state_dict() if self.ema is not None else None,
                      "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
                      "rng": rng, "position": position, "config": self.cfg}
-            ckpt_mod.atomic_save(state, ckpt_mod.checkpoint_dir(self.work_dir) / ckpt_mod.checkpoint_name(global_step))
+            ckpt_mod.save_checkpoint(state, ckpt_mod.checkpoint_dir(self.work_dir) / ckpt_mod.checkpoint_name(global_step))
             ckpt_mod.prune_checkpoints(self.work_dir, int(self.tcfg["keep_checkpoints"]))
         dist_mod.barrier(self.ctx)
 
@@ -194,9 +227,20 @@ class Trainer:
         state = {"format": ckpt_mod.FORMAT, "version": ckpt_mod.VERSION, "model": self.model.state_dict(),
                  "ema": self.ema.state_dict() if self.ema is not None else None, "config": self.cfg,
                  "position": dict(self.position)}
-        return ckpt_mod.atomic_save(state, self.work_dir / "model_final.pth")
+        return ckpt_mod.save_checkpoint(state, self.work_dir / "model_final.pth")
 
     # ------------------------------------------------------------------ step
+    def _first_bad(self, tensors) -> str | None:
+        """Name of the first parameter whose tensor in ``tensors`` ((param, tensor) pairs) is non-finite."""
+        pairs = [(p, t) for p, t in tensors if t is not None]
+        if not pairs:
+            return None
+        ok = torch.stack([torch.isfinite(t.detach()).all() for _, t in pairs])
+        if bool(ok.all()):
+            return None
+        p = pairs[int((~ok).nonzero()[0])][0]
+        return self._param_names.get(id(p), f"<parameter of shape {tuple(p.shape)}>")
+
     def _step(self, batch: dict, stage: str, where: str) -> dict:
         frames = [batch] if stage == "single" else None
         T = 1
@@ -205,6 +249,7 @@ class Trainer:
             frames = [frame_of(batch, t, T) for t in range(T)]
         sums: dict = {}
         state = None
+        bad_loss = None
         for t, frame in enumerate(frames):
             sync = contextlib.nullcontext()
             if self.ctx.enabled and t < T - 1:
@@ -214,22 +259,51 @@ class Trainer:
                     outputs, state = self.ddp(frame, state)
                     losses, state = self.model.losses(outputs, frame, state)
                 loss = losses["loss"]
-                if not torch.isfinite(loss.detach()).all():
-                    raise FloatingPointError(
-                        f"non-finite loss at {where}, frame {t}: "
-                        + ", ".join(f"{k}={float(v):.4g}" for k, v in losses.items()))
+                if bad_loss is None and not bool(torch.isfinite(loss.detach()).all()):
+                    bad_loss = f"frame {t}: " + ", ".join(f"{k}={float(v.detach()):.4g}" for k, v in losses.items())
+                # Back-propagated even when non-finite, so that every DDP rank joins the same reductions.
                 (loss / T).backward()
             state = self.model.detach_state(state)
             for k, v in losses.items():
                 sums[k] = sums.get(k, 0.0) + float(v.detach()) / T
         params = [p for g in self.optimizer.param_groups for p in g["params"]]
+        bad_grad = self._first_bad((p, p.grad) for p in params)
+        loss_flag, grad_flag = dist_mod.any_rank([bad_loss is not None, bad_grad is not None], self.ctx)
+        nf = self.tcfg["nonfinite"]
+        if loss_flag or grad_flag:
+            what = f"non-finite {'loss' if loss_flag else 'gradient'} at {where}"
+            detail = "; ".join(x for x in (
+                f"loss {bad_loss}" if bad_loss else None,
+                f"first parameter with a non-finite gradient: {bad_grad}" if bad_grad else None) if x)
+            self._consecutive_skips += 1
+            if nf["action"] != "skip":
+                raise ckpt_mod.NonFiniteError(f"{what} ({detail or 'on another rank'}); stopping "
+                                              "(train.nonfinite.action=skip skips such steps)")
+            if self._consecutive_skips > int(nf["max_consecutive_skips"]):
+                raise ckpt_mod.NonFiniteError(
+                    f"{what} ({detail or 'on another rank'}): {self._consecutive_skips} non-finite steps in a row, "
+                    f"more than train.nonfinite.max_consecutive_skips={nf['max_consecutive_skips']}; stopping")
+            if self.logger is not None:
+                self.logger.message(f"[sgetaichi] skipping the step: {what} ({detail or 'on another rank'})")
+            self.optimizer.zero_grad(set_to_none=True)
+            self.scheduler.step()   # the schedule follows the iteration count, skipped or not
+            sums["skipped"] = 1.0
+            return sums
+        self._consecutive_skips = 0
         if self.tcfg["grad_clip"]:
             sums["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(params, float(self.tcfg["grad_clip"])))
         self.optimizer.step()
         self.optimizer.zero_grad(set_to_none=True)
+        bad_param = self._first_bad((p, p) for p in params)
+        if bad_param is not None:
+            raise ckpt_mod.NonFiniteError(
+                f"parameter {bad_param} is non-finite after the optimiser step of {where} (finite gradients: the "
+                "update itself diverged, e.g. too high a train.optimizer.lr); nothing of this step was saved")
         self.scheduler.step()
         if self.ema is not None:
             self.ema.update(self.model)
+        if nf["action"] == "skip":
+            sums["skipped"] = 0.0
         return sums
 
     # ------------------------------------------------------------------- run
@@ -241,6 +315,9 @@ class Trainer:
         """
         history: list[dict] = []
         if self.position.get("done"):
+            # Killed between the last checkpoint and the weights-only file: write it now.
+            if self.ctx.is_main and not (self.work_dir / "model_final.pth").is_file():
+                self.save_final()
             return history
         resume_step = self.position["global_step"] if self._ckpt is not None else None
         if self.ctx.is_main:

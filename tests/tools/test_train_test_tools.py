@@ -50,7 +50,8 @@ def test_train_then_test_with_the_double(tmp_path, capsys):
     # Resuming a finished run trains nothing more.
     assert train_tool.main([str(cfg), "--ti-arch", "cpu", "--work-dir", str(work), "--resume", "--seed", "3",
                             "train.ema.enabled=true"], components=d.COMPONENTS) == 0
-    assert "trained 0 iterations" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "is complete" in out and "max_iters" in out and "nan s/iteration" not in out
 
     res, preds = tmp_path / "res.json", tmp_path / "preds"
     rc = test_tool.main([str(cfg), str(work / "model_final.pth"), "--ti-arch", "cpu", "--out", str(res),

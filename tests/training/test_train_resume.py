@@ -61,3 +61,50 @@ def test_resume_with_another_model_names_the_checkpoint(uninterrupted, tmp_path)
     other = {**cfg, "model": {**cfg["model"], "hidden": cfg["model"]["hidden"] + 1}}
     with pytest.raises(ck.CheckpointError, match="iter_0000004.pth does not fit the model"):
         Trainer(other, tmp_path, d.COMPONENTS, resume=True)
+
+
+def damage(path, how):
+    if how == "truncate":
+        path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    else:   # flip bytes inside a weight: torch.load still succeeds, the hash does not
+        w = ck.load_checkpoint(path)["model"]["head.weight"]
+        raw = bytearray(path.read_bytes())
+        at = raw.find(w.numpy().tobytes())
+        assert at > 0
+        raw[at + 8: at + 16] = bytes(8)
+        path.write_bytes(bytes(raw))
+
+
+@pytest.mark.parametrize("how", ["truncate", "flip"])
+def test_resume_falls_back_to_the_newest_intact_checkpoint(uninterrupted, tmp_path, capsys, how):
+    cfg, full, ref = uninterrupted
+    Trainer(cfg, tmp_path, d.COMPONENTS).run(stop_after=9)
+    cdir = ck.checkpoint_dir(tmp_path)
+    damage(cdir / ck.checkpoint_name(8), how)
+    stale = cdir / ".iter_0000012.pth.tmp-4242"
+    stale.write_bytes(b"half a checkpoint")
+    capsys.readouterr()
+    resumed = Trainer(cfg, tmp_path, d.COMPONENTS, resume=True)
+    out = capsys.readouterr().out
+    assert resumed.resumed_from.name == ck.checkpoint_name(4)
+    assert "skipping iter_0000008.pth" in out and "falling back" in out and ".iter_0000012.pth.tmp-4242" in out
+    assert not stale.exists()
+    assert [h["loss"] for h in resumed.run()] == full[4:]
+    for (name, a), b in zip(ref.model.state_dict().items(), resumed.model.state_dict().values()):
+        assert torch.equal(a, b), name
+
+
+def test_resume_from_a_named_checkpoint_file(uninterrupted, tmp_path):
+    cfg, full, _ = uninterrupted
+    Trainer(cfg, tmp_path, d.COMPONENTS).run(stop_after=9)
+    path = ck.checkpoint_dir(tmp_path) / ck.checkpoint_name(4)
+    resumed = Trainer(cfg, tmp_path, d.COMPONENTS, resume=path)
+    assert resumed.resumed_from == path
+    assert [h["loss"] for h in resumed.run()] == full[4:]
+    with pytest.raises(ck.CheckpointError, match="is a directory"):
+        Trainer(cfg, tmp_path, d.COMPONENTS, resume=tmp_path)
+    damage(path, "flip")
+    with pytest.raises(ck.CheckpointError, match="iter_0000004.pth fails its content hash"):
+        Trainer(cfg, tmp_path, d.COMPONENTS, resume=path)   # a named file has no fallback
+    with pytest.raises(ck.CheckpointError, match="holds weights only"):
+        Trainer(cfg, tmp_path, d.COMPONENTS, resume=tmp_path / "model_final.pth")
