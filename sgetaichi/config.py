@@ -20,12 +20,23 @@ other value (lists included) replaced whole. So an ablation is a small file::
 Overrides ``a.b.c=value`` are applied last; the value is parsed as YAML
 (``1e-4`` is a float, ``[1, 2]`` a list, ``null`` None). Any key that the
 defaults do not know is an error that names its full path (``train.optimizer.lrr``).
+
+Values are type-checked against the defaults: a key whose default is a bool takes
+only ``true`` / ``false``; an int default only integers (a bool is not one); a
+float default any number (stored as a float); a string default a string; a list
+default a list of the same item type. A key whose default is null takes anything,
+unless :data:`RULES` declares its type. :data:`RULES` adds what a type cannot
+say: null allowed, ranges (counts >= 1, rates > 0, ...), choices, list lengths.
+Every violation is a ConfigError naming the key and what it must be.
 """
 from __future__ import annotations
 
 import copy
+import fnmatch
 import inspect
+import math
 import re
+from dataclasses import dataclass
 from pathlib import Path
 
 import yaml
@@ -106,7 +117,200 @@ EVAL_DEFAULTS: dict = {
 
 
 class ConfigError(ValueError):
-    """A config file or override is malformed or names an unknown key."""
+    """A config file or override is malformed, names an unknown key or holds a value of the wrong type."""
+
+
+# ------------------------------------------------------------------- value rules
+@dataclass(frozen=True)
+class Rule:
+    """What a config value must be, beyond (or instead of) its default's type.
+
+    kind: "bool" | "int" | "float" | "str" | "list" (None: the default's type).
+    item: the kind of a list's items (None: the default's items' type).
+    nullable: null is allowed although the default is not null.
+    min / above / max: ``min <= v``, ``above < v``, ``v <= max`` (for a list: every item).
+    choices: the allowed values. length: a list's length.
+    """
+
+    kind: str | None = None
+    item: str | None = None
+    nullable: bool = False
+    min: float | None = None
+    above: float | None = None
+    max: float | None = None
+    choices: tuple | None = None
+    length: int | None = None
+
+
+COUNT = Rule(kind="int", min=1)             # a positive count
+COUNT0 = Rule(kind="int", min=0)            # a count that may be 0
+RATE = Rule(kind="float", above=0)          # a positive rate / size
+WEIGHT = Rule(kind="float", min=0)          # a non-negative weight / ratio
+FRACTION = Rule(kind="float", min=0, max=1)
+
+#: Rules by key path (``fnmatch`` patterns over the dotted path; data.train / data.val
+#: keys use the rules of ``data.<key>``). The first matching pattern applies.
+RULES: dict = {
+    # train
+    "train.seed": COUNT0,
+    "train.batch_size": COUNT,
+    "train.num_workers": COUNT0,
+    "train.num_threads": Rule(kind="int", min=1, nullable=True),
+    "train.optimizer.lr": RATE,
+    "train.optimizer.backbone_lr": WEIGHT,     # 0 freezes the backbone's updates
+    "train.optimizer.weight_decay": WEIGHT,
+    "train.optimizer.betas": Rule(kind="list", item="float", min=0, max=0.999999, length=2),
+    "train.schedule.warmup_iters": COUNT0,
+    "train.schedule.warmup_ratio": Rule(kind="float", above=0, max=1),
+    "train.schedule.min_lr_ratio": FRACTION,
+    "train.grad_clip": Rule(kind="float", above=0, nullable=True),
+    "train.amp": Rule(kind="str", choices=("auto", "bf16", "none")),
+    "train.ema.decay": FRACTION,
+    "train.nonfinite.action": Rule(kind="str", choices=("stop", "skip")),
+    "train.nonfinite.max_consecutive_skips": COUNT0,
+    "train.*.epochs": COUNT,
+    "train.*.max_iters": Rule(kind="int", min=1, nullable=True),
+    "train.*.clip_len": COUNT,
+    "train.*.warmup_frames": COUNT0,
+    "train.*.lr_scale": RATE,
+    "train.*.augment.flip_prob": FRACTION,
+    "train.*.augment.max_rotation_deg": Rule(kind="float", min=0, max=180),
+    "train.log_interval": COUNT,
+    "train.checkpoint_interval": COUNT,
+    "train.keep_checkpoints": COUNT0,          # 0 keeps all
+    # eval
+    "eval.mask": Rule(kind="str", choices=("camera", "lidar", "none")),
+    "eval.max_scenes": Rule(kind="int", min=1, nullable=True),
+    "eval.protocol": Rule(kind="str"),
+    # data (build_dataset's parameters)
+    "data.format": Rule(kind="str"),
+    "data.root": Rule(kind="str"),
+    "data.split": Rule(kind="str"),
+    "data.image_size": Rule(kind="list", item="int", min=1, length=2, nullable=True),
+    "data.clip_len": Rule(kind="int", min=1, nullable=True),
+    "data.clip_stride": COUNT,
+    "data.info_file": Rule(kind="str", nullable=True),
+    "data.instances_root": Rule(kind="str", nullable=True),
+    "data.min_depth": WEIGHT,
+    "data.max_depth": Rule(kind="float", above=0, nullable=True),
+    # model (the geometry and the counts a typo would break far from the config)
+    "model.grid.pc_range": Rule(kind="list", item="float", length=6),
+    "model.grid.voxel_size": RATE,
+    "model.image.mean": Rule(kind="list", item="float", length=3),
+    "model.image.std": Rule(kind="list", item="float", above=0, length=3),
+    "model.backbone.pretrained": Rule(kind="str", nullable=True),
+    "model.*.num_queries": COUNT,
+    "model.*.scale_range": Rule(kind="list", item="float", above=0, length=2),
+    "model.encoder.dim": COUNT,
+    "model.*.point_transformer.layers": COUNT,
+    "model.*.heads": COUNT,
+    "model.decoder.layers": COUNT,
+    "model.decoder.instance_queries": COUNT,
+    "model.lifting.depth_bins": COUNT,
+    "model.lifting.depth_min": RATE,
+    "model.lifting.depth_max": RATE,
+    "model.loss.num_points": COUNT,
+    "model.loss.*weight": WEIGHT,
+    "model.loss.*_fraction": FRACTION,
+}
+
+_KIND_NAMES = {"bool": "true or false", "int": "an integer", "float": "a number", "str": "a string",
+               "list": "a list"}
+
+
+def _kind_of(value) -> str | None:
+    if isinstance(value, bool):
+        return "bool"
+    if isinstance(value, int):
+        return "int"
+    if isinstance(value, float):
+        return "float"
+    if isinstance(value, str):
+        return "str"
+    if isinstance(value, (list, tuple)):
+        return "list"
+    return None
+
+
+def rule_for(path: str) -> Rule | None:
+    """The :data:`RULES` entry of a dotted key path (``data.val.x`` looks up ``data.x``)."""
+    parts = path.split(".")
+    if len(parts) > 2 and parts[0] == "data" and parts[1] in SPLIT_KEYS:
+        path = ".".join(["data", *parts[2:]])
+    for pattern, rule in RULES.items():
+        if fnmatch.fnmatchcase(path, pattern):
+            return rule
+    return None
+
+
+def _describe(kind: str, rule: Rule, item: str | None) -> str:
+    if kind == "list":
+        n = f"{rule.length} " if rule.length else ""
+        text = f"a list of {n}{_describe(item, Rule(), None).split(' ', 1)[1]}s" if item else "a list"
+    else:
+        text = _KIND_NAMES[kind]
+    bounds = [f">= {rule.min:g}" if rule.min is not None else None,
+              f"> {rule.above:g}" if rule.above is not None else None,
+              f"<= {rule.max:g}" if rule.max is not None else None]
+    bounds = [b for b in bounds if b]
+    if bounds:
+        text += (" (each " if kind == "list" else " ") + " and ".join(bounds) + (")" if kind == "list" else "")
+    if rule.choices:
+        text = "one of " + ", ".join(repr(c) for c in rule.choices)
+    if rule.nullable:
+        text += " or null"
+    return text
+
+
+def _scalar_ok(kind: str, v) -> bool:
+    if kind == "bool":
+        return isinstance(v, bool)
+    if kind == "int":
+        return isinstance(v, int) and not isinstance(v, bool)
+    if kind == "float":
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    if kind == "str":
+        return isinstance(v, str)
+    return True
+
+
+def _in_range(rule: Rule, v) -> bool:
+    if not isinstance(v, (int, float)) or isinstance(v, bool):
+        return True
+    return ((rule.min is None or v >= rule.min) and (rule.above is None or v > rule.above)
+            and (rule.max is None or v <= rule.max))
+
+
+def check_value(path: str, value, default):
+    """``value`` checked against ``default``'s type and :func:`rule_for` ``path``; returns it (floats as float)."""
+    rule = rule_for(path)
+    kind = (rule.kind if rule and rule.kind else None) or (_kind_of(default) if default is not None else None)
+    if kind is None:   # a null default without a rule: anything goes
+        return value
+    rule = rule or Rule()
+    item = rule.item
+    if kind == "list" and item is None and isinstance(default, (list, tuple)) and default:
+        kinds = {_kind_of(x) for x in default}
+        item = "float" if kinds <= {"int", "float"} and "float" in kinds else (kinds.pop() if len(kinds) == 1 else None)
+    if value is None:
+        if default is None or rule.nullable:
+            return None
+        raise ConfigError(f"config key {path!r} must be {_describe(kind, rule, item)}, got null")
+    bad = False
+    if kind == "list":
+        bad = not isinstance(value, (list, tuple)) or (rule.length is not None and len(value) != rule.length)
+        bad = bad or (item is not None and not all(_scalar_ok(item, x) and _in_range(rule, x) for x in value))
+    else:
+        bad = not _scalar_ok(kind, value) or not _in_range(rule, value)
+        bad = bad or (rule.choices is not None and value not in rule.choices)
+    if bad:
+        got = f"the string {value!r}" if isinstance(value, str) and kind != "str" else repr(value)
+        raise ConfigError(f"config key {path!r} must be {_describe(kind, rule, item)}, got {got}")
+    if kind == "float":
+        return float(value)
+    if kind == "list" and item == "float":
+        return [float(x) for x in value]
+    return copy.deepcopy(value)
 
 
 # --------------------------------------------------------------------- loading
@@ -208,9 +412,7 @@ def _fill(defaults: dict, given: dict, path: str) -> dict:
         if isinstance(d, dict) and d:
             out[k] = _fill(d, v if v is not None else {}, full)
         else:
-            if isinstance(d, (int, float)) and not isinstance(d, bool) and isinstance(v, str):
-                raise ConfigError(f"config key {full!r} must be a number (default {d!r}), got the string {v!r}")
-            out[k] = copy.deepcopy(v)
+            out[k] = check_value(full, v, d)
     return out
 
 
@@ -232,7 +434,7 @@ def validate(cfg: dict, model_defaults: dict, build_dataset) -> dict:
                 and name != "split" and data.get(name) is None:
             raise ConfigError(f"data.{name} is required (a parameter of build_dataset without default)")
     for s in SPLIT_KEYS:
-        data[s] = _fill({k: None for k in dschema}, splits[s], f"data.{s}")
+        data[s] = _fill(dschema, splits[s], f"data.{s}")
         data[s] = {k: v for k, v in data[s].items() if k in splits[s]}  # only what was given
     return {
         "model": _fill(model_defaults, cfg.get("model") or {}, "model"),

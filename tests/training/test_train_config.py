@@ -1,4 +1,5 @@
 """Config loading: _base_ inheritance, key=value overrides, validation against the defaults."""
+import re
 import textwrap
 
 import pytest
@@ -118,3 +119,81 @@ def test_malformed_inputs_raise_clear_errors(base_dir):
     write(base_dir / "b.yaml", "_base_: a.yaml\n")
     with pytest.raises(ConfigError, match="cycle"):
         load(base_dir / "a.yaml")
+
+
+# ------------------------------------------------------------- value type checks
+from sgetaichi.config import check_value  # noqa: E402
+
+
+@pytest.mark.parametrize("override, key, must", [
+    ("train.batch_size=1.5", "train.batch_size", "an integer >= 1, got 1.5"),
+    ("train.batch_size=0", "train.batch_size", "an integer >= 1, got 0"),
+    ("train.batch_size=true", "train.batch_size", "an integer >= 1, got True"),
+    ("train.single.max_iters=-5", "train.single.max_iters", "an integer >= 1 or null, got -5"),
+    ("train.multi.max_iters=2.5", "train.multi.max_iters", "an integer >= 1 or null, got 2.5"),
+    ("train.optimizer.lr=-1", "train.optimizer.lr", "a number > 0, got -1"),
+    ("train.optimizer.lr=.nan", "train.optimizer.lr", "a number > 0, got nan"),
+    ("train.single.enabled=\"false\"", "train.single.enabled", "true or false, got the string 'false'"),
+    ("train.ema.enabled=1", "train.ema.enabled", "true or false, got 1"),
+    ("train.num_threads=0", "train.num_threads", "an integer >= 1 or null, got 0"),
+    ("train.num_threads=two", "train.num_threads", "an integer >= 1 or null, got the string 'two'"),
+    ("train.grad_clip=0", "train.grad_clip", "a number > 0 or null, got 0"),
+    ("train.amp=fp16", "train.amp", "one of 'auto', 'bf16', 'none', got 'fp16'"),
+    ("train.optimizer.betas=[0.9]", "train.optimizer.betas", "a list of 2 numbers"),
+    ("train.single.augment.flip_prob=2", "train.single.augment.flip_prob", "a number >= 0 and <= 1, got 2"),
+    ("train.multi.clip_len=0", "train.multi.clip_len", "an integer >= 1, got 0"),
+    ("train.keep_checkpoints=-1", "train.keep_checkpoints", "an integer >= 0, got -1"),
+    ("train.nonfinite.action=ignore", "train.nonfinite.action", "one of 'stop', 'skip'"),
+    ("eval.max_scenes=0", "eval.max_scenes", "an integer >= 1 or null, got 0"),
+    ("eval.mask=all", "eval.mask", "one of 'camera', 'lidar', 'none'"),
+    ("model.hidden=[6]", "model.hidden", "an integer, got [6]"),
+    ("data.val.num_scenes=1.5", "data.val.num_scenes", "an integer, got 1.5"),
+    ("data.image_size=[32]", "data.image_size", "a list of 2 integers (each >= 1) or null, got [32]"),
+    ("data.root=3", "data.root", "a string, got 3"),
+])
+def test_wrong_value_types_name_the_key_and_what_it_must_be(base_dir, override, key, must):
+    with pytest.raises(ConfigError, match=re.escape(f"config key '{key}' must be {must}")):
+        load(base_dir / "exp.yaml", override)
+
+
+def test_wrong_value_in_a_file_names_the_file_and_key(base_dir):
+    bad = write(base_dir / "bad_bool.yaml", """
+        _base_: exp.yaml
+        train: {multi: {enabled: "false"}}
+    """)
+    with pytest.raises(ConfigError, match=r"bad_bool.yaml: config key 'train.multi.enabled' must be true or false"):
+        load(bad)
+
+
+def test_model_grid_voxel_size_must_be_a_number(base_dir):
+    from sgetaichi.models import DEFAULTS
+
+    path = write(base_dir / "grid.yaml", """
+        _base_: _base_/data.yaml
+        model: {grid: {voxel_size: [0.8]}}
+    """)
+    with pytest.raises(ConfigError, match=r"'model.grid.voxel_size' must be a number > 0, got \[0.8\]"):
+        load_config(path, (), model_defaults=DEFAULTS, build_dataset=d.build_dataset)
+    with pytest.raises(ConfigError, match=r"'model.grid.pc_range' must be a list of 6 numbers"):
+        load_config(base_dir / "_base_" / "data.yaml", ("model.grid.pc_range=[0, 0, 0]",), model_defaults=DEFAULTS,
+                    build_dataset=d.build_dataset)
+    with pytest.raises(ConfigError, match=r"'model.backbone.pretrained' must be a string or null, got 3"):
+        load_config(base_dir / "_base_" / "data.yaml", ("model.backbone.pretrained=3",), model_defaults=DEFAULTS,
+                    build_dataset=d.build_dataset)
+
+
+def test_accepted_values_keep_their_meaning(base_dir):
+    cfg = load(base_dir / "exp.yaml", "train.optimizer.lr=1", "train.grad_clip=null", "train.num_threads=2",
+               "train.single.max_iters=null", "train.optimizer.betas=[0, 0.5]", "data.image_size=null")
+    assert cfg["train"]["optimizer"]["lr"] == 1.0 and isinstance(cfg["train"]["optimizer"]["lr"], float)
+    assert cfg["train"]["grad_clip"] is None and cfg["train"]["num_threads"] == 2
+    assert cfg["train"]["optimizer"]["betas"] == [0.0, 0.5]
+    assert all(isinstance(b, float) for b in cfg["train"]["optimizer"]["betas"])
+    assert cfg["data"]["image_size"] is None
+
+
+def test_null_default_without_a_rule_takes_anything():
+    assert check_value("model.some_new_key", {"a": 1}, None) == {"a": 1}
+    assert check_value("model.some_new_key", "x", None) == "x"
+    with pytest.raises(ConfigError, match="'train.num_threads' must be an integer >= 1 or null"):
+        check_value("train.num_threads", 1.5, None)   # null default, but a declared type
