@@ -87,6 +87,8 @@ TRAIN_DEFAULTS: dict = {
         "enabled": True,
         "epochs": 24,
         "max_iters": None,      # if set, replaces epochs * iterations per epoch
+        # W frames before the supervised one, run through model.warmup under no_grad (state only)
+        "warmup_frames": 0,
         "augment": {"flip_prob": 0.5, "max_rotation_deg": 5.0},
     },
     # Stage "multi": clips of consecutive frames; state carried, gradients detached between frames.
@@ -94,8 +96,11 @@ TRAIN_DEFAULTS: dict = {
         "enabled": True,
         "epochs": 6,
         "max_iters": None,
-        "clip_len": 3,
+        "clip_len": 3,          # the supervised frames S of a clip (f3p5: clip_len 3, warmup_frames 5)
+        "warmup_frames": 0,     # W frames before them (model.warmup, no_grad); a clip loads W + S frames
         "lr_scale": 1.0,        # multiplies optimizer.lr and backbone_lr for this stage
+        # one draw per clip, the same on all its frames; off by default (as LaGS' tracking stage)
+        "augment": {"flip_prob": 0.0, "max_rotation_deg": 0.0},
     },
     "log_interval": 10,
     "checkpoint_interval": 500,   # iterations; each stage's end is always saved

@@ -1,4 +1,4 @@
-"""3D scene augmentation of the single-frame stage: a flip of ego y and a small rotation about ego z.
+"""3D scene augmentation: a flip of ego y and a small rotation about ego z, of a frame or a whole clip.
 
 The images are left as they are; the *scene* is moved instead. With ``A`` the
 rigid map of the ego frame (a rotation about z, optionally after the reflection
@@ -17,6 +17,14 @@ outside the grid get ``fill_semantics`` and zero instance id / masks (so they
 are not scored). With a flip, ``cam_to_ego'``'s rotation part has determinant
 -1 (a mirrored rig): models must use it as a matrix, not as a quaternion.
 
+A clip item (T frames: volumes (T, X, Y, Z), ``cam_to_ego`` (T, N, 4, 4),
+``ego_to_global`` and ``ego_motion`` (T, 4, 4)) gets the same ``A`` on every
+frame, so the clip stays one consistent scene: ``ego_motion'_t = A T_t A^-1``
+moves augmented points of frame t-1 to augmented points of frame t exactly as
+``T_t`` moved the originals, and ``ego_to_global'_t = ego_to_global_t A^-1`` keeps
+``ego_motion' = ego_to_global'_t^-1 ego_to_global'_{t-1}``. Image-space arrays
+(images, intrinsics, LiDAR depth maps) are never resampled.
+
 The random draw of item ``i`` in ``epoch`` depends only on (seed, epoch, i), so a
 resumed run and worker processes reproduce it exactly.
 """
@@ -29,6 +37,8 @@ import torch
 from torch.utils.data import Dataset
 
 MASK_FILL = 0
+# Per-pixel / per-camera arrays: valid as they are after the scene moves (see above).
+IMAGE_KEYS = frozenset({"images", "intrinsics", "lidar_depth", "cam_to_ego", "ego_to_global", "ego_motion"})
 
 
 def scene_transform(flip: bool, angle: float) -> torch.Tensor:
@@ -59,14 +69,15 @@ def source_index(transform: torch.Tensor, shape, origin, voxel_size: float) -> t
     return torch.where(inside, ix * Y + iy, torch.full_like(ix, -1))
 
 
-def resample_volume(volume, index: torch.Tensor, fill):
-    """``volume`` (X, Y, ...) gathered at ``index`` (X, Y) (-1 -> ``fill``); numpy in, numpy out."""
+def resample_volume(volume, index: torch.Tensor, fill, lead: int = 0):
+    """``volume`` (*L, X, Y, ...) gathered at ``index`` (X, Y) (-1 -> ``fill``), the same for every
+    one of the ``lead`` leading dims L (e.g. a clip's T); numpy in, numpy out."""
     as_numpy = isinstance(volume, np.ndarray)
     v = torch.as_tensor(volume)
-    X, Y = v.shape[:2]
-    flat = v.reshape(X * Y, *v.shape[2:])
-    out = flat[index.clamp(min=0).reshape(-1)].reshape(v.shape).clone()
-    out[index < 0] = fill
+    X, Y = v.shape[lead], v.shape[lead + 1]
+    flat = v.reshape(*v.shape[:lead], X * Y, *v.shape[lead + 2:])
+    out = flat.index_select(lead, index.clamp(min=0).reshape(-1)).reshape(v.shape)
+    out[(slice(None),) * lead + (index < 0,)] = fill
     return out.numpy() if as_numpy else out
 
 
@@ -86,28 +97,40 @@ def _rmatmul(m, a: torch.Tensor):
 
 def apply_transform(item: dict, transform: torch.Tensor, origin, voxel_size: float,
                     fill_semantics: int, grid_key: str = "semantics") -> dict:
-    """A new frame item with the scene moved by ``transform`` (see the module docstring)."""
+    """A new frame or clip item with the scene moved by ``transform`` (see the module docstring).
+
+    A frame has ``item[grid_key]`` (X, Y, Z) and ``cam_to_ego`` (N, 4, 4); a clip
+    (T, X, Y, Z) and (T, N, 4, 4). Every non-image array of the volume's shape is resampled.
+    """
     out = dict(item)
     inv = torch.linalg.inv(transform)
-    out["cam_to_ego"] = _matmul(transform, item["cam_to_ego"])
+    vol_shape = tuple(item[grid_key].shape)
+    lead = len(vol_shape) - 3
+    if lead not in (0, 1):
+        raise ValueError(f"{grid_key} must be (X, Y, Z) or (T, X, Y, Z), got {vol_shape}")
+    cam = item["cam_to_ego"]
+    if tuple(cam.shape[:lead]) != vol_shape[:lead] or cam.ndim != 3 + lead:
+        raise ValueError(f"cam_to_ego {tuple(cam.shape)} does not match {grid_key} {vol_shape} "
+                         f"(a clip needs (T, N, 4, 4) beside (T, X, Y, Z))")
+    # The same A for every frame: (4, 4) @ (..., 4, 4) broadcasts over T and N.
+    out["cam_to_ego"] = _matmul(transform, cam)
     if "ego_to_global" in item:
         out["ego_to_global"] = _rmatmul(item["ego_to_global"], inv)
     if "ego_motion" in item:
         out["ego_motion"] = _rmatmul(_matmul(transform, item["ego_motion"]), inv)
-    shape = tuple(item[grid_key].shape)
-    index = source_index(transform, shape, origin, voxel_size)
+    index = source_index(transform, vol_shape[lead:], origin, voxel_size)
     for k, v in item.items():
-        if isinstance(v, (np.ndarray, torch.Tensor)) and tuple(v.shape) == shape:
+        if k not in IMAGE_KEYS and isinstance(v, (np.ndarray, torch.Tensor)) and tuple(v.shape) == vol_shape:
             fill = fill_semantics if k == grid_key else MASK_FILL
-            out[k] = resample_volume(v, index, fill)
+            out[k] = resample_volume(v, index, fill, lead)
     return out
 
 
 class SceneAugment(Dataset):
-    """Wraps a frame dataset with the random flip / rotation of the module docstring.
+    """Wraps a frame or clip dataset with the random flip / rotation of the module docstring.
 
     Args:
-        dataset: items are frame dicts (see sgetaichi.data).
+        dataset: items are frame or clip dicts (see sgetaichi.data); a clip gets one draw.
         flip_prob: probability of the y flip.
         max_rotation_deg: rotation angle uniform in [-max, max] degrees.
         origin: (3,) metres, the grid's minimum corner in the ego frame.

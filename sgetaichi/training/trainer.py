@@ -1,4 +1,4 @@
-"""The two-stage trainer of the LaGS recipe.
+"""The two-stage trainer of the LaGS recipe, with the warm-up clips of SGE.
 
 Stage ``"single"``: per-frame pre-training; each sample is one frame, the model
 starts from an empty state, and the scene is flipped / rotated in 3D
@@ -6,6 +6,14 @@ starts from an empty state, and the scene is flipped / rotated in 3D
 consecutive frames; the state runs through the clip, gradients are cut between
 frames (``model.detach_state``), each frame's loss is back-propagated at once
 (memory of one frame) and the clip makes one optimiser step.
+
+Warm-up (``train.<stage>.warmup_frames: W``, default 0): a sample becomes a clip
+of W + S consecutive frames (S = 1 supervised frame in stage single,
+``clip_len`` in stage multi; so f1p7 is W=7 + S=1 and f3p5 is W=5 + S=3). The W
+warm-up frames only build the state, ``state = model.warmup(frame, state)``
+under ``torch.no_grad()`` (encoder only: no decoder, no loss, no gradient), then
+the S supervised frames run as above. A clip's augmentation is one draw for all
+its frames (``train.<stage>.augment``; off in stage multi by default).
 
 Each stage has its own AdamW and one-cycle cosine schedule (warm-up then decay
 to ``min_lr_ratio``), like LaGS' separate pre-training and tracking runs. The
@@ -78,6 +86,21 @@ def grid_geometry(dataset) -> tuple[tuple[float, float, float], float]:
                      "the 3D augmentation needs it")
 
 
+def run_warmup(model, frames: list, autocast=contextlib.nullcontext, state=None):
+    """The state after ``model.warmup(frame, state)`` over ``frames`` (W frame batches), detached.
+
+    Runs under ``torch.no_grad()``: warm-up frames leave no gradient on any
+    parameter and no graph in the state. With no frames the state is returned as given.
+    """
+    if not frames:
+        return state
+    with torch.no_grad():
+        for frame in frames:
+            with autocast():
+                state = model.warmup(frame, state)
+    return model.detach_state(state)
+
+
 class Trainer:
     """Builds everything from a validated config and runs both stages.
 
@@ -138,6 +161,10 @@ class Trainer:
         self.class_table = class_table_for(first_set, cfg["data"])
         self._first_set = (self.stages[0], first_set)
         self.model = self.comp.build_model(cfg["model"], self.class_table).to(self.device)
+        for stage in self.stages:
+            if self.warmup_frames(stage) and not callable(getattr(self.model, "warmup", None)):
+                raise ValueError(f"train.{stage}.warmup_frames={self.warmup_frames(stage)} needs a model with a "
+                                 f"warmup(frame, state) method; {type(self.model).__name__} has none")
         self.ema = (ModelEMA(self.model, self.tcfg["ema"]["decay"], self.tcfg["ema"]["warmup"])
                     if self.tcfg["ema"]["enabled"] else None)
         self.ddp = dist_mod.wrap_ddp(self.model, self.ctx, self.tcfg["find_unused_parameters"])
@@ -168,11 +195,45 @@ class Trainer:
         return bool(self.position.get("done"))
 
     # ------------------------------------------------------------- building
+    def warmup_frames(self, stage: str) -> int:
+        """W: the warm-up frames before each sample's supervised frames (0: none)."""
+        return int(self.tcfg[stage]["warmup_frames"])
+
+    def supervised_frames(self, stage: str) -> int:
+        """S: the frames of a sample that get a loss (1 in stage single, clip_len in stage multi)."""
+        return int(self.tcfg["multi"]["clip_len"]) if stage == "multi" else 1
+
+    def clip_frames(self, stage: str) -> int | None:
+        """W + S frames per sample, or None for the single frames of stage single without warm-up."""
+        W = self.warmup_frames(stage)
+        return W + self.supervised_frames(stage) if stage == "multi" or W else None
+
+    def _clip_keys(self, stage: str) -> str:
+        W, S = self.warmup_frames(stage), self.supervised_frames(stage)
+        s_key = "train.multi.clip_len" if stage == "multi" else "the 1 supervised frame of stage single"
+        return f"train.{stage}.warmup_frames ({W}) + {s_key} ({S}) = {W + S}"
+
     def _build_dataset(self, stage: str):
         kwargs = config_mod.data_kwargs(self.cfg, "train")
+        clip = self.clip_frames(stage)
         if "clip_len" in config_mod.data_schema(self.comp.build_dataset):
-            kwargs["clip_len"] = self.tcfg["multi"]["clip_len"] if stage == "multi" else None
-        return self.comp.build_dataset(**kwargs)
+            kwargs["clip_len"] = clip
+        elif self.warmup_frames(stage):
+            raise ValueError(f"stage {stage}: {self._clip_keys(stage)} frames per clip, but the dataset builder "
+                             "takes no clip_len")
+        try:
+            ds = self.comp.build_dataset(**kwargs)
+        except ValueError as e:   # e.g. "no scene has N frames" (DatasetError is a ValueError)
+            if clip is None:
+                raise
+            raise type(e)(f"{e} (stage {stage} asks for clips of {self._clip_keys(stage)} frames)") from None
+        if clip is not None and len(ds) == 0:
+            raise ValueError(f"stage {stage}: no scene holds a clip of {self._clip_keys(stage)} frames")
+        have = getattr(ds, "clip_len", None)
+        if clip is not None and have is not None and int(have) != clip:
+            raise ValueError(f"stage {stage}: the dataset's clips have {have} frames; {self._clip_keys(stage)} "
+                             "are needed")
+        return ds
 
     def _stage_data(self, stage: str):
         if self._first_set is not None and self._first_set[0] == stage:
@@ -180,8 +241,8 @@ class Trainer:
             self._first_set = None
         else:
             ds = self._build_dataset(stage)
-        aug = self.tcfg["single"]["augment"]
-        if stage == "single" and (aug["flip_prob"] > 0 or aug["max_rotation_deg"] > 0):
+        aug = self.tcfg[stage]["augment"]
+        if aug["flip_prob"] > 0 or aug["max_rotation_deg"] > 0:
             origin, vs = grid_geometry(ds)
             ds = SceneAugment(ds, aug["flip_prob"], aug["max_rotation_deg"], origin, vs,
                               self.class_table.free_class, seed=self.seed)
@@ -241,14 +302,22 @@ class Trainer:
         p = pairs[int((~ok).nonzero()[0])][0]
         return self._param_names.get(id(p), f"<parameter of shape {tuple(p.shape)}>")
 
+    def _split_clip(self, batch: dict, stage: str) -> tuple[list, list]:
+        """(warm-up frames, supervised frames) of a batch: W and S frame batches (B, ...)."""
+        if self.clip_frames(stage) is None:
+            return [], [batch]
+        T, W = clip_length(batch), self.warmup_frames(stage)
+        if T != W + self.supervised_frames(stage):
+            word = "shorter than" if T < W + self.supervised_frames(stage) else "longer than"
+            raise ValueError(f"stage {stage}: a clip of {T} frames is {word} {self._clip_keys(stage)}")
+        frames = [frame_of(batch, t, T) for t in range(T)]
+        return frames[:W], frames[W:]
+
     def _step(self, batch: dict, stage: str, where: str) -> dict:
-        frames = [batch] if stage == "single" else None
-        T = 1
-        if frames is None:
-            T = clip_length(batch)
-            frames = [frame_of(batch, t, T) for t in range(T)]
+        warm, frames = self._split_clip(batch, stage)
+        T = len(frames)
+        state = run_warmup(self.model, warm, lambda: autocast_context(self.device, self.tcfg["amp"]))
         sums: dict = {}
-        state = None
         bad_loss = None
         for t, frame in enumerate(frames):
             sync = contextlib.nullcontext()
@@ -366,7 +435,7 @@ class Trainer:
                     batch = to_device(batch, self.device)
                     lr = self.optimizer.param_groups[-1]["lr"]   # the rate this step uses
                     losses = self._step(batch, stage, f"stage {stage} iteration {it} (epoch {epoch})")
-                    frames = batch_size(batch) * (clip_length(batch) if stage == "multi" else 1)
+                    frames = batch_size(batch) * (self.clip_frames(stage) or 1)
                     now = time.perf_counter()
                     sps = frames * self.ctx.world_size / max(now - t_last, 1e-9)
                     t_last = now

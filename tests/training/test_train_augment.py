@@ -106,3 +106,82 @@ def test_draws_depend_only_on_seed_epoch_and_index(gen):
                for k in ("semantics", "instances", "cam_to_ego", "ego_to_global", "mask_lidar"))
     with pytest.raises(ValueError, match="flip_prob"):
         SceneAugment(ds, 1.5, 0.0, ORIGIN, VS, FREE)
+
+
+# ------------------------------------------------------------------ whole clips
+def rigid(yaw, t):
+    m = torch.eye(4, dtype=torch.float64)
+    c, s = math.cos(yaw), math.sin(yaw)
+    m[:2, :2] = torch.tensor([[c, -s], [s, c]], dtype=torch.float64)
+    m[:3, 3] = torch.tensor(t, dtype=torch.float64)
+    return m
+
+
+def make_clip(gen, T=3):
+    """T frames of one drive: the ego moves and turns, the labels move, ego_motion_t = g_t^-1 g_{t-1}."""
+    frames = []
+    g_prev = None
+    for t in range(T):
+        item = make_item(gen)
+        item["semantics"] = item["semantics"].roll(t, dims=0)
+        item["instances"] = item["instances"].roll(t, dims=0)
+        item["ego_to_global"] = rigid(0.1 * t, [100.0 + 2.0 * t, -20.0 + 0.5 * t, 0.0])
+        item["ego_motion"] = (torch.eye(4, dtype=torch.float64) if g_prev is None
+                              else torch.linalg.inv(item["ego_to_global"]) @ g_prev)
+        item["lidar_depth"] = torch.rand(2, 4, 6, generator=gen)
+        g_prev = item["ego_to_global"]
+        frames.append(item)
+    clip = {k: (torch.stack([f[k] for f in frames]) if isinstance(frames[0][k], torch.Tensor)
+                else np.stack([f[k] for f in frames]) if isinstance(frames[0][k], np.ndarray)
+                else [f[k] for f in frames]) for k in frames[0]}
+    return clip, frames
+
+
+@pytest.mark.parametrize("flip, deg", [(True, 0.0), (False, 20.0), (True, -7.0)])
+def test_a_clip_gets_the_same_transform_on_every_frame(gen, flip, deg):
+    clip, frames = make_clip(gen)
+    A = scene_transform(flip, math.radians(deg))
+    out = apply_transform(clip, A, ORIGIN, VS, FREE)
+    assert out["semantics"].shape == clip["semantics"].shape
+    assert not torch.equal(out["semantics"], clip["semantics"])
+    for t, frame in enumerate(frames):
+        one = apply_transform(frame, A, ORIGIN, VS, FREE)
+        for k in ("semantics", "instances", "mask_camera", "cam_to_ego", "ego_to_global", "ego_motion"):
+            assert torch.equal(out[k][t], one[k]), (k, t)
+        assert np.array_equal(out["mask_lidar"][t], one["mask_lidar"])
+    assert out["lidar_depth"] is clip["lidar_depth"] and out["images"] is clip["images"]
+
+
+def test_clip_ego_motion_is_conjugated(gen):
+    clip, _ = make_clip(gen)
+    A = scene_transform(True, math.radians(4.0))
+    out = apply_transform(clip, A, ORIGIN, VS, FREE)
+    p = torch.tensor([[3.0, -1.5, 0.7, 1.0], [-12.0, 8.0, 1.1, 1.0]], dtype=torch.float64).T   # (4, 2)
+    for t in range(1, 3):
+        T, T_aug = clip["ego_motion"][t], out["ego_motion"][t]
+        # moved by T then augmented == augmented then moved by T'
+        torch.testing.assert_close(A @ (T @ p), T_aug @ (A @ p), rtol=0, atol=1e-12)
+        # and T' is still the motion between the augmented ego poses
+        g, g_prev = out["ego_to_global"][t], out["ego_to_global"][t - 1]
+        torch.testing.assert_close(T_aug, torch.linalg.inv(g) @ g_prev, rtol=0, atol=1e-12)
+
+
+def test_scene_augment_draws_once_per_clip(gen):
+    clips = [make_clip(gen)[0] for _ in range(4)]
+    aug = SceneAugment(ListSet(clips), 1.0, 10.0, ORIGIN, VS, FREE, seed=1)
+    for i in range(4):
+        flip, angle = aug.draw(i)
+        assert flip
+        got = aug[i]
+        for t in range(3):
+            frame = {k: v[t] for k, v in clips[i].items() if not isinstance(v, list)}
+            one = apply_transform(frame, scene_transform(flip, angle), ORIGIN, VS, FREE)
+            assert torch.equal(got["semantics"][t], one["semantics"])
+            assert torch.equal(got["cam_to_ego"][t], one["cam_to_ego"])
+
+
+def test_clip_and_frame_shapes_must_agree(gen):
+    clip, frames = make_clip(gen)
+    with pytest.raises(ValueError, match=r"cam_to_ego \(2, 4, 4\) does not match semantics \(3, 16, 16, 3\)"):
+        apply_transform({**clip, "cam_to_ego": frames[0]["cam_to_ego"]}, scene_transform(True, 0.0), ORIGIN, VS,
+                        FREE)

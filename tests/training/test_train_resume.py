@@ -108,3 +108,31 @@ def test_resume_from_a_named_checkpoint_file(uninterrupted, tmp_path):
         Trainer(cfg, tmp_path, d.COMPONENTS, resume=path)   # a named file has no fallback
     with pytest.raises(ck.CheckpointError, match="holds weights only"):
         Trainer(cfg, tmp_path, d.COMPONENTS, resume=tmp_path / "model_final.pth")
+
+
+# A clip stage with warm-up and whole-clip augmentation: 6 single steps, then 2 epochs of
+# 3 batches of clips (1 warm-up + 2 supervised frames, 2 clips per scene).
+CLIP_CFG = dict(batch_size=2, single={"epochs": 1},
+                multi={"epochs": 2, "clip_len": 2, "warmup_frames": 1,
+                       "augment": {"flip_prob": 0.5, "max_rotation_deg": 5.0}},
+                checkpoint_interval=2, keep_checkpoints=0)
+
+
+@pytest.mark.parametrize("killed_after, resumed_from", [(9, 8), (11, 10)])
+def test_resume_in_the_middle_of_a_warmup_clip_stage(tmp_path, killed_after, resumed_from):
+    cfg = d.base_config(**CLIP_CFG)
+    ref = Trainer(cfg, tmp_path / "full", d.COMPONENTS)
+    calls = {"n": 0}
+    real = ref.model.warmup
+    ref.model.warmup = lambda f, s: (calls.__setitem__("n", calls["n"] + 1), real(f, s))[1]
+    full = [h["loss"] for h in ref.run()]
+    assert len(full) == 6 + 6 and calls["n"] == 6 and len(set(full)) == len(full)
+    work = tmp_path / "killed"
+    Trainer(cfg, work, d.COMPONENTS).run(stop_after=killed_after)
+    assert ck.latest_checkpoint(work).name == ck.checkpoint_name(resumed_from)
+    torch.manual_seed(999)
+    resumed = Trainer(cfg, work, d.COMPONENTS, resume=True)
+    assert resumed.position["stage_index"] == 1 and resumed.position["iteration"] == resumed_from - 6
+    assert [h["loss"] for h in resumed.run()] == full[resumed_from:]
+    for (name, a), b in zip(ref.model.state_dict().items(), resumed.model.state_dict().values()):
+        assert torch.equal(a, b), name

@@ -39,15 +39,23 @@ class DoubleModel(nn.Module):
         # A private generator outside the state dict (like a loss's point sampler): resume must restore it.
         self._loss_gen = torch.Generator().manual_seed(0)
 
-    def forward(self, batch, state=None):
+    def _memory(self, batch, state):
+        """The "encoder": image features folded into the carried memory (B, hidden)."""
         imgs = batch["images"].float()
         B = imgs.shape[0]
         feats = self.backbone(imgs.flatten(0, 1)).relu().mean((2, 3)).view(B, N_CAM, -1).mean(1)
         mem = torch.zeros_like(feats) if state is None else state["mem"]
         mem = torch.where(batch["is_first"].view(B, 1).bool(), torch.zeros_like(mem), mem)
-        mem = self.decay * mem + F.dropout(feats, self.dropout, self.training)
-        logits = self.head(mem).view(B, self.num_classes, *GRID) + self.bias
+        return self.decay * mem + F.dropout(feats, self.dropout, self.training)
+
+    def forward(self, batch, state=None):
+        mem = self._memory(batch, state)
+        logits = self.head(mem).view(mem.shape[0], self.num_classes, *GRID) + self.bias
         return {"logits": logits}, {"mem": mem}
+
+    def warmup(self, batch, state=None):
+        """Encoder only (no head, no loss): the state update of a warm-up frame."""
+        return {"mem": self._memory(batch, state)}
 
     def losses(self, outputs, batch, state):
         target = batch["semantics"].long().clone()
