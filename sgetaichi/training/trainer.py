@@ -1,4 +1,4 @@
-"""The two-stage trainer of the LaGS recipe.
+"""The two-stage trainer of the LaGS recipe, with the warm-up clips of SGE.
 
 Stage ``"single"``: per-frame pre-training; each sample is one frame, the model
 starts from an empty state, and the scene is flipped / rotated in 3D
@@ -7,9 +7,26 @@ consecutive frames; the state runs through the clip, gradients are cut between
 frames (``model.detach_state``), each frame's loss is back-propagated at once
 (memory of one frame) and the clip makes one optimiser step.
 
+Warm-up (``train.<stage>.warmup_frames: W``, default 0): a sample becomes a clip
+of W + S consecutive frames (S = 1 supervised frame in stage single,
+``clip_len`` in stage multi; so f1p7 is W=7 + S=1 and f3p5 is W=5 + S=3). The W
+warm-up frames only build the state, ``state = model.warmup(frame, state)``
+under ``torch.no_grad()`` (encoder only: no decoder, no loss, no gradient), then
+the S supervised frames run as above. A clip's augmentation is one draw for all
+its frames (``train.<stage>.augment``; off in stage multi by default).
+
 Each stage has its own AdamW and one-cycle cosine schedule (warm-up then decay
 to ``min_lr_ratio``), like LaGS' separate pre-training and tracking runs. The
 model keeps its weights from one stage to the next.
+
+Finite values: after the backward pass of a step every gradient is checked, and
+after the optimiser step every parameter. A non-finite loss or gradient either
+stops the run with an error naming the step and the first bad parameter
+(``train.nonfinite.action: stop``, the default: a diverging run should be seen,
+not papered over) or skips the step (``skip``: no optimiser or EMA update, the
+schedule moves on; more than ``max_consecutive_skips`` in a row stop the run). A
+non-finite parameter after the step always stops (it cannot be undone), and no
+checkpoint holding a non-finite tensor is ever written (:mod:`.checkpoint`).
 
 Exact resume: a checkpoint holds the model, EMA, optimiser, scheduler, every
 rank's RNG states and the data position (stage, iteration, epoch, the epoch's
@@ -20,12 +37,9 @@ on the global RNG streams between checkpoints except the model itself.
 from __future__ import annotations
 
 import contextlib
-import math
-import random
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
@@ -36,39 +50,13 @@ from .augment import SceneAugment
 from .batch import batch_size, clip_length, frame_of, to_device
 from .components import Components, class_table_for
 from .ema import ModelEMA
+from .evaluate import evaluate_config
+from .launch import autocast_context, seed_everything, set_threads
 from .logging import TrainLogger
 from .sampler import ResumableSampler
 from .schedule import build_optimizer, build_scheduler
 
 STAGES = ("single", "multi")
-
-
-def seed_everything(seed: int) -> None:
-    """Seed python, numpy and torch (all devices) global streams."""
-    random.seed(seed)
-    np.random.seed(seed % 2**32)
-    torch.manual_seed(seed)
-
-
-def set_threads(num_threads) -> None:
-    """``torch.set_num_threads`` when a count is given.
-
-    On a small shared CPU, one thread per process is often several times faster in
-    wall time than oversubscribed OpenMP threads that spin while waiting.
-    """
-    if num_threads:
-        if int(num_threads) < 1:
-            raise ValueError(f"train.num_threads must be >= 1 or null, got {num_threads}")
-        torch.set_num_threads(int(num_threads))
-
-
-def autocast_context(device: torch.device, amp: str):
-    """bf16 autocast on CUDA for ``amp="auto"`` / ``"bf16"``; ``"bf16"`` also on CPU; else nothing."""
-    if amp not in ("auto", "bf16", "none"):
-        raise ValueError(f"train.amp must be 'auto', 'bf16' or 'none', got {amp!r}")
-    if amp == "none" or (amp == "auto" and device.type != "cuda"):
-        return contextlib.nullcontext()
-    return torch.autocast(device.type, dtype=torch.bfloat16)
 
 
 def grid_geometry(dataset) -> tuple[tuple[float, float, float], float]:
@@ -98,6 +86,21 @@ def grid_geometry(dataset) -> tuple[tuple[float, float, float], float]:
                      "the 3D augmentation needs it")
 
 
+def run_warmup(model, frames: list, autocast=contextlib.nullcontext, state=None):
+    """The state after ``model.warmup(frame, state)`` over ``frames`` (W frame batches), detached.
+
+    Runs under ``torch.no_grad()``: warm-up frames leave no gradient on any
+    parameter and no graph in the state. With no frames the state is returned as given.
+    """
+    if not frames:
+        return state
+    with torch.no_grad():
+        for frame in frames:
+            with autocast():
+                state = model.warmup(frame, state)
+    return model.detach_state(state)
+
+
 class Trainer:
     """Builds everything from a validated config and runs both stages.
 
@@ -124,13 +127,30 @@ class Trainer:
             raise ValueError("train.single.enabled and train.multi.enabled are both false: nothing to train")
 
         ckpt = None
+        self.resume_notes: list[str] = []
+        self.resumed_from = None
         if resume:
-            path = ckpt_mod.latest_checkpoint(self.work_dir) if resume is True else Path(resume)
-            if path is None:
+            if self.ctx.is_main:
+                self.resume_notes += [f"removed {p.name}, the temporary file of an interrupted write"
+                                      for p in ckpt_mod.remove_stale_temp_files(self.work_dir)]
+            if resume is True:
+                path, ckpt, notes = ckpt_mod.find_resumable(self.work_dir)
+                self.resume_notes += notes
+            else:
+                path = Path(resume)
+                if path.is_dir():
+                    raise ckpt_mod.CheckpointError(
+                        f"--resume {path} is a directory: give a checkpoint file, or --resume alone for the "
+                        "latest intact checkpoint of the work dir")
+                ckpt = ckpt_mod.load_checkpoint(path)
+            if "position" not in ckpt or "optimizer" not in ckpt:
                 raise ckpt_mod.CheckpointError(
-                    f"--resume: no checkpoint in {ckpt_mod.checkpoint_dir(self.work_dir)}")
-            ckpt = ckpt_mod.load_checkpoint(path)
+                    f"checkpoint {path} holds weights only (no training position / optimizer): it cannot be "
+                    "resumed; resume from a checkpoints/iter_*.pth file")
             self.resumed_from = path
+            if self.ctx.is_main:
+                for note in self.resume_notes:
+                    print(f"[sgetaichi] resume: {note}")
             if ckpt.get("config") not in (None, cfg) and self.ctx.is_main:
                 print(f"[sgetaichi] warning: the config differs from the one saved in {path}; using the new one")
         self._ckpt = ckpt
@@ -141,6 +161,10 @@ class Trainer:
         self.class_table = class_table_for(first_set, cfg["data"])
         self._first_set = (self.stages[0], first_set)
         self.model = self.comp.build_model(cfg["model"], self.class_table).to(self.device)
+        for stage in self.stages:
+            if self.warmup_frames(stage) and not callable(getattr(self.model, "warmup", None)):
+                raise ValueError(f"train.{stage}.warmup_frames={self.warmup_frames(stage)} needs a model with a "
+                                 f"warmup(frame, state) method; {type(self.model).__name__} has none")
         self.ema = (ModelEMA(self.model, self.tcfg["ema"]["decay"], self.tcfg["ema"]["warmup"])
                     if self.tcfg["ema"]["enabled"] else None)
         self.ddp = dist_mod.wrap_ddp(self.model, self.ctx, self.tcfg["find_unused_parameters"])
@@ -162,14 +186,54 @@ class Trainer:
         self.logger = None
         self.optimizer = None
         self.scheduler = None
+        self._param_names = {id(p): n for n, p in self.model.named_parameters()}
+        self._consecutive_skips = 0
+
+    @property
+    def complete(self) -> bool:
+        """True when every stage has been trained (a resumed finished run has nothing left to do)."""
+        return bool(self.position.get("done"))
 
     # ------------------------------------------------------------- building
+    def warmup_frames(self, stage: str) -> int:
+        """W: the warm-up frames before each sample's supervised frames (0: none)."""
+        return int(self.tcfg[stage]["warmup_frames"])
+
+    def supervised_frames(self, stage: str) -> int:
+        """S: the frames of a sample that get a loss (1 in stage single, clip_len in stage multi)."""
+        return int(self.tcfg["multi"]["clip_len"]) if stage == "multi" else 1
+
+    def clip_frames(self, stage: str) -> int | None:
+        """W + S frames per sample, or None for the single frames of stage single without warm-up."""
+        W = self.warmup_frames(stage)
+        return W + self.supervised_frames(stage) if stage == "multi" or W else None
+
+    def _clip_keys(self, stage: str) -> str:
+        W, S = self.warmup_frames(stage), self.supervised_frames(stage)
+        s_key = "train.multi.clip_len" if stage == "multi" else "the 1 supervised frame of stage single"
+        return f"train.{stage}.warmup_frames ({W}) + {s_key} ({S}) = {W + S}"
+
     def _build_dataset(self, stage: str):
         kwargs = config_mod.data_kwargs(self.cfg, "train")
+        clip = self.clip_frames(stage)
         if "clip_len" in config_mod.data_schema(self.comp.build_dataset):
-            m = self.tcfg["multi"]
-            kwargs["clip_len"] = int(m["warmup_frames"]) + int(m["clip_len"]) if stage == "multi" else None
-        return self.comp.build_dataset(**kwargs)
+            kwargs["clip_len"] = clip
+        elif self.warmup_frames(stage):
+            raise ValueError(f"stage {stage}: {self._clip_keys(stage)} frames per clip, but the dataset builder "
+                             "takes no clip_len")
+        try:
+            ds = self.comp.build_dataset(**kwargs)
+        except ValueError as e:   # e.g. "no scene has N frames" (DatasetError is a ValueError)
+            if clip is None:
+                raise
+            raise type(e)(f"{e} (stage {stage} asks for clips of {self._clip_keys(stage)} frames)") from None
+        if clip is not None and len(ds) == 0:
+            raise ValueError(f"stage {stage}: no scene holds a clip of {self._clip_keys(stage)} frames")
+        have = getattr(ds, "clip_len", None)
+        if clip is not None and have is not None and int(have) != clip:
+            raise ValueError(f"stage {stage}: the dataset's clips have {have} frames; {self._clip_keys(stage)} "
+                             "are needed")
+        return ds
 
     def _stage_data(self, stage: str):
         if self._first_set is not None and self._first_set[0] == stage:
@@ -177,8 +241,8 @@ class Trainer:
             self._first_set = None
         else:
             ds = self._build_dataset(stage)
-        aug = self.tcfg["single"]["augment"]
-        if stage == "single" and (aug["flip_prob"] > 0 or aug["max_rotation_deg"] > 0):
+        aug = self.tcfg[stage]["augment"]
+        if aug["flip_prob"] > 0 or aug["max_rotation_deg"] > 0:
             origin, vs = grid_geometry(ds)
             ds = SceneAugment(ds, aug["flip_prob"], aug["max_rotation_deg"], origin, vs,
                               self.class_table.free_class, seed=self.seed)
@@ -213,7 +277,7 @@ class Trainer:
                      "ema": self.ema.state_dict() if self.ema is not None else None,
                      "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
                      "rng": rng, "position": position, "config": self.cfg}
-            ckpt_mod.atomic_save(state, ckpt_mod.checkpoint_dir(self.work_dir) / ckpt_mod.checkpoint_name(global_step))
+            ckpt_mod.save_checkpoint(state, ckpt_mod.checkpoint_dir(self.work_dir) / ckpt_mod.checkpoint_name(global_step))
             ckpt_mod.prune_checkpoints(self.work_dir, int(self.tcfg["keep_checkpoints"]))
         dist_mod.barrier(self.ctx)
 
@@ -224,25 +288,37 @@ class Trainer:
         state = {"format": ckpt_mod.FORMAT, "version": ckpt_mod.VERSION, "model": self.model.state_dict(),
                  "ema": self.ema.state_dict() if self.ema is not None else None, "config": self.cfg,
                  "position": dict(self.position)}
-        return ckpt_mod.atomic_save(state, self.work_dir / "model_final.pth")
+        return ckpt_mod.save_checkpoint(state, self.work_dir / "model_final.pth")
 
     # ------------------------------------------------------------------ step
+    def _first_bad(self, tensors) -> str | None:
+        """Name of the first parameter whose tensor in ``tensors`` ((param, tensor) pairs) is non-finite."""
+        pairs = [(p, t) for p, t in tensors if t is not None]
+        if not pairs:
+            return None
+        ok = torch.stack([torch.isfinite(t.detach()).all() for _, t in pairs])
+        if bool(ok.all()):
+            return None
+        p = pairs[int((~ok).nonzero()[0])][0]
+        return self._param_names.get(id(p), f"<parameter of shape {tuple(p.shape)}>")
+
+    def _split_clip(self, batch: dict, stage: str) -> tuple[list, list]:
+        """(warm-up frames, supervised frames) of a batch: W and S frame batches (B, ...)."""
+        if self.clip_frames(stage) is None:
+            return [], [batch]
+        T, W = clip_length(batch), self.warmup_frames(stage)
+        if T != W + self.supervised_frames(stage):
+            word = "shorter than" if T < W + self.supervised_frames(stage) else "longer than"
+            raise ValueError(f"stage {stage}: a clip of {T} frames is {word} {self._clip_keys(stage)}")
+        frames = [frame_of(batch, t, T) for t in range(T)]
+        return frames[:W], frames[W:]
+
     def _step(self, batch: dict, stage: str, where: str) -> dict:
-        frames = [batch] if stage == "single" else None
-        T = 1
-        state = None
-        if frames is None:
-            clip = clip_length(batch)
-            frames = [frame_of(batch, t, clip) for t in range(clip)]
-            warm = int(self.tcfg["multi"]["warmup_frames"])
-            if clip < warm + 1:
-                raise ValueError(f"{where}: a clip of {clip} frames is shorter than train.multi.warmup_frames "
-                                 f"({warm}) + 1 supervised frame")
-            for frame in frames[:warm]:  # the encoder only, no gradient, no loss
-                state = self.model.warmup(frame, state)
-            frames = frames[warm:]
-            T = len(frames)
+        warm, frames = self._split_clip(batch, stage)
+        T = len(frames)
+        state = run_warmup(self.model, warm, lambda: autocast_context(self.device, self.tcfg["amp"]))
         sums: dict = {}
+        bad_loss = None
         for t, frame in enumerate(frames):
             sync = contextlib.nullcontext()
             if self.ctx.enabled and t < T - 1:
@@ -252,22 +328,51 @@ class Trainer:
                     outputs, state = self.ddp(frame, state)
                     losses, state = self.model.losses(outputs, frame, state)
                 loss = losses["loss"]
-                if not torch.isfinite(loss.detach()).all():
-                    raise FloatingPointError(
-                        f"non-finite loss at {where}, frame {t}: "
-                        + ", ".join(f"{k}={float(v):.4g}" for k, v in losses.items()))
+                if bad_loss is None and not bool(torch.isfinite(loss.detach()).all()):
+                    bad_loss = f"frame {t}: " + ", ".join(f"{k}={float(v.detach()):.4g}" for k, v in losses.items())
+                # Back-propagated even when non-finite, so that every DDP rank joins the same reductions.
                 (loss / T).backward()
             state = self.model.detach_state(state)
             for k, v in losses.items():
                 sums[k] = sums.get(k, 0.0) + float(v.detach()) / T
         params = [p for g in self.optimizer.param_groups for p in g["params"]]
+        bad_grad = self._first_bad((p, p.grad) for p in params)
+        loss_flag, grad_flag = dist_mod.any_rank([bad_loss is not None, bad_grad is not None], self.ctx)
+        nf = self.tcfg["nonfinite"]
+        if loss_flag or grad_flag:
+            what = f"non-finite {'loss' if loss_flag else 'gradient'} at {where}"
+            detail = "; ".join(x for x in (
+                f"loss {bad_loss}" if bad_loss else None,
+                f"first parameter with a non-finite gradient: {bad_grad}" if bad_grad else None) if x)
+            self._consecutive_skips += 1
+            if nf["action"] != "skip":
+                raise ckpt_mod.NonFiniteError(f"{what} ({detail or 'on another rank'}); stopping "
+                                              "(train.nonfinite.action=skip skips such steps)")
+            if self._consecutive_skips > int(nf["max_consecutive_skips"]):
+                raise ckpt_mod.NonFiniteError(
+                    f"{what} ({detail or 'on another rank'}): {self._consecutive_skips} non-finite steps in a row, "
+                    f"more than train.nonfinite.max_consecutive_skips={nf['max_consecutive_skips']}; stopping")
+            if self.logger is not None:
+                self.logger.message(f"[sgetaichi] skipping the step: {what} ({detail or 'on another rank'})")
+            self.optimizer.zero_grad(set_to_none=True)
+            self.scheduler.step()   # the schedule follows the iteration count, skipped or not
+            sums["skipped"] = 1.0
+            return sums
+        self._consecutive_skips = 0
         if self.tcfg["grad_clip"]:
             sums["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(params, float(self.tcfg["grad_clip"])))
         self.optimizer.step()
         self.optimizer.zero_grad(set_to_none=True)
+        bad_param = self._first_bad((p, p) for p in params)
+        if bad_param is not None:
+            raise ckpt_mod.NonFiniteError(
+                f"parameter {bad_param} is non-finite after the optimiser step of {where} (finite gradients: the "
+                "update itself diverged, e.g. too high a train.optimizer.lr); nothing of this step was saved")
         self.scheduler.step()
         if self.ema is not None:
             self.ema.update(self.model)
+        if nf["action"] == "skip":
+            sums["skipped"] = 0.0
         return sums
 
     # ------------------------------------------------------------------- run
@@ -279,6 +384,9 @@ class Trainer:
         """
         history: list[dict] = []
         if self.position.get("done"):
+            # Killed between the last checkpoint and the weights-only file: write it now.
+            if self.ctx.is_main and not (self.work_dir / "model_final.pth").is_file():
+                self.save_final()
             return history
         resume_step = self.position["global_step"] if self._ckpt is not None else None
         if self.ctx.is_main:
@@ -327,7 +435,7 @@ class Trainer:
                     batch = to_device(batch, self.device)
                     lr = self.optimizer.param_groups[-1]["lr"]   # the rate this step uses
                     losses = self._step(batch, stage, f"stage {stage} iteration {it} (epoch {epoch})")
-                    frames = batch_size(batch) * (clip_length(batch) if stage == "multi" else 1)
+                    frames = batch_size(batch) * (self.clip_frames(stage) or 1)
                     now = time.perf_counter()
                     sps = frames * self.ctx.world_size / max(now - t_last, 1e-9)
                     t_last = now
@@ -352,8 +460,6 @@ class Trainer:
         self.logger.close_bar()
         self.save_final()
         if self.tcfg["eval_at_end"]:
-            from .evaluate import evaluate_config
-
             results = evaluate_config(self.cfg, self.eval_model(), self.comp, self.ctx, self.class_table)
             if self.ctx.is_main:
                 import json
