@@ -10,3 +10,8 @@ model:
     type: streaming
     fine: {num_queries: 8192}
     streaming: {num_new: 2048}
+train:
+  # the paper's warm-up clips: f1p7 (7 warm-up frames, 1 supervised) in the single-frame
+  # stage, f3p5 (5 warm-up, 3 supervised) in the clip stage
+  single: {warmup_frames: 7}
+  multi: {warmup_frames: 5, clip_len: 3}

@@ -6,3 +6,6 @@ model:
     type: streaming
     fine: {num_queries: 8192}
     streaming: {num_new: 2048}
+train:
+  single: {warmup_frames: 7}               # f1p7
+  multi: {warmup_frames: 5, clip_len: 3}   # f3p5

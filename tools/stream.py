@@ -62,9 +62,15 @@ def main(argv=None) -> int:
     from sgetaichi.training.components import class_table_for
 
     comp = Components.default()
+    out = Path(args.out)
+    try:
+        log = streaming.JsonlLog(out / "stream.jsonl", resume=args.resume)
+    except FileExistsError as e:
+        raise cli.CommandError(str(e)) from None
     overrides = list(args.overrides) + ([f"data.root={args.root}"] if args.root else [])
     cfg = config_mod.load_config(args.config, overrides, comp.model_defaults, comp.build_dataset)
     cfg["data"].setdefault("val", {})["split"] = args.split
+    launch.set_threads(cfg["train"]["num_threads"])
     kwargs = config_mod.data_kwargs(cfg, "val")
     if "clip_len" in config_mod.data_schema(comp.build_dataset):
         kwargs["clip_len"] = None
@@ -79,11 +85,6 @@ def main(argv=None) -> int:
             raise cli.CommandError(f"checkpoint {args.checkpoint} does not fit the model of {args.config} "
                                    f"(model.encoder.type {cfg['model']['encoder']['type']!r}): missing "
                                    f"{list(missing)[:4]}, unexpected {list(unexpected)[:4]}")
-    out = Path(args.out)
-    try:
-        log = streaming.JsonlLog(out / "stream.jsonl", resume=args.resume)
-    except FileExistsError as e:
-        raise cli.CommandError(str(e)) from None
     start = log.count
     cli.on_failure(lambda: f"stream.py: {log.count} frames in {log.path} (continue with --resume)")
     save = None
