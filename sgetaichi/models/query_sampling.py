@@ -4,6 +4,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from engine import VoxelGrid
+
 
 def feature_priority(volume: torch.Tensor) -> torch.Tensor:
     """(B, C, X, Y, Z) -> (B, X, Y, Z): L2 norm of each voxel's feature over the per-sample maximum."""
@@ -22,10 +24,8 @@ def thin_priority(priority: torch.Tensor) -> torch.Tensor:
 
 
 def _sample_new():
-    try:
-        from engine.state import sample_new  # the engine's exact multinomial without replacement
-    except ImportError:
-        from engine.state.sampling import sample_new
+    from engine.state import sample_new  # the engine's exact multinomial without replacement
+
     return sample_new
 
 
@@ -42,8 +42,8 @@ def sample_voxels(priority: torch.Tensor, n: int, generator: torch.Generator, ba
     """
     n = min(int(n), priority.numel())
     flat = _sample_new()(priority.detach().contiguous(), n, generator, backend=backend)
-    _, y, z = priority.shape
-    return torch.stack([flat // (y * z), (flat // z) % y, flat % z], dim=-1).long()
+    # the volume's own index space (any pyramid level): a unit grid of its shape
+    return VoxelGrid((0.0, 0.0, 0.0), 1.0, tuple(priority.shape)).unflat_index(flat)
 
 
 def gather_voxels(volume: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
