@@ -87,6 +87,19 @@ def pruning_region(grid, margin) -> list[float]:
     return [lo[0] - mxy, lo[1] - mxy, lo[2] - mz, hi[0] + mxy, hi[1] + mxy, hi[2] + mz]
 
 
+def _region(region, margin, grid) -> list[float]:
+    """The configured pruning region as six floats (errors name the config key)."""
+    if region is None:
+        if len(margin) != 2 or not all(float(m) >= 0 for m in margin):
+            raise ValueError(f"model.encoder.streaming.region_margin must be [xy, z] metres >= 0, got {margin!r}")
+        return pruning_region(grid, margin)
+    box = [float(v) for v in region]
+    if len(box) != 6 or not all(box[i] < box[i + 3] for i in range(3)):
+        raise ValueError(f"model.encoder.streaming.region must be [x0, y0, z0, x1, y1, z1] with x0 < x1, "
+                         f"y0 < y1, z0 < z1 (metres), got {region!r}")
+    return box
+
+
 class StreamingGaussianEncoder(PerFrameGaussianEncoder):
     """SGE: the per-frame encoder's modules plus a persistent fine stream (see the module docstring).
 
@@ -112,7 +125,7 @@ class StreamingGaussianEncoder(PerFrameGaussianEncoder):
         except ValueError as e:
             raise ValueError(f"model.encoder.streaming: {e}") from None
         self.grid, self.emc_mode, self.backend = grid, s["emc"], s["state_backend"]
-        self.region = list(s["region"]) if s["region"] is not None else pruning_region(grid, s["region_margin"])
+        self.region = _region(s["region"], s["region_margin"], grid)
         self.dynamic = tuple(int(c) for c in dynamic_classes)
         self.emc = FeatureAwareEMC(cfg["dim"]) if self.emc_mode == "feature_aware" else None
         self.acc_head = nn.Linear(cfg["dim"], 1) if s["policy"] == "multinomial_acc" else None

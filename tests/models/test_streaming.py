@@ -165,6 +165,10 @@ def test_bad_input_is_named():
         build(streaming={"num_new": K + 1})
     with pytest.raises(ValueError, match="emc"):
         build(streaming={"emc": "film"})
+    with pytest.raises(ValueError, match="streaming.region"):
+        build(streaming={"region": [0, 0, 0, -1, 1, 1]})
+    with pytest.raises(ValueError, match="policy"):
+        build(streaming={"policy": "best"})
     model = build().train()
     batch = frame(0)
     del batch["lidar_depth"]
