@@ -58,7 +58,7 @@ def main(argv=None) -> int:
     from sgetaichi import streaming
     from sgetaichi.metrics import prediction_path, save_prediction
     from sgetaichi.training import Components
-    from sgetaichi.training.checkpoint import load_checkpoint
+    from sgetaichi.training.checkpoint import check_encoder_type, load_checkpoint
     from sgetaichi.training.components import class_table_for
 
     comp = Components.default()
@@ -80,6 +80,7 @@ def main(argv=None) -> int:
     model = comp.build_model(cfg["model"], table).to(ctx.device)
     if args.checkpoint != "none":
         ckpt = load_checkpoint(args.checkpoint)
+        check_encoder_type(ckpt, cfg["model"], args.checkpoint)
         missing, unexpected = model.load_state_dict(ckpt["model"], strict=False)
         if missing or unexpected:
             raise cli.CommandError(f"checkpoint {args.checkpoint} does not fit the model of {args.config} "

@@ -53,7 +53,7 @@ def main(argv=None, components=None) -> int:
     from sgetaichi.metrics import format_table
     from sgetaichi.training import Components
     from sgetaichi.training import distributed as dist_mod
-    from sgetaichi.training.checkpoint import CheckpointError, load_checkpoint
+    from sgetaichi.training.checkpoint import CheckpointError, check_encoder_type, load_checkpoint
     from sgetaichi.training.components import class_table_for
     from sgetaichi.training.evaluate import build_metrics, evaluate
     from sgetaichi.training.launch import autocast_context, set_threads
@@ -63,6 +63,7 @@ def main(argv=None, components=None) -> int:
         cfg = config_mod.load_config(args.config, args.overrides, components.model_defaults,
                                      components.build_dataset)
         ckpt = load_checkpoint(args.checkpoint)
+        check_encoder_type(ckpt, cfg["model"], args.checkpoint)
     except (config_mod.ConfigError, CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -198,6 +198,20 @@ def load_checkpoint(path, map_location="cpu") -> dict:
 _VERIFIED: dict = {}
 
 
+def check_encoder_type(ckpt: dict, model_cfg: dict, path) -> None:
+    """A checkpoint's Gaussian encoder must be the config's: an SGE checkpoint does not load into a
+    per-frame config, nor the reverse (a CheckpointError naming ``model.encoder.type``).
+
+    Checkpoints without a saved config are not checked here (loading their weights still is).
+    """
+    saved = ((ckpt.get("config") or {}).get("model") or {}).get("encoder", {}).get("type")
+    wanted = ((model_cfg or {}).get("encoder") or {}).get("type", "per_frame")
+    if saved is not None and saved != wanted:
+        raise CheckpointError(f"checkpoint {path} holds a model with model.encoder.type={saved!r}, but the config "
+                              f"asks for {wanted!r}: use a config of that encoder, or set "
+                              f"model.encoder.type={saved}")
+
+
 def is_intact(path) -> bool:
     """True if :func:`load_checkpoint` accepts ``path`` (hash-less files count as intact)."""
     path = Path(path)

@@ -171,6 +171,7 @@ class Trainer:
 
         self.position = {"stage_index": 0, "iteration": 0, "global_step": 0, "done": False}
         if ckpt is not None:
+            ckpt_mod.check_encoder_type(ckpt, cfg["model"], self.resumed_from)
             try:
                 self.model.load_state_dict(ckpt["model"])
                 if self.ema is not None and ckpt.get("ema") is not None:

@@ -185,3 +185,16 @@ def test_stale_temp_files_are_removed(tmp_path):
     removed = ck.remove_stale_temp_files(tmp_path)
     assert sorted(p.name for p in removed) == [".iter_0000009.pth.tmp-123", ".model_final.pth.tmp-77"]
     assert [p.name for p in d.iterdir()] == ["notes.txt"]
+
+
+def test_an_encoder_type_mismatch_is_named(tmp_path):
+    from sgetaichi.training.checkpoint import CheckpointError, check_encoder_type
+
+    sge = {"config": {"model": {"encoder": {"type": "streaming"}}}}
+    with pytest.raises(CheckpointError, match=r"sge\.pth.*model\.encoder\.type='streaming'.*'per_frame'"):
+        check_encoder_type(sge, {"encoder": {"type": "per_frame"}}, tmp_path / "sge.pth")
+    per_frame = {"config": {"model": {"encoder": {"type": "per_frame"}}}}
+    with pytest.raises(CheckpointError, match="model.encoder.type='per_frame'"):
+        check_encoder_type(per_frame, {"encoder": {"type": "streaming"}}, "pf.pth")
+    check_encoder_type(sge, {"encoder": {"type": "streaming"}}, "ok.pth")   # same type: no error
+    check_encoder_type({"model": {}}, {"encoder": {"type": "streaming"}}, "old.pth")   # no saved config
