@@ -2,7 +2,8 @@
 
 The public API is small:
 
-- :func:`init` once per process (``"cpu"``, ``"cuda"`` or ``"auto"``).
+- :func:`init` once per process (``"cpu"``, ``"cuda"`` or ``"auto"``);
+  :func:`ensure_init` for code that needs the runtime whoever set it up.
 - :class:`VoxelGrid`: a dense voxel grid spec (origin, voxel size, shape).
 - :class:`GaussianField`: K Gaussians; ``field.splat(grid)`` splats features
   into a voxel volume, ``field.render_depth(cameras)`` renders depth and alpha.
@@ -15,7 +16,7 @@ The public API is small:
 Every Taichi op has a plain torch reference (``backend="torch"``) computing the
 same function; the engine knows nothing of networks, datasets or classes.
 """
-from ._runtime import BackendUnavailableError, current_arch, init
+from ._runtime import BackendUnavailableError, current_arch, ensure_init, init
 from .cameras import Cameras
 from .field import GaussianField
 from .grid import VoxelGrid
@@ -24,5 +25,5 @@ from .splat import splat
 from . import export, losses, state  # export imports open3d only when it writes a file
 from .state import GaussianState
 
-__all__ = ["init", "current_arch", "BackendUnavailableError", "VoxelGrid", "GaussianField", "Cameras",
+__all__ = ["init", "ensure_init", "current_arch", "BackendUnavailableError", "VoxelGrid", "GaussianField", "Cameras",
            "splat", "render_depth", "export", "losses", "state", "GaussianState"]

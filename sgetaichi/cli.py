@@ -18,9 +18,9 @@ Every tool under ``tools/`` ends with::
 an *expected* error into ``<tool>: error: <message>`` on one line of stderr and
 exit status 2. Expected errors are the project's own (:data:`EXPECTED_ERRORS`:
 DatasetError, ConfigError, CheckpointError, BackendUnavailableError,
-:class:`CommandError`), a ``ValueError`` that a ``raise`` statement of
-``engine`` or ``sgetaichi`` raised (their argument checks), and an ``OSError``
-that names a file. Anything else is a bug and keeps its traceback (exit 1), as
+:class:`CommandError`), a ValueError, TypeError, LookupError or OSError that a
+``raise`` statement of ``engine`` or ``sgetaichi`` raised (their input checks),
+and an ``OSError`` that names a file (open() of a missing path). Anything else is a bug and keeps its traceback (exit 1), as
 do all errors under ``--debug`` (or ``SGETAICHI_DEBUG=1``). Ctrl-C prints one
 line and exits 130.
 
@@ -53,6 +53,8 @@ EXPECTED_ERRORS = (
     ("sgetaichi.cli", "CommandError"),
 )
 
+# Raised by a check of ours (a ``raise`` line in engine/ or sgetaichi/), these are bad input.
+_CHECK_TYPES = (ValueError, TypeError, LookupError, OSError)
 _PACKAGE_DIRS = tuple(str(Path(__file__).resolve().parents[1] / name) + os.sep for name in ("engine", "sgetaichi"))
 _failure_notes: list = []
 
@@ -94,13 +96,15 @@ def is_expected(exc: BaseException) -> bool:
             return True
     if isinstance(exc, OSError) and exc.filename is not None:
         return True
-    return isinstance(exc, ValueError) and _raised_by_project(exc)
+    return isinstance(exc, _CHECK_TYPES) and _raised_by_project(exc)
 
 
 def one_line(exc: BaseException) -> str:
     """The error's message on one line (an OSError as "<file>: <reason>")."""
     if isinstance(exc, OSError) and exc.filename is not None and exc.strerror:
         msg = f"{exc.filename}: {exc.strerror}"
+    elif isinstance(exc, KeyError) and len(exc.args) == 1:
+        msg = str(exc.args[0])             # str(KeyError) would quote the message
     else:
         msg = str(exc) or type(exc).__name__
     return " ".join(msg.split())

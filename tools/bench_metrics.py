@@ -22,7 +22,6 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sgetaichi.classes import OCC3D_NUSCENES as T  # noqa: E402
 from sgetaichi.metrics import PanopticTrackingMetrics  # noqa: E402

@@ -25,11 +25,9 @@ import json
 import math
 import os
 import resource
-import sys
 import time
 
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import torch  # noqa: E402
 

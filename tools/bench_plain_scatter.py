@@ -26,7 +26,6 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # see bench_splat.py
 import taichi as ti  # noqa: E402
 import torch  # noqa: E402
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import bench_splat  # noqa: E402
 import engine  # noqa: E402
 from engine.demo import random_field  # noqa: E402

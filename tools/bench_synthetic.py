@@ -13,13 +13,10 @@ from __future__ import annotations
 import argparse
 import io
 import json
-import os
-import sys
 import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 
 def _frame_bytes(f) -> tuple[int, int]:

@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 from pathlib import Path
 
@@ -47,6 +46,7 @@ def parse_args(argv=None):
     p.add_argument("--arch", default="cpu", choices=("cpu", "cuda", "auto"))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--small", action="store_true", help="a 50 x 50 x 8 grid and 256 Gaussians (for tests)")
+    p.add_argument("--debug", action="store_true", help="show the full traceback of an error")
     return p.parse_args(argv)
 
 
@@ -126,4 +126,6 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    from sgetaichi import cli
+
+    cli.run_main(main)

@@ -1,9 +1,12 @@
+#!/usr/bin/env python
 """Score a folder of saved predictions against an Occ3D ground-truth split.
 
 Predictions: one npz per sample at ``<pred_dir>/<scene_name>/<sample_token>.npz``
-(keys semantics, instances; see :mod:`sgetaichi.metrics.predictions`). Ground
-truth and frame order: see :mod:`sgetaichi.metrics.gt_files`. A ground-truth
-sample without a prediction file is an error (nothing is skipped silently).
+(keys semantics, instances; see :mod:`sgetaichi.metrics.predictions`). The samples
+scored are the split's (or ``--order``'s); a split that does not exist is an error
+listing those there are, and a ground-truth sample without a prediction file is an
+error (nothing is skipped silently). The work is done by
+:func:`sgetaichi.metrics.offline.evaluate_predictions`.
 
     python tools/eval_predictions.py --format occ3d_nuscenes --root data/occ3d \\
         --split val --pred-dir work/preds --out results.json [--per-scene]
@@ -12,18 +15,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from sgetaichi.classes import get_table  # noqa: E402
-from sgetaichi.metrics import (PROTOCOLS, PanopticTrackingMetrics, format_per_scene,  # noqa: E402
-                               format_table, load_prediction, prediction_path)
-from sgetaichi.metrics.gt_files import FORMATS, MASKS, list_samples, read_sample  # noqa: E402
-
-_DEFAULT_TABLE = {"occ3d_nuscenes": "occ3d_nuscenes", "occ3d_waymo": "occ3d_waymo"}
+from sgetaichi import cli
+from sgetaichi.metrics import PROTOCOLS, format_per_scene, format_table
+from sgetaichi.metrics.gt_files import FORMATS, MASKS
+from sgetaichi.metrics.offline import evaluate_predictions
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -35,50 +33,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pred-dir", required=True, help="folder of <scene>/<sample_token>.npz predictions")
     p.add_argument("--protocol", default="lags", choices=PROTOCOLS)
     p.add_argument("--mask", default="camera", choices=MASKS, help="valid-voxel mask")
-    p.add_argument("--order", default=None, help="json: list of scenes, or scene -> list of sample tokens")
+    p.add_argument("--order", default=None, help="json: list of scenes, or scene -> list of sample tokens "
+                                                 "(instead of a split)")
     p.add_argument("--class-table", default=None, help="class table name (default: the format's)")
     p.add_argument("--per-scene", action="store_true", help="also print/write a per-scene breakdown")
     p.add_argument("--out", default=None, help="write the results as json here")
+    cli.add_debug_flag(p)
     return p
-
-
-def evaluate(fmt: str, root, pred_dir, split=None, protocol="lags", mask="camera", order=None,
-             class_table=None, per_scene=False) -> dict:
-    """Stream every ground-truth sample and its prediction through the metrics; the results dict."""
-    pred_dir = Path(pred_dir)
-    if not pred_dir.is_dir():
-        raise FileNotFoundError(f"prediction folder {pred_dir} does not exist")
-    table = get_table(class_table or _DEFAULT_TABLE[fmt])
-    pred_scenes = sorted(p.name for p in pred_dir.iterdir() if p.is_dir())
-    samples = list_samples(fmt, root, split, order, scenes=pred_scenes)
-    if not samples:
-        raise ValueError(f"no ground-truth samples selected (format {fmt}, root {root}, split {split})")
-    metrics = PanopticTrackingMetrics(table.num_classes, table.thing_classes, table.free_class,
-                                      table.ignore_index, protocol=protocol, class_names=table.names,
-                                      per_scene=per_scene)
-    for s in samples:
-        gt = read_sample(fmt, s, mask)
-        path = prediction_path(pred_dir, s.scene, s.token)
-        sem, inst = load_prediction(path)
-        if sem.shape != gt.semantics.shape:
-            raise ValueError(f"prediction file {path} has shape {sem.shape}, ground truth {gt.semantics.shape}")
-        try:
-            metrics.update(s.scene, sem, inst, gt.semantics, gt.instances, gt.valid)
-        except (ValueError, TypeError) as e:
-            raise ValueError(f"sample {s.scene}/{s.token} ({path}): {e}") from e
-    results = metrics.compute()
-    unscored = sorted(set(pred_scenes) - {s.scene for s in samples})
-    results["config"] = {"format": fmt, "root": str(root), "split": split, "pred_dir": str(pred_dir),
-                         "protocol": protocol, "mask": mask, "class_table": table.name,
-                         "unscored_prediction_scenes": unscored}
-    return results
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     t0 = time.perf_counter()
-    results = evaluate(args.format, args.root, args.pred_dir, args.split, args.protocol, args.mask,
-                       args.order, args.class_table, args.per_scene)
+    results = evaluate_predictions(args.format, args.root, args.pred_dir, args.split, args.protocol, args.mask,
+                                   args.order, args.class_table, args.per_scene)
     print(format_table(results, title=f"{args.format} {args.split or ''} ({args.mask} mask)"))
     if args.per_scene:
         print()
@@ -97,4 +65,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    cli.run_main(main)

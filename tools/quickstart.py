@@ -34,6 +34,8 @@ import sys
 import time
 from pathlib import Path
 
+from sgetaichi import cli
+
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "cpu_tiny.yaml"
 CHECKPOINT = ROOT / "checkpoints" / "cpu_tiny.pth"
@@ -51,6 +53,7 @@ def parse_args(argv=None):
     p.add_argument("--train-iters", type=int, default=20, help="single-frame iterations of the short training")
     p.add_argument("--eval-scenes", type=int, default=None, help="evaluate only the first N val scenes")
     p.add_argument("--ti-arch", default="cpu", choices=("cpu", "cuda", "auto"))
+    cli.add_debug_flag(p)
     return p.parse_args(argv)
 
 
@@ -60,8 +63,19 @@ def run(step: str, args: list[str]) -> None:
     t0 = time.perf_counter()
     r = subprocess.run([sys.executable, *args], cwd=ROOT)
     if r.returncode:
-        raise SystemExit(f"[quickstart] step failed ({step}): exit status {r.returncode}")
+        raise cli.CommandError(f"[quickstart] step failed ({step}): exit status {r.returncode}")
     print(f"[quickstart] {step}: done in {time.perf_counter() - t0:.0f} s", flush=True)
+
+
+def grid_overrides(data_root: Path) -> list[str]:
+    """``model.grid`` overrides for the world's voxel grid (a checkpoint of another grid is then an error)."""
+    meta = data_root / "synthetic_meta.json"
+    try:
+        preset = json.loads(meta.read_text())["preset"]
+        rng, vs = [float(v) for v in preset["grid_range"]], float(preset["voxel_size"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise cli.CommandError(f"[quickstart] {meta}: cannot read the world's grid ({e})") from None
+    return [f"model.grid.pc_range=[{','.join(f'{v:g}' for v in rng)}]", f"model.grid.voxel_size={vs:g}"]
 
 
 def export_occupancy(pred_file: Path, data_root: Path, out: Path) -> Path:
@@ -97,22 +111,23 @@ def main(argv=None) -> int:
         print(f"[quickstart] using the synthetic world already in {data}")
     else:
         if data.exists() and any(data.iterdir()):
-            raise SystemExit(f"[quickstart] {data} exists but holds no finished synthetic world "
-                             "(no synthetic_meta.json): remove it or pass --data")
+            raise cli.CommandError(f"[quickstart] {data} exists but holds no finished synthetic world "
+                                   "(no synthetic_meta.json): remove it or pass --data")
         run(f"generate the synthetic '{args.preset}' world", [
             "tools/make_synthetic.py", "--preset", args.preset, "--format", "nuscenes", "--out", str(data),
             "--seed", "0", "--write-info"])
 
-    eval_over = data_over + ([f"eval.max_scenes={args.eval_scenes}"] if args.eval_scenes else [])
     train_dir = out / "train"
     preds, results = out / "preds", out / "results.json"
     use_trained = args.checkpoint == "none"
+    data_over += grid_overrides(data)    # the model follows the world's grid (the config's may be another)
+    eval_over = data_over + ([f"eval.max_scenes={args.eval_scenes}"] if args.eval_scenes else [])
     ckpt = str(train_dir / "model_final.pth") if use_trained else args.checkpoint
     if use_trained and args.train_iters <= 0:
-        raise SystemExit("[quickstart] --checkpoint none needs the short training (--train-iters > 0)")
+        raise cli.CommandError("[quickstart] --checkpoint none needs the short training (--train-iters > 0)")
     if not use_trained and not Path(ckpt).is_file():
-        raise SystemExit(f"[quickstart] checkpoint {ckpt} not found (train one with "
-                         f"`python tools/train.py {args.config}`, or pass --checkpoint none)")
+        raise cli.CommandError(f"[quickstart] checkpoint {ckpt} not found (train one with "
+                                   f"`python tools/train.py {args.config}`, or pass --checkpoint none)")
 
     def evaluate():
         run(f"evaluate {Path(ckpt).name} on the held-out val scenes", [
@@ -152,4 +167,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    cli.run_main(main)

@@ -4,18 +4,17 @@
     python tools/show_sample.py --format nuscenes --root data/synth_nusc --split val --index 5 --out sample.png
     python tools/show_sample.py --format waymo --root data/synth_waymo --split train --index 0 --out w.png
 
-Works for any dataset ``sgetaichi.data.build_dataset`` serves (pass --info-file / --version as for it).
+Works for any dataset ``sgetaichi.data.build_dataset`` serves (pass --info-file / --version as for it);
+the picture is :func:`sgetaichi.data.visualize.dataset_sample_picture`.
 """
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from sgetaichi import cli
 
 
-def main(argv=None) -> str:
+def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--format", choices=["nuscenes", "waymo"], required=True)
     ap.add_argument("--root", required=True)
@@ -26,29 +25,19 @@ def main(argv=None) -> str:
     ap.add_argument("--version", default="v1.0-trainval")
     ap.add_argument("--info-file", default=None)
     ap.add_argument("--no-legend", action="store_true")
+    cli.add_debug_flag(ap)
     args = ap.parse_args(argv)
 
-    import cv2
-    import numpy as np
-
     from sgetaichi.data import build_dataset
-    from sgetaichi.data.visualize import class_legend, sample_picture
+    from sgetaichi.data.visualize import dataset_sample_picture, write_png
 
     ds = build_dataset(args.format, args.root, args.split, image_size=args.image_size, version=args.version,
                        info_file=args.info_file)
-    item = ds[args.index]
-    item["cam_names"] = ds.frames[args.index].cam_names
-    title = f"{args.format} {args.split}[{args.index}]  {item['scene']} frame {item['frame_index']}  " \
-            f"token {item['sample_token'][:8]}"
-    pic = sample_picture(item, ds.table, title)
-    if not args.no_legend:
-        pic = np.concatenate([pic, class_legend(ds.table, pic.shape[1])], 0)
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    if not cv2.imwrite(args.out, cv2.cvtColor(pic, cv2.COLOR_RGB2BGR)):
-        raise SystemExit(f"show_sample: could not write {args.out}")
+    pic = dataset_sample_picture(ds, args.index, f"{args.format} {args.split}", legend=not args.no_legend)
+    write_png(args.out, pic)
     print(f"wrote {args.out} ({pic.shape[1]}x{pic.shape[0]})")
-    return args.out
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    cli.run_main(main)

@@ -9,16 +9,13 @@
 Writes ``WORK_DIR/checkpoints/iter_*.pth`` (full training state, atomic),
 ``WORK_DIR/model_final.pth`` (weights + config), ``log.csv``, ``tensorboard/``
 and the resolved ``config.yaml``. ``--resume`` continues exactly from the latest
-checkpoint in the work dir.
+checkpoint in the work dir. The work is done by ``sgetaichi.training.run.run_training``.
 """
 from __future__ import annotations
 
 import argparse
-import sys
-import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from sgetaichi import cli
 
 
 def parse_args(argv=None):
@@ -30,44 +27,16 @@ def parse_args(argv=None):
     p.add_argument("--work-dir", help="output folder (default work_dirs/<config name>)")
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in the work dir")
     p.add_argument("--seed", type=int, help="overrides train.seed")
+    cli.add_debug_flag(p)
     return p.parse_intermixed_args(argv)
 
 
-def main(argv=None, components=None) -> int:
+def main(argv=None) -> int:
     args = parse_args(argv)
-    from sgetaichi.training import launch
+    from sgetaichi.training.run import run_training
 
-    ctx = launch.start(args.ti_arch)
-    from sgetaichi.config import ConfigError, load_config
-    from sgetaichi.training import Components, Trainer
-    from sgetaichi.training import distributed as dist_mod
-    from sgetaichi.training.checkpoint import CheckpointError
-
-    components = components or Components.default()
-    overrides = list(args.overrides) + ([f"train.seed={args.seed}"] if args.seed is not None else [])
-    try:
-        cfg = load_config(args.config, overrides, components.model_defaults, components.build_dataset)
-    except ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    work_dir = Path(args.work_dir or Path("work_dirs") / Path(args.config).stem)
-    try:
-        trainer = Trainer(cfg, work_dir, components, ctx, resume=args.resume)
-    except CheckpointError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    if ctx.is_main and args.resume:
-        print(f"resuming from {trainer.resumed_from} (after global step {trainer.position['global_step']})")
-    t0 = time.perf_counter()
-    history = trainer.run()
-    elapsed = time.perf_counter() - t0
-    if ctx.is_main:
-        per_it = elapsed / len(history) if history else float("nan")
-        print(f"trained {len(history)} iterations in {elapsed:.1f} s ({per_it:.3f} s/iteration, "
-              f"data loading and checkpoints included); weights: {work_dir / 'model_final.pth'}")
-    dist_mod.cleanup(ctx)
-    return 0
+    return run_training(args.config, args.overrides, args.work_dir, args.resume, args.seed, args.ti_arch)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    cli.run_main(main)

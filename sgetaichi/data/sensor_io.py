@@ -9,11 +9,41 @@ import numpy as np
 from .errors import DatasetError
 
 
+_JPEG_START, _JPEG_END = b"\xff\xd8", b"\xff\xd9"
+_PNG_START, _PNG_END = b"\x89PNG\r\n\x1a\n", b"IEND\xaeB`\x82"
+_TAIL = 1024     # bytes after the end marker still accepted (padding some writers add)
+
+
+def check_image_bytes(data: bytes, path: str) -> None:
+    """DatasetError naming ``path`` when a JPEG / PNG file's bytes end before the image does.
+
+    libjpeg decodes a truncated JPEG with a warning on stderr ("Premature end of
+    JPEG file") and grey rows where the data stops; OpenCV returns that image as
+    if it were whole. A complete JPEG ends with the EOI marker (FF D9) and a
+    complete PNG with its IEND chunk, so their absence from the tail is truncation.
+    """
+    if data[:2] == _JPEG_START:
+        if data.rfind(_JPEG_END, max(0, len(data) - _TAIL)) < 0:
+            raise DatasetError(f"{path}: JPEG file is truncated (no end-of-image marker; {len(data)} bytes)")
+    elif data[:8] == _PNG_START:
+        if data.rfind(_PNG_END, max(0, len(data) - _TAIL)) < 0:
+            raise DatasetError(f"{path}: PNG file is truncated (no IEND chunk; {len(data)} bytes)")
+
+
 def read_image(path: str, size=None) -> np.ndarray:
-    """JPEG/PNG -> (H, W, 3) uint8 RGB. ``size`` = expected (width, height) or None."""
+    """JPEG/PNG -> (H, W, 3) uint8 RGB. ``size`` = expected (width, height) or None.
+
+    A missing, truncated (see :func:`check_image_bytes`) or undecodable file is a
+    DatasetError naming it.
+    """
     if not os.path.isfile(path):
         raise DatasetError(f"{path}: image file not found")
-    img = cv2.imread(path, cv2.IMREAD_COLOR)
+    try:
+        data = np.fromfile(path, dtype=np.uint8)
+    except OSError as e:
+        raise DatasetError(f"{path}: image file cannot be read ({e.strerror or e})") from None
+    check_image_bytes(data.tobytes(), path)
+    img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
     if img is None:
         raise DatasetError(f"{path}: image file is corrupt or not an image")
     if size is not None and (img.shape[1], img.shape[0]) != tuple(size):

@@ -132,3 +132,60 @@ def class_legend(table, width: int) -> np.ndarray:
         row = np.concatenate(cells[r:r + per_row], 1)
         rows.append(np.pad(row, ((0, 0), (0, width - row.shape[1]), (0, 0)), constant_values=255))
     return np.concatenate(rows, 0)
+
+
+def comparison_picture(item: dict, pred_sem, pred_inst, table, title: str = "", bev_px: int = 240) -> np.ndarray:
+    """(H, W, 3) uint8 RGB: the front camera over GT | predicted semantics | GT | predicted instances.
+
+    ``item`` is a dataset item (``semantics``, ``instances``, ``mask_camera``,
+    ``images``); ``pred_sem`` / ``pred_inst`` are (X, Y, Z) class and instance ids.
+    Bird's-eye views as :func:`sample_picture`; instance colours follow the ids.
+    """
+    sem, inst = item["semantics"].numpy(), item["instances"].numpy()
+    mask = item["mask_camera"].numpy()
+    views = [
+        ("GT semantics", bev_semantics(sem, table.colors, table.free_class, mask)),
+        ("predicted semantics", bev_semantics(pred_sem, table.colors, table.free_class, mask)),
+        (f"GT instances ({len(np.unique(inst)) - 1})", bev_instances(inst, sem, table.free_class)),
+        (f"predicted instances ({len(np.unique(pred_inst)) - 1})",
+         bev_instances(pred_inst, pred_sem, table.free_class)),
+    ]
+    tiles = [_label(_ego_marker(cv2.resize(v, (bev_px, bev_px), interpolation=cv2.INTER_NEAREST)), name)
+             for name, v in views]
+    row = np.concatenate(tiles, 1)
+    cam = (item["images"][0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+    cam = cv2.resize(cam, (row.shape[1], round(cam.shape[0] * row.shape[1] / cam.shape[1])))
+    pic = np.concatenate([_label(cam, "front camera"), row], 0)
+    if title:
+        bar = np.full((18, pic.shape[1], 3), 30, np.uint8)
+        pic = np.concatenate([_label(bar, title), pic], 0)
+    return pic
+
+
+def dataset_sample_picture(ds, index: int, name: str = "", legend: bool = True) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of frame ``index`` of a dataset of :func:`sgetaichi.data.build_dataset`.
+
+    Cameras with LiDAR depth and BEVs of the GT (:func:`sample_picture`), titled with
+    ``name``, the scene, frame and token, and the class legend below.
+    """
+    from .errors import DatasetError
+
+    if not 0 <= index < len(ds):
+        raise DatasetError(f"index {index} is outside the {len(ds)} frames of the split")
+    item = ds[index]
+    item["cam_names"] = ds.frames[index].cam_names
+    title = f"{name}[{index}]  {item['scene']} frame {item['frame_index']}  token {item['sample_token'][:8]}"
+    pic = sample_picture(item, ds.table, title)
+    if legend:
+        pic = np.concatenate([pic, class_legend(ds.table, pic.shape[1])], 0)
+    return pic
+
+
+def write_png(path: str, rgb: np.ndarray) -> str:
+    """Write an RGB uint8 picture as PNG (folders created); an OSError naming the file if it cannot."""
+    import os
+
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    if not cv2.imwrite(path, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
+        raise OSError(0, "could not write the picture", path)
+    return path

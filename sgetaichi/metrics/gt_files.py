@@ -9,8 +9,9 @@ Occ3D-nuScenes (``fmt="occ3d_nuscenes"``)
     ``<root>/gts/<scene_name>/<sample_token>/instances.npz`` (key instances).
     Scenes: the ``order`` given (a list of scene names, or a dict scene name ->
     list of sample tokens), else ``<root>/annotations.json``'s ``<split>_split``
-    list when it exists, else the ``scenes`` passed in (the tool passes the
-    scene folders of the prediction directory).
+    list (a split that it lacks, or a split asked for without the file, is an
+    error listing the splits there are), else the ``scenes`` passed in, else
+    every scene folder under ``gts/``.
     Frames within a scene: the order's token list; else by
     ``annotations.json``'s ``scene_infos[scene][token]["timestamp"]``; else
     sample-folder name order.
@@ -35,6 +36,8 @@ from pathlib import Path
 from typing import Iterator
 
 import numpy as np
+
+from sgetaichi.data.errors import DatasetError
 
 FORMATS = ("occ3d_nuscenes", "occ3d_waymo")
 MASKS = ("camera", "lidar", "none")
@@ -101,6 +104,11 @@ def _load_order(order) -> dict | None:
                      f"{type(order).__name__}")
 
 
+def nuscenes_splits(ann: dict) -> list[str]:
+    """The split names of an Occ3D ``annotations.json`` dict (its ``<split>_split`` keys)."""
+    return sorted(k[: -len("_split")] for k in ann if k.endswith("_split"))
+
+
 def _frame_key(stem: str):
     return (0, int(stem), stem) if stem.isdigit() else (1, 0, stem)
 
@@ -129,8 +137,13 @@ def _list_nuscenes(root: Path, split, order, scenes) -> list[GTSample]:
         except (OSError, json.JSONDecodeError) as e:
             raise ValueError(f"{ann_path} cannot be read as json: {e}") from e
         infos = ann.get("scene_infos", {}) or {}
-        if split is not None and f"{split}_split" in ann:
+        if split is not None and order is None:
+            if f"{split}_split" not in ann:
+                raise DatasetError(f"{ann_path} has no split {split!r}; its splits: {nuscenes_splits(ann)}")
             split_scenes = [str(s) for s in ann[f"{split}_split"]]
+    elif split is not None and order is None and scenes is None:
+        raise DatasetError(f"split {split!r} asked for, but {ann_path} (the Occ3D split lists) does not exist; "
+                           "pass an order of scenes instead")
     if order is not None:
         scene_list = list(order)
     elif split_scenes is not None:
@@ -161,7 +174,8 @@ def _list_waymo(root: Path, split, order) -> list[GTSample]:
         raise ValueError("Occ3D-Waymo ground truth needs a split (the folder under the root)")
     base = root / split
     if not base.is_dir():
-        raise FileNotFoundError(f"Occ3D-Waymo split folder {base} does not exist")
+        there = sorted(p.name for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
+        raise DatasetError(f"Occ3D-Waymo split folder {base} does not exist; the splits under {root}: {there}")
     seqs = list(order) if order is not None else sorted(p.name for p in base.iterdir() if p.is_dir())
     out = []
     for seq in seqs:

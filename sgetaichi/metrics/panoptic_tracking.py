@@ -112,17 +112,27 @@ class _SceneTracks:
     gt: dict = field(default_factory=dict)      # gt key -> |g|
     pred: dict = field(default_factory=dict)    # pred key -> |p|
     pairs: dict = field(default_factory=dict)   # (gt key, pred key) -> TPA
+    gt_class: dict = field(default_factory=dict)  # gt key -> {gt class id: voxels}
     confusion: np.ndarray | None = None         # (C, C) int64, this scene only
     aq1_sum: float = 0.0                        # sum over frames of the per-frame AQ numerators
     n_gt_1: int = 0                             # gt tracks counted frame by frame
 
-    def aq_sum(self) -> float:
-        """sum_g 1/|g| sum_p TPA^2 / (|p| + |g| - TPA) over this scene's tracks."""
-        total = 0.0
+    def track_aq(self) -> dict:
+        """gt key -> 1/|g| sum_p TPA^2 / (|p| + |g| - TPA), for every gt track of the scene."""
+        out = dict.fromkeys(self.gt, 0.0)
         for (g, p), tpa in self.pairs.items():
             gs = self.gt[g]
-            total += tpa * tpa / (gs * (gs + self.pred[p] - tpa))
-        return total
+            out[g] += tpa * tpa / (gs * (gs + self.pred[p] - tpa))
+        return out
+
+    def aq_sum(self) -> float:
+        """sum_g 1/|g| sum_p TPA^2 / (|p| + |g| - TPA) over this scene's tracks."""
+        return sum(self.track_aq().values())
+
+    def class_of(self, g) -> int:
+        """A gt track's class: the gt class of most of its voxels (ties: the lower id)."""
+        counts = self.gt_class[g]
+        return min(counts, key=lambda c: (-counts[c], c))
 
 
 def _add_counts(table: dict, keys, counts) -> None:
@@ -185,6 +195,8 @@ class PanopticTrackingMetrics:
         self._finished: set = set()
         self._scene: _SceneTracks | None = None
         self._scene_summaries: list[dict] = []
+        self._class_aq_sum = np.zeros(C, dtype=np.float64)   # per gt class, finished scenes
+        self._class_n_gt = np.zeros(C, dtype=np.int64)
 
     # ------------------------------------------------------------------ input
     def _check(self, pred_semantics, pred_instances, gt_semantics, gt_instances, valid):
@@ -299,6 +311,12 @@ class PanopticTrackingMetrics:
         gkeys = gu[g0:].tolist()
         pkeys = pu[p0:].tolist()
         _add_counts(scene.gt, gkeys, gsize.tolist())
+        # The gt classes under each gt track (for per-class AQ): one bincount over (track, class).
+        in_gt = gt_mask[sel]
+        cls_counts = np.bincount(ginv[in_gt] * C + g[sel][in_gt], minlength=gu.size * C).reshape(gu.size, C)[g0:]
+        for key, row in zip(gkeys, cls_counts):
+            nz = np.flatnonzero(row)
+            _add_counts(scene.gt_class.setdefault(key, {}), nz.tolist(), row[nz].tolist())
         _add_counts(scene.pred, pkeys, psize.tolist())
         rows, cols = np.nonzero(tpa)
         _add_counts(scene.pairs, [(gkeys[r], pkeys[c]) for r, c in zip(rows.tolist(), cols.tolist())],
@@ -316,12 +334,25 @@ class PanopticTrackingMetrics:
         self._scene = _SceneTracks(scene_id, confusion=np.zeros((C, C), dtype=np.int64))
         return self._scene
 
+    def _class_sums(self, s: _SceneTracks) -> tuple[np.ndarray, np.ndarray, float]:
+        """Per gt class (C,) AQ numerators and track counts of a scene, and its AQ sum."""
+        C = self.num_classes
+        sums, counts = np.zeros(C, dtype=np.float64), np.zeros(C, dtype=np.int64)
+        per_track = s.track_aq()
+        for g, v in per_track.items():
+            c = s.class_of(g)
+            sums[c] += v
+            counts[c] += 1
+        return sums, counts, sum(per_track.values())
+
     def _close_scene(self) -> None:
         """Fold the open scene into the pooled sums and drop its track tables."""
         s = self._scene
-        aq_sum = s.aq_sum()
+        class_sums, class_counts, aq_sum = self._class_sums(s)
         if self.keep_per_scene:
             self._scene_summaries.append(self._scene_summary(s, aq_sum))
+        self._class_aq_sum += class_sums
+        self._class_n_gt += class_counts
         self._confusion += s.confusion
         self._aq_sum += aq_sum
         self._n_gt += len(s.gt)
@@ -338,14 +369,50 @@ class PanopticTrackingMetrics:
                 "num_pred_tracks": len(s.pred), "AQ": aq, "AQ_1": aq1, "mIoU": seg["mIoU"],
                 "STQ": math.sqrt(seg["mIoU"] * aq), "STQ_1": math.sqrt(seg["mIoU"] * aq1)}
 
+    # ------------------------------------------------------------------ merge
+    def merge(self, other: "PanopticTrackingMetrics") -> "PanopticTrackingMetrics":
+        """Add the counts of ``other`` (accumulated over other scenes) into this one; returns self.
+
+        For reducing the metrics of ranks that evaluated disjoint scenes. Both
+        open scenes are closed first (a later frame of one of them is an error).
+        Raises ValueError when the two were set up differently or share a scene.
+        """
+        if not isinstance(other, PanopticTrackingMetrics):
+            raise TypeError(f"can only merge PanopticTrackingMetrics, got {type(other).__name__}")
+        setup = ("num_classes", "thing_classes", "free_class", "ignore_index", "protocol", "keep_per_scene")
+        differ = [a for a in setup if getattr(self, a) != getattr(other, a)]
+        if differ:
+            raise ValueError(f"cannot merge metrics set up differently: {differ}")
+        for m in (self, other):
+            if m._scene is not None:
+                m._close_scene()
+        overlap = self._finished & other._finished
+        if overlap:
+            raise ValueError(f"scenes {sorted(map(str, overlap))[:3]} were scored by both metrics")
+        self._confusion += other._confusion
+        self._aq_sum += other._aq_sum
+        self._n_gt += other._n_gt
+        self._aq1_sum += other._aq1_sum
+        self._n_gt_1 += other._n_gt_1
+        self._frames += other._frames
+        self._finished |= other._finished
+        self._scene_summaries += other._scene_summaries
+        self._class_aq_sum += other._class_aq_sum
+        self._class_n_gt += other._class_n_gt
+        return self
+
     # ---------------------------------------------------------------- compute
     def compute(self) -> dict:
         """The scores so far (values in [0, 1]); the open scene is included provisionally.
 
         Keys: STQ, AQ, SQ, STQ_1, AQ_1, mIoU, mIoU_things, mIoU_stuff, IoU,
         per_class_IoU (list by class id, None for classes without gt voxels),
-        class_names, free_class, protocol, and the counts num_frames, num_scenes,
-        num_gt_tracks, num_gt_tracks_1 (per-frame), num_voxels. With
+        per_class_AQ (list by class id: AQ over the gt tracks of that thing
+        class, None for stuff classes and classes without gt tracks; a gt
+        track's class is the gt class of most of its voxels),
+        per_class_num_gt_tracks, thing_classes, class_names, free_class,
+        protocol, and the counts num_frames, num_scenes, num_gt_tracks,
+        num_gt_tracks_1 (per-frame), num_voxels. With
         ``per_scene=True`` also ``per_scene``: one summary dict per scene.
         """
         confusion = self._confusion.copy()
@@ -353,9 +420,12 @@ class PanopticTrackingMetrics:
         aq1_sum, n_gt_1 = self._aq1_sum, self._n_gt_1
         scenes = len(self._finished)
         summaries = list(self._scene_summaries)
+        class_aq, class_n = self._class_aq_sum.copy(), self._class_n_gt.copy()
         s = self._scene
         if s is not None:
-            open_sum = s.aq_sum()
+            open_class_sums, open_class_counts, open_sum = self._class_sums(s)
+            class_aq += open_class_sums
+            class_n += open_class_counts
             confusion += s.confusion
             aq_sum += open_sum
             n_gt += len(s.gt)
@@ -382,6 +452,10 @@ class PanopticTrackingMetrics:
             "num_gt_tracks": n_gt,
             "num_gt_tracks_1": n_gt_1,
             "num_voxels": int(confusion.sum()),
+            "thing_classes": list(self.thing_classes),
+            "per_class_AQ": [float(class_aq[c] / class_n[c]) if class_n[c] and self._is_thing[c] else None
+                             for c in range(self.num_classes)],
+            "per_class_num_gt_tracks": [int(class_n[c]) for c in range(self.num_classes)],
         }
         if self.keep_per_scene:
             out["per_scene"] = summaries

@@ -10,10 +10,12 @@ def _pct(v) -> str:
 
 
 def format_table(results: dict, title: str | None = None) -> str:
-    """The main row (STQ, AQ, STQ_1, AQ_1, mIoU all / things / stuff, IoU) and per-class IoU.
+    """The main row (STQ, AQ, STQ_1, AQ_1, mIoU all / things / stuff, IoU) and a per-class table.
 
-    ``results`` is the dict of :meth:`PanopticTrackingMetrics.compute`. Classes
-    without ground-truth voxels print "-" (they are not in the means).
+    ``results`` is the dict of :meth:`PanopticTrackingMetrics.compute`. The per-class
+    table gives every class's IoU and, for thing classes, the AQ over that class's gt
+    tracks and their number, so that one sees which objects are tracked. Classes
+    without ground-truth voxels (or tracks) print "-" (they are not in the means).
     """
     lines = []
     if title:
@@ -21,16 +23,25 @@ def format_table(results: dict, title: str | None = None) -> str:
     lines.append(" | ".join(f"{h:>6}" for _, h in _MAIN))
     lines.append(" | ".join(_pct(results[k]) for k, _ in _MAIN))
     names = results.get("class_names") or [str(i) for i in range(len(results["per_class_IoU"]))]
-    lines.append("")
-    lines.append("per-class IoU")
-    width = max(len(n) for n in names)
+    things = set(results.get("thing_classes") or [])
+    aq = results.get("per_class_AQ") or [None] * len(names)
+    tracks = results.get("per_class_num_gt_tracks") or [0] * len(names)
+    width = max(len(n) for n in names + ["class"])
     free = results.get("free_class")
-    for c, (name, v) in enumerate(zip(names, results["per_class_IoU"])):
-        note = "  (not in the means)" if c == free else ""
-        lines.append(f"  {name:<{width}}  {_pct(v)}{note}")
+    lines.append("")
+    lines.append(f"  {'class':<{width}}     IoU      AQ  gt tracks")
+    rows = [c for c in range(len(names)) if c in things] + [c for c in range(len(names)) if c not in things]
+    for c in rows:
+        v = results["per_class_IoU"][c]
+        if c in things:
+            tail = f"  {_pct(aq[c])}  {tracks[c]:9d}"
+        else:
+            tail = "  (not in the means)" if c == free else ""
+        lines.append(f"  {names[c]:<{width}}  {_pct(v)}{tail}")
     lines.append("")
     lines.append(f"protocol {results.get('protocol')}, {results.get('num_scenes')} scenes, "
-                 f"{results.get('num_frames')} frames, {results.get('num_gt_tracks')} gt tracks")
+                 f"{results.get('num_frames')} frames, {results.get('num_gt_tracks')} gt tracks; things "
+                 f"first (AQ per thing class over its gt tracks), then stuff")
     return "\n".join(lines)
 
 

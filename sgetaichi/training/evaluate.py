@@ -15,7 +15,6 @@ from collections import OrderedDict
 import numpy as np
 import torch
 
-from sgetaichi import config as config_mod
 from . import distributed as dist_mod
 from .batch import to_device
 
@@ -56,33 +55,10 @@ def merge_metrics(metrics: list):
     first = metrics[0]
     if len(metrics) == 1:
         return first
-    if hasattr(first, "merge"):
-        for m in metrics[1:]:
-            first.merge(m)
-        return first
-    # PanopticTrackingMetrics pools finished scenes into a few sums; close the
-    # open scene of each and add them up.
-    needed = ("_close_scene", "_scene", "_confusion", "_aq_sum", "_n_gt", "_aq1_sum", "_n_gt_1",
-              "_frames", "_finished")
-    for m in metrics:
-        missing = [a for a in needed if not hasattr(m, a)]
-        if missing:
-            raise TypeError(f"{type(m).__name__} has no merge() and lacks {missing}: cannot reduce across ranks")
-        if m._scene is not None:
-            m._close_scene()
+    if not hasattr(first, "merge"):
+        raise TypeError(f"{type(first).__name__} has no merge(): cannot reduce across ranks")
     for m in metrics[1:]:
-        overlap = first._finished & m._finished
-        if overlap:
-            raise ValueError(f"scenes {sorted(overlap)[:3]} were evaluated on two ranks")
-        first._confusion += m._confusion
-        first._aq_sum += m._aq_sum
-        first._n_gt += m._n_gt
-        first._aq1_sum += m._aq1_sum
-        first._n_gt_1 += m._n_gt_1
-        first._frames += m._frames
-        first._finished |= m._finished
-        if hasattr(first, "_scene_summaries"):
-            first._scene_summaries += m._scene_summaries
+        first.merge(m)
     return first
 
 
@@ -181,10 +157,9 @@ def evaluate_config(cfg: dict, model, components, ctx, class_table, save_dir=Non
     """Build the validation set of ``cfg`` and :func:`evaluate` ``model`` on it."""
     from .trainer import autocast_context
 
-    kwargs = config_mod.data_kwargs(cfg, "val")
-    if "clip_len" in config_mod.data_schema(components.build_dataset):
-        kwargs["clip_len"] = None
-    dataset = components.build_dataset(**kwargs)
+    from .eval_data import build_eval_dataset
+
+    dataset = build_eval_dataset(cfg, components)      # checks model.grid against the data's grid
     device = next(model.parameters()).device
     amp = (lambda: autocast_context(device, cfg["train"]["amp"]))
     return evaluate(model, dataset, components.collate, build_metrics(class_table, cfg["eval"]), cfg["eval"],

@@ -13,8 +13,7 @@ from sgetaichi.data.frame_info import load_info
 from sgetaichi.data.labels_io import read_instances, read_occ3d_labels, read_waymo_labels
 from sgetaichi.data.toy_scene import make_toy_scene
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "..", "tools"))
-from prepare_nuscenes import prepare  # noqa: E402
+from sgetaichi.data.nuscenes_infos import prepare_nuscenes as prepare
 
 FIXTURE = os.path.join(os.path.dirname(__file__), "..", "fixtures", "occ3d_nusc_sample_labels.npz")
 pytest.importorskip("nuscenes.nuscenes")
@@ -97,6 +96,33 @@ def test_missing_image(nus_root, tmp_path):
         fh.write(b"not a jpeg")
     with pytest.raises(DatasetError, match="corrupt or not an image"):
         ds[2]
+
+
+def test_truncated_image_is_an_error_naming_the_file(nus_root, tmp_path, capfd):
+    """A JPEG cut short once decoded with grey rows and only libjpeg's "Premature end of JPEG file"."""
+    import cv2
+
+    root = _fresh_copy(nus_root, tmp_path / "d")
+    ds = build_dataset("nuscenes", root, "train", info_file=os.path.join(root, "info_train.json"))
+    path = ds.frames[1].image_paths[3]
+    data = open(path, "rb").read()
+    with open(path, "wb") as fh:
+        fh.write(data[: len(data) * 2 // 3])
+    assert cv2.imread(path) is not None            # what the reader used: a picture, grey where data stops
+    capfd.readouterr()
+    with pytest.raises(DatasetError, match=rf"{path}: JPEG file is truncated"):
+        ds[1]
+    assert "Premature end of JPEG" not in capfd.readouterr().err      # caught before libjpeg decodes it
+    png = os.path.join(root, "x.png")
+    cv2.imwrite(png, np.zeros((8, 8, 3), np.uint8))
+    data = open(png, "rb").read()
+    with open(png, "wb") as fh:
+        fh.write(data[:-12])
+    from sgetaichi.data.sensor_io import read_image
+
+    with pytest.raises(DatasetError, match=r"x.png: PNG file is truncated"):
+        read_image(png)
+    ds[2]                                                               # intact frames still read
 
 
 def test_truncated_and_corrupt_npz(nus_root, tmp_path):

@@ -367,4 +367,62 @@ def test_format_table_layout():
     assert lines[0] == "t"
     assert lines[1].split("|")[0].strip() == "STQ" and "things" in lines[1] and "stuff" in lines[1]
     assert lines[2].split("|")[0].strip() == "100.00"
-    assert any(line.strip().startswith("ped") and line.strip().endswith("-") for line in lines)
+    # ped (a thing) has no gt: IoU and AQ "-", 0 gt tracks; car: IoU, AQ and its one track
+    assert any(line.split() == ["ped", "-", "-", "0"] for line in lines), text
+    assert any(line.split() == ["car", "100.00", "100.00", "1"] for line in lines), text
+    assert any(line.split() == ["road", "100.00"] for line in lines), text
+
+
+# Two scenes. Scene s, 2 frames: car gt 1 (2 voxels a frame) predicted id 5 throughout: AQ 1;
+# car gt 2 (2 voxels a frame) predicted id 6 then id 7: 1/4 * (2 * 2/4 + 2 * 2/4) = 0.5;
+# ped gt 3 (1 voxel a frame) predicted ped without an id. Scene t: ped gt 1 (2 voxels) predicted id 9: AQ 1.
+def _per_class_scenes():
+    def frame(id2):
+        return [(CAR, 1, CAR, 5), (CAR, 1, CAR, 5), (CAR, 2, CAR, id2), (CAR, 2, CAR, id2), (PED, 3, PED, 0),
+                (R, 0, R, 0)]
+
+    return {"s": [frame(6), frame(7)], "t": [[(PED, 1, PED, 9), (PED, 1, PED, 9), (FREE, 0, FREE, 0)]]}
+
+
+@pytest.mark.parametrize("protocol, ped_in_s", [("lags", 0.0), ("step", 1.0)])
+def test_per_class_aq_hand_made(protocol, ped_in_s):
+    # lags: the id-less ped prediction is no track, so ped gt 3 scores 0. step: predicted ped id 0 is
+    # one track of class ped (2 voxels, TPA 2, IoU 1), so it scores 1.
+    r = run(_per_class_scenes(), protocol)
+    assert close(r["per_class_AQ"][CAR], (1 + 0.5) / 2)
+    assert close(r["per_class_AQ"][PED], (ped_in_s + 1) / 2)
+    assert r["per_class_AQ"][R] is None and r["per_class_AQ"][BLD] is None and r["per_class_AQ"][FREE] is None
+    assert r["per_class_num_gt_tracks"] == [0, 2, 2, 0, 0]
+    assert close(r["AQ"], (1 + 0.5 + ped_in_s + 1) / 4)      # the pooled AQ over the same 4 tracks
+    text = format_table(r)
+    car_aq = f"{100 * 0.75:.2f}"
+    assert any(line.split()[:1] == ["car"] and line.split()[2:] == [car_aq, "2"] for line in text.splitlines())
+
+
+def test_per_class_aq_takes_the_majority_class_of_a_gt_track():
+    # gt id 4 on 3 car voxels and 1 ped voxel (lags keys tracks by id): one track, class car.
+    r = run({"s": [[(CAR, 4, CAR, 8)] * 3 + [(PED, 4, PED, 8)]]})
+    assert r["per_class_num_gt_tracks"][CAR] == 1 and r["per_class_num_gt_tracks"][PED] == 0
+    assert close(r["per_class_AQ"][CAR], 1.0) and r["per_class_AQ"][PED] is None
+
+
+def test_merge_of_disjoint_scenes_equals_one_stream():
+    scenes = _per_class_scenes()
+    one = run(scenes, per_scene=True)
+    a, b = metrics(per_scene=True), metrics(per_scene=True)
+    for f in scenes["s"]:
+        feed(a, "s", f)
+    for f in scenes["t"]:
+        feed(b, "t", f)
+    merged = a.merge(b).compute()
+    for k, v in one.items():
+        if isinstance(v, float):
+            assert close(merged[k], v), k
+        else:
+            assert merged[k] == v, k
+    with pytest.raises(ValueError, match="scored by both"):
+        a.merge(b)
+    with pytest.raises(ValueError, match="set up differently"):
+        metrics().merge(metrics("step"))
+    with pytest.raises(TypeError, match="PanopticTrackingMetrics"):
+        metrics().merge({})

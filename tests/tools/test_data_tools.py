@@ -1,7 +1,8 @@
-"""End to end: the synthetic "test" preset through tools/make_synthetic.py, read back through the
-nuScenes path (with the devkit) and the Waymo path; prepare_nuscenes.py; show_sample.py."""
+"""End to end: the synthetic "test" preset through what tools/make_synthetic.py runs, read back
+through the nuScenes path (with the devkit) and the Waymo path; the nuScenes info preparation (boxes
+to instances, and its check of boxes that miss their voxels); the sample picture; the Waymo conversion."""
+import json
 import os
-import sys
 
 import cv2
 import numpy as np
@@ -13,10 +14,9 @@ from sgetaichi.data.box_instances import voxel_centers
 
 from sgetaichi.data import synthetic  # noqa: E402  (part of the project: an import error must fail, not skip)
 nuscenes = pytest.importorskip("nuscenes.nuscenes")
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "..", "tools"))
-import make_synthetic  # noqa: E402
-import prepare_nuscenes  # noqa: E402
-import show_sample  # noqa: E402
+from sgetaichi.data.errors import DatasetError  # noqa: E402
+from sgetaichi.data.nuscenes_infos import prepare_nuscenes  # noqa: E402
+from sgetaichi.data.synthetic.dataset_writer import write_synthetic_dataset  # noqa: E402
 
 SEED = 3
 
@@ -25,8 +25,7 @@ SEED = 3
 def nus(tmp_path_factory):
     """(root, records) of the test preset: written by the CLI, regenerated in-process to compare."""
     root = str(tmp_path_factory.mktemp("synth") / "nus")
-    meta = make_synthetic.main(["--preset", "test", "--format", "nuscenes", "--out", root, "--seed", str(SEED),
-                                "--version", "v1.0-mini", "--quiet", "--arch", "auto", "--write-info"])
+    meta = write_synthetic_dataset("test", "nuscenes", root, SEED, version="v1.0-mini", write_info=True, quiet=True)
     assert meta["scenes"] == {"train": 1, "val": 1}
     records = list(synthetic.generate(synthetic.get_preset("test", dataset="nuscenes"), SEED))
     return root, records
@@ -127,8 +126,8 @@ def test_lidar_depth_agrees_with_ray_cast_depth(nus):
 
 def test_prepare_nuscenes_reproduces_generator_instances(nus, tmp_path):
     root, records = nus
-    rep = prepare_nuscenes.prepare(root, "v1.0-mini", str(tmp_path / "info_{split}.json"),
-                                   instances_root=str(tmp_path / "prep"), quiet=True)
+    rep = prepare_nuscenes(root, "v1.0-mini", str(tmp_path / "info_{split}.json"),
+                           instances_root=str(tmp_path / "prep"), quiet=True)
     agree = total = 0
     for split, rec in records:
         built = build_dataset("nuscenes", root, split, info_file=str(tmp_path / f"info_{split}.json"),
@@ -146,12 +145,36 @@ def test_prepare_nuscenes_reproduces_generator_instances(nus, tmp_path):
     frac = agree / total
     print(f"prepare_nuscenes instance agreement on thing voxels: {frac:.4f} ({agree}/{total}); {rep}")
     assert total > 100 and frac > 0.95
+    for st in rep.values():    # boxes that fit: few thing voxels outside every box, well under the limit
+        assert 0 <= st["outside_fraction"] < 0.2 and st["built"] == st["samples"]
+
+
+def test_prepare_nuscenes_fails_when_boxes_miss_their_voxels(nus, tmp_path, capsys):
+    """Boxes shifted 6 m: most thing voxels lie in no box (once all assigned "nearest" with exit 0)."""
+    import shutil
+
+    root = str(tmp_path / "shifted")
+    shutil.copytree(nus[0], root)
+    table = os.path.join(root, "v1.0-mini", "sample_annotation.json")
+    anns = json.load(open(table))
+    for a in anns:
+        a["translation"][0] += 6.0
+    json.dump(anns, open(table, "w"))
+    out = str(tmp_path / "info_{split}.json")
+    with pytest.raises(DatasetError, match=r"thing voxels .* lie in no box .*--max-outside-fraction"):
+        prepare_nuscenes(root, "v1.0-mini", out, instances_root=str(tmp_path / "p1"), quiet=True)
+    assert not os.path.exists(out.format(split="train"))         # no info file over guessed instances
+    rep = prepare_nuscenes(root, "v1.0-mini", out, instances_root=str(tmp_path / "p2"), quiet=True,
+                           max_outside_fraction=1.0)
+    assert all(st["outside_fraction"] > 0.5 for st in rep.values())
+    assert "warning: split train:" in capsys.readouterr().err
+    with pytest.raises(DatasetError, match=r"no split\(s\) \['vall'\]; its splits"):
+        prepare_nuscenes(root, "v1.0-mini", out, splits=["vall"], quiet=True)
 
 
 def test_waymo_round_trip(tmp_path):
     root = str(tmp_path / "w")
-    make_synthetic.main(["--preset", "test", "--format", "waymo", "--out", root, "--seed", str(SEED), "--frames", "2",
-                         "--num-val", "0", "--quiet", "--arch", "auto"])
+    write_synthetic_dataset("test", "waymo", root, SEED, {"frames": 2, "num_val": 0}, quiet=True)
     rec = synthetic.generate_scene(synthetic.get_preset("test", dataset="waymo", frames=2, num_val=0), 0, SEED)
     ds = build_dataset("waymo", root, "train", lidar_depth=True)
     assert len(ds) == 2 and ds.table.name == "occ3d_waymo"
@@ -165,14 +188,18 @@ def test_waymo_round_trip(tmp_path):
         assert (item["lidar_depth"] > 0).sum() > 100
 
 
-def test_show_sample_writes_png(nus, tmp_path):
+def test_sample_picture_writes_png(nus, tmp_path):
+    from sgetaichi.data.visualize import dataset_sample_picture, write_png
+
     root, _ = nus
     out = str(tmp_path / "s.png")
-    show_sample.main(["--format", "nuscenes", "--root", root, "--split", "val", "--index", "1", "--out", out,
-                      "--version", "v1.0-mini"])
+    ds = build_dataset("nuscenes", root, "val", version="v1.0-mini")
+    write_png(out, dataset_sample_picture(ds, 1, "nuscenes val"))
     img = cv2.imread(out)
     assert img is not None and img.shape[0] > 100 and img.shape[1] > 400
     assert img.reshape(-1, 3).std(0).min() > 10          # not a blank picture
+    with pytest.raises(DatasetError, match=f"index {len(ds)} is outside the {len(ds)} frames"):
+        dataset_sample_picture(ds, len(ds))
 
 
 def test_prepare_waymo_converts_mmdet3d_infos(tmp_path):
@@ -180,7 +207,7 @@ def test_prepare_waymo_converts_mmdet3d_infos(tmp_path):
     writer's own info file."""
     import pickle
 
-    import prepare_waymo
+    from sgetaichi.data import waymo_infos
     from sgetaichi.data.formats import write_waymo
     from sgetaichi.data.frame_info import load_info
     from sgetaichi.data.toy_scene import make_toy_scene
@@ -193,7 +220,7 @@ def test_prepare_waymo_converts_mmdet3d_infos(tmp_path):
     for f in ours:
         idx = f.frame_index                               # split 0, sequence 0
         images = {}
-        for k, (cam, path) in enumerate(zip(prepare_waymo.WAYMO_CAMS, f.image_paths)):
+        for k, (cam, path) in enumerate(zip(waymo_infos.WAYMO_CAMS, f.image_paths)):
             os.makedirs(data_root / "training" / f"image_{k}", exist_ok=True)
             img = cv2.imread(path)
             cv2.imwrite(str(data_root / "training" / f"image_{k}" / f"{idx:07d}.jpg"), img,
@@ -209,9 +236,10 @@ def test_prepare_waymo_converts_mmdet3d_infos(tmp_path):
     with open(tmp_path / "infos.pkl", "wb") as fh:
         pickle.dump({"metainfo": {"version": "1.1"}, "data_list": data_list[::-1]}, fh)
     out = str(tmp_path / "converted.json")
-    assert prepare_waymo.convert(str(tmp_path / "infos.pkl"), str(data_root), str(occ_root), "train", out,
-                                 grid={"range": list(scene.grid_range), "voxel_size": scene.voxel_size,
-                                       "shape": list(scene.frames[0].semantics.shape)}) == 3
+    grid = {"range": list(scene.grid_range), "voxel_size": scene.voxel_size,
+            "shape": list(scene.frames[0].semantics.shape)}
+    assert waymo_infos.convert_waymo_infos(str(tmp_path / "infos.pkl"), str(data_root), str(occ_root), "train",
+                                           out, grid=grid) == 3
     a = build_dataset("waymo", str(occ_root), "train")
     b = build_dataset("waymo", str(occ_root), "train", info_file=out)
     assert [f.frame_index for f in b.frames] == [0, 1, 2] and b.frames[1].prev == b.frames[0].token

@@ -1,6 +1,8 @@
-"""tools/engine_demo.py at small scale: every file is written and readable."""
-import importlib.util
+"""tools/engine_demo.py at small scale (run as a user runs it): every file is written and readable."""
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -9,20 +11,18 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _load():
-    spec = importlib.util.spec_from_file_location("engine_demo", ROOT / "tools" / "engine_demo.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_engine_demo_small(tmp_path):
     o3d = pytest.importorskip("open3d", reason="open3d (the export extra) is not installed")
     import cv2
 
-    res = _load().main(["--small", "--out", str(tmp_path), "--channels", "8", "--ellipsoids", "20",
-                        "--threshold", "0.3"])
-    paths, summary = res["paths"], res["summary"]
+    r = subprocess.run([sys.executable, str(ROOT / "tools" / "engine_demo.py"), "--small", "--out", str(tmp_path),
+                        "--channels", "8", "--ellipsoids", "20", "--threshold", "0.3", "--arch", "cpu"],
+                       capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)}, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    paths = {k: tmp_path / f for k, f in (("voxels", "voxels.ply"), ("gaussians", "gaussians.ply"),
+                                          ("ellipsoids", "ellipsoids.ply"), ("bev", "bev.png"),
+                                          ("summary", "summary.json"))}
+    summary = json.loads(paths["summary"].read_text())
     assert all(Path(p).is_file() for p in paths.values())
     assert json.loads(Path(paths["summary"]).read_text())["gaussians"] == 256
     assert summary["voxels_above_threshold"] > 0

@@ -1,4 +1,5 @@
-"""tools/eval_predictions.py on tiny hand-made datasets in both Occ3D layouts.
+"""The offline evaluation (sgetaichi.metrics.offline, what tools/eval_predictions.py runs) on tiny
+hand-made datasets in both Occ3D layouts.
 
 Each frame is a (4, 2, 2) grid: free everywhere, road on [0, :, 0] (2 voxels),
 a car of gt id 1 on [1, :, 0] (2 voxels). Two scenes of two frames:
@@ -12,18 +13,15 @@ AQ_A = 1/4 * 4 * 4/5 = 0.8, AQ = (0.8 + 0.5) / 2 = 0.65; AQ_1 = (2/3 + 1 + 1 + 1
 """
 import json
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tools"))
-import eval_predictions  # noqa: E402
-
-from sgetaichi.classes import OCC3D_NUSCENES, OCC3D_WAYMO  # noqa: E402
-from sgetaichi.metrics import save_prediction  # noqa: E402
-from sgetaichi.metrics.gt_files import list_samples  # noqa: E402
+from sgetaichi.classes import OCC3D_NUSCENES, OCC3D_WAYMO
+from sgetaichi.data.errors import DatasetError
+from sgetaichi.metrics import format_per_scene, format_table, save_prediction
+from sgetaichi.metrics.gt_files import list_samples
+from sgetaichi.metrics.offline import evaluate_predictions
 
 SHAPE = (4, 2, 2)
 BAD = (3, 0, 1)
@@ -98,10 +96,9 @@ def write_waymo(tmp_path):
     return root, preds
 
 
-def run_tool(tmp_path, argv):
-    out = tmp_path / "results.json"
-    assert eval_predictions.main(argv + ["--out", str(out)]) == 0
-    return json.loads(out.read_text())
+def run_eval(fmt, root, preds, split=None, **kw):
+    """The results as the tool writes them (through json)."""
+    return json.loads(json.dumps(evaluate_predictions(fmt, root, preds, split, **kw), default=str))
 
 
 def check_masked(r):
@@ -119,18 +116,16 @@ def check_unmasked(r):
 
 def test_nuscenes_layout_with_annotations(tmp_path, capsys):
     root, preds = write_nuscenes(tmp_path)
-    r = run_tool(tmp_path, ["--format", "occ3d_nuscenes", "--root", str(root), "--split", "val",
-                            "--pred-dir", str(preds), "--per-scene"])
+    r = run_eval("occ3d_nuscenes", root, preds, "val", per_scene=True)
     check_masked(r)
     assert [s["scene"] for s in r["per_scene"]] == ["scene-b", "scene-a"]   # the split's order
     by = {s["scene"]: s for s in r["per_scene"]}
     assert by["scene-a"]["AQ"] == 1.0 and by["scene-b"]["AQ"] == pytest.approx(0.5)
     assert r["config"]["mask"] == "camera" and r["protocol"] == "lags"
     assert r["config"]["unscored_prediction_scenes"] == []
-    printed = capsys.readouterr().out
+    printed = format_table(r) + format_per_scene(r)
     assert "STQ" in printed and "86.60" in printed and "scene-b" in printed
-    r = run_tool(tmp_path, ["--format", "occ3d_nuscenes", "--root", str(root), "--split", "val",
-                            "--pred-dir", str(preds), "--mask", "none"])
+    r = run_eval("occ3d_nuscenes", root, preds, "val", mask="none")
     check_unmasked(r)
 
 
@@ -145,31 +140,47 @@ def test_nuscenes_frames_follow_timestamps_else_names(tmp_path):
     assert [s.token for s in list_samples("occ3d_nuscenes", root, order=order)] == ["a001", "a000"]
 
 
-def test_nuscenes_layout_scenes_from_prediction_folder(tmp_path):
+def test_nuscenes_layout_with_an_order_instead_of_annotations(tmp_path):
     root, preds = write_nuscenes(tmp_path, with_annotations=False)
-    r = run_tool(tmp_path, ["--format", "occ3d_nuscenes", "--root", str(root), "--pred-dir", str(preds),
-                            "--protocol", "step"])
+    order = tmp_path / "order.json"
+    order.write_text(json.dumps({"scene-a": ["a000", "a001"], "scene-b": ["b000", "b001"]}))
+    r = run_eval("occ3d_nuscenes", root, preds, order=str(order), protocol="step")
     check_masked(r)
     assert r["protocol"] == "step"
 
 
+def test_a_split_that_does_not_exist_lists_those_there_are(tmp_path):
+    """Never scores whatever the prediction folder holds (it once did, exit 0)."""
+    root, preds = write_nuscenes(tmp_path)
+    with pytest.raises(DatasetError, match=r"no split 'vall'; its splits: \['train', 'val'\]"):
+        evaluate_predictions("occ3d_nuscenes", root, preds, "vall")
+    with pytest.raises(DatasetError, match=r"name the split.*\['train', 'val'\]"):
+        evaluate_predictions("occ3d_nuscenes", root, preds)
+    (root / "annotations.json").unlink()
+    with pytest.raises(DatasetError, match="annotations.json"):
+        evaluate_predictions("occ3d_nuscenes", root, preds, "val")
+    wroot, wpreds = write_waymo(tmp_path)
+    with pytest.raises(DatasetError, match=r"split folder .*vall does not exist.*\['validation'\]"):
+        evaluate_predictions("occ3d_waymo", wroot, wpreds, "vall")
+
+
 def test_waymo_layout_masks(tmp_path):
     root, preds = write_waymo(tmp_path)
-    base = ["--format", "occ3d_waymo", "--root", str(root), "--split", "validation", "--pred-dir", str(preds)]
-    check_masked(run_tool(tmp_path, base))                       # mask_camera & infov
-    check_unmasked(run_tool(tmp_path, base + ["--mask", "lidar"]))
-    check_unmasked(run_tool(tmp_path, base + ["--mask", "none"]))
+    check_masked(run_eval("occ3d_waymo", root, preds, "validation"))          # mask_camera & infov
+    check_unmasked(run_eval("occ3d_waymo", root, preds, "validation", mask="lidar"))
+    check_unmasked(run_eval("occ3d_waymo", root, preds, "validation", mask="none"))
 
 
 def test_missing_and_corrupt_predictions_name_the_file(tmp_path):
     root, preds = write_waymo(tmp_path)
-    base = ["--format", "occ3d_waymo", "--root", str(root), "--split", "validation", "--pred-dir", str(preds)]
     victim = preds / "scene-b" / "001.npz"
     victim.write_bytes(b"not a zip at all")
     with pytest.raises(ValueError, match="001.npz"):
-        eval_predictions.main(base)
+        evaluate_predictions("occ3d_waymo", root, preds, "validation")
     victim.unlink()
     with pytest.raises(FileNotFoundError, match="001.npz"):
-        eval_predictions.main(base)
-    with pytest.raises(FileNotFoundError, match="split folder"):
-        eval_predictions.main(base[:-3] + ["test", "--pred-dir", str(preds)])
+        evaluate_predictions("occ3d_waymo", root, preds, "validation")
+    with pytest.raises(DatasetError, match="split folder"):
+        evaluate_predictions("occ3d_waymo", root, preds, "test")
+    with pytest.raises(DatasetError, match="prediction folder"):
+        evaluate_predictions("occ3d_waymo", root, tmp_path / "nowhere", "validation")

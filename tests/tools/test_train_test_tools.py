@@ -1,24 +1,26 @@
-"""tools/train.py then tools/test.py end to end, and their errors on bad files."""
+"""What tools/train.py and tools/test.py run (sgetaichi.training.run), end to end, and their errors."""
 import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
 
+from sgetaichi.config import ConfigError
+from sgetaichi.training.checkpoint import CheckpointError
+from sgetaichi.training.run import results_path, run_evaluation, run_training
+
 ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT / "tests" / "training"))
-import training_double as d  # noqa: E402
 
 
-def load_tool(name):
-    spec = importlib.util.spec_from_file_location(f"tool_{name}", ROOT / "tools" / f"{name}.py")
+def _load_double():
+    """The model / dataset double beside the training tests (a test helper, not a tool)."""
+    spec = importlib.util.spec_from_file_location("training_double", ROOT / "tests" / "training" / "training_double.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
 
 
-train_tool, test_tool = load_tool("train"), load_tool("test")
+d = _load_double()
 
 DOUBLE_CONFIG = """
 data: {format: nuscenes, root: unused, val: {num_scenes: 2}}
@@ -39,8 +41,7 @@ def test_train_then_test_with_the_double(tmp_path, capsys):
     cfg = tmp_path / "double.yaml"
     cfg.write_text(DOUBLE_CONFIG)
     work = tmp_path / "work"
-    rc = train_tool.main([str(cfg), "--ti-arch", "cpu", "--work-dir", str(work), "--seed", "3",
-                          "train.ema.enabled=true"], components=d.COMPONENTS)
+    rc = run_training(cfg, ["train.ema.enabled=true"], work, seed=3, ti_arch="cpu", components=d.COMPONENTS)
     assert rc == 0
     out = capsys.readouterr().out
     assert "trained 5 iterations" in out
@@ -48,13 +49,13 @@ def test_train_then_test_with_the_double(tmp_path, capsys):
     assert any((work / "tensorboard").iterdir())
     assert "seed: 3" in (work / "config.yaml").read_text()
     # Resuming a finished run trains nothing more.
-    assert train_tool.main([str(cfg), "--ti-arch", "cpu", "--work-dir", str(work), "--resume", "--seed", "3",
-                            "train.ema.enabled=true"], components=d.COMPONENTS) == 0
+    assert run_training(cfg, ["train.ema.enabled=true"], work, resume=True, seed=3, ti_arch="cpu",
+                         components=d.COMPONENTS) == 0
     assert "trained 0 iterations" in capsys.readouterr().out
 
     res, preds = tmp_path / "res.json", tmp_path / "preds"
-    rc = test_tool.main([str(cfg), str(work / "model_final.pth"), "--ti-arch", "cpu", "--out", str(res),
-                         "--save-preds", str(preds)], components=d.COMPONENTS)
+    rc = run_evaluation(cfg, work / "model_final.pth", save_preds=preds, out=res, ti_arch="cpu",
+                      components=d.COMPONENTS)
     assert rc == 0
     out = capsys.readouterr().out
     assert "STQ" in out and "samples/s" in out and "ema weights" in out
@@ -63,23 +64,29 @@ def test_train_then_test_with_the_double(tmp_path, capsys):
     assert len(list(preds.glob("val-*/tok*.npz"))) == 8
 
 
-def test_bad_files_are_named(tmp_path, capsys):
+def test_bad_files_are_named(tmp_path):
     cfg = tmp_path / "double.yaml"
     cfg.write_text(DOUBLE_CONFIG)
     missing = tmp_path / "nope.pth"
-    assert test_tool.main([str(cfg), str(missing), "--ti-arch", "cpu"], components=d.COMPONENTS) == 2
-    assert f"checkpoint not found: {missing}" in capsys.readouterr().err
+    with pytest.raises(CheckpointError, match=f"checkpoint not found: {missing}"):
+        run_evaluation(cfg, missing, ti_arch="cpu", components=d.COMPONENTS)
     corrupt = tmp_path / "corrupt.pth"
     corrupt.write_bytes(b"\x80\x02not a checkpoint")
-    assert test_tool.main([str(cfg), str(corrupt), "--ti-arch", "cpu"], components=d.COMPONENTS) == 2
-    assert "corrupt.pth is corrupt" in capsys.readouterr().err
-    assert train_tool.main([str(tmp_path / "none.yaml"), "--ti-arch", "cpu"], components=d.COMPONENTS) == 2
-    assert "none.yaml" in capsys.readouterr().err
-    assert train_tool.main([str(cfg), "--ti-arch", "cpu", "train.lrr=1"], components=d.COMPONENTS) == 2
-    assert "'train.lrr'" in capsys.readouterr().err
-    assert train_tool.main([str(cfg), "--ti-arch", "cpu", "--work-dir", str(tmp_path / "w"), "--resume"],
-                           components=d.COMPONENTS) == 2
-    assert "no checkpoint in" in capsys.readouterr().err
+    with pytest.raises(CheckpointError, match="corrupt.pth is corrupt"):
+        run_evaluation(cfg, corrupt, ti_arch="cpu", components=d.COMPONENTS)
+    with pytest.raises(ConfigError, match="none.yaml"):
+        run_training(tmp_path / "none.yaml", ti_arch="cpu", components=d.COMPONENTS)
+    with pytest.raises(ConfigError, match="'train.lrr'"):
+        run_training(cfg, ["train.lrr=1"], ti_arch="cpu", components=d.COMPONENTS)
+    with pytest.raises(CheckpointError, match="no checkpoint in"):
+        run_training(cfg, work_dir=tmp_path / "w", resume=True, ti_arch="cpu", components=d.COMPONENTS)
+
+
+def test_results_file_naming():
+    assert results_path("checkpoints/cpu_tiny.pth") == Path("checkpoints/cpu_tiny.results.json")
+    assert results_path("w/model_final.pth") == Path("w/model_final.results.json")
+    assert results_path("w/weights.bin") == Path("w/weights.bin.results.json")
+    assert (ROOT / "checkpoints" / "cpu_tiny.results.json").is_file()     # the shipped model's, same scheme
 
 
 # ------------------------------------------------------- the real model and data
@@ -103,9 +110,10 @@ def keep_torch_threads():
 
 @pytest.fixture(scope="module")
 def test_world(tmp_path_factory):
+    from sgetaichi.data.synthetic.dataset_writer import write_synthetic_dataset
+
     out = tmp_path_factory.mktemp("world") / "synthetic_test"
-    load_tool("make_synthetic").main(["--preset", "test", "--format", "nuscenes", "--out", str(out),
-                                      "--seed", "0", "--quiet", "--arch", "cpu"])
+    write_synthetic_dataset("test", "nuscenes", str(out), seed=0, quiet=True)
     return out
 
 
@@ -122,7 +130,7 @@ def test_train_then_test_on_the_test_preset(test_world, tmp_path, capsys):
                   "progress": False, "tensorboard": False},
         "eval": {"progress": False}}))
     work = tmp_path / "work"
-    assert train_tool.main([str(cfg), "--ti-arch", "cpu", "--work-dir", str(work)]) == 0
+    assert run_training(cfg, work_dir=work, ti_arch="cpu") == 0
     assert "trained 3 iterations" in capsys.readouterr().out
     import csv
 
@@ -140,8 +148,8 @@ def test_train_then_test_on_the_test_preset(test_world, tmp_path, capsys):
     assert [h["loss"] for h in rest] == [float(r["loss"]) for r in rows[1:]]
 
     res, preds = tmp_path / "res.json", tmp_path / "preds"
-    assert test_tool.main([str(cfg), str(work / "checkpoints" / "iter_0000003.pth"), "--ti-arch", "cpu",
-                           "--out", str(res), "--save-preds", str(preds)]) == 0
+    assert run_evaluation(cfg, work / "checkpoints" / "iter_0000003.pth", save_preds=preds, out=res,
+                        ti_arch="cpu") == 0
     out = capsys.readouterr().out
     assert "mIoU" in out and "samples/s" in out
     results = json.loads(res.read_text())
@@ -154,3 +162,87 @@ def test_train_then_test_on_the_test_preset(test_world, tmp_path, capsys):
     assert len(files) == 4
     sem, inst = load_prediction(files[0])
     assert sem.shape == inst.shape == (40, 40, 8)
+
+
+def test_model_grid_against_the_data_grid_before_the_model_is_built(test_world, tmp_path):
+    """cpu_tiny's 100x100x8 grid on the test world's 40x40x8: an error naming model.grid and both grids,
+    before any model is built (it once ran the whole model first, then failed on a shape)."""
+    import dataclasses
+
+    from sgetaichi.config import load_config
+    from sgetaichi.training import Components
+    from sgetaichi.training.eval_data import build_eval_dataset
+
+    def no_model(*a, **k):
+        raise AssertionError("the model was built before the grids were compared")
+
+    comps = dataclasses.replace(Components.default(), build_model=no_model)
+    cfg = ROOT / "configs" / "cpu_tiny.yaml"
+    over = [f"data.root={test_world}"]
+    match = r"model.grid \(range .* \(100x100x8 voxels\)\) does not match the grid of the dataset .* \(40x40x8 voxels\)"
+    with pytest.raises(ConfigError, match=match):
+        run_training(cfg, over, tmp_path / "w", ti_arch="cpu", components=comps)
+    with pytest.raises(ConfigError, match=match):
+        build_eval_dataset(load_config(cfg, over), comps)
+    # The fix the message names works.
+    fixed = over + ["model.grid.pc_range=[-16,-16,-1,16,16,5.4]"]
+    assert len(build_eval_dataset(load_config(cfg, fixed), comps)) == 4
+
+
+def test_checkpoint_grid_against_the_config(tmp_path):
+    from sgetaichi.training.grid_check import check_checkpoint_grid
+
+    grid = {"pc_range": [-40.0, -40.0, -1.0, 40.0, 40.0, 5.4], "voxel_size": 0.8}
+    ckpt = {"config": {"model": {"grid": grid}}}
+    check_checkpoint_grid(ckpt, {"grid": dict(grid)}, "a.pth")
+    check_checkpoint_grid({"config": None}, {"grid": grid}, "a.pth")          # nothing saved: nothing to check
+    with pytest.raises(ConfigError, match=r"a.pth was trained with model.grid .*100x100x8.* the config .*40x40x8"):
+        check_checkpoint_grid(ckpt, {"grid": {"pc_range": [-16, -16, -1, 16, 16, 5.4], "voxel_size": 0.8}}, "a.pth")
+
+
+def test_a_crashed_save_preds_run_says_how_far_it_got(tmp_path, capsys):
+    """The 6th of 8 val frames cannot be read: one error line, then how many predictions were written."""
+    import dataclasses
+    import functools
+
+    from sgetaichi import cli
+    from sgetaichi.data.errors import DatasetError
+
+    cfg = tmp_path / "double.yaml"
+    cfg.write_text(DOUBLE_CONFIG)
+    work = tmp_path / "work"
+    assert run_training(cfg, work_dir=work, ti_arch="cpu", components=d.COMPONENTS) == 0
+
+    class Broken:
+        """The double's val frames; the 6th cannot be read. Scenes known without reading items."""
+
+        def __init__(self, inner):
+            self.inner, self.class_table = inner, inner.class_table
+
+        def __len__(self):
+            return len(self.inner)
+
+        def __getitem__(self, i):
+            if i == 5:
+                raise DatasetError("samples/CAM_FRONT/tok1_1.jpg: JPEG file is truncated")
+            return self.inner[i]
+
+        def scenes(self):
+            n = self.inner.frames_per_scene
+            return [(name, list(range(k * n, (k + 1) * n))) for k, name in enumerate(self.inner.scenes)]
+
+    @functools.wraps(d.build_dataset)       # the config's data keys are read from its signature
+    def broken_dataset(*args, **kwargs):
+        return Broken(d.build_dataset(*args, **kwargs))
+
+    comps = dataclasses.replace(d.COMPONENTS, build_dataset=broken_dataset)
+    preds = tmp_path / "preds"
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as info:
+        cli.run_main(lambda argv: run_evaluation(cfg, work / "model_final.pth", save_preds=preds, ti_arch="cpu",
+                                                 components=comps), [], prog="test.py")
+    assert info.value.code == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err[0] == "test.py: error: samples/CAM_FRONT/tok1_1.jpg: JPEG file is truncated"
+    assert err[1].startswith(f"wrote 5 of 8 predictions to {preds} before the failure (last: ")
+    assert len(list(preds.glob("*/*.npz"))) == 5

@@ -10,7 +10,7 @@ Cameras and the LiDAR are thin layers over it.
 import numpy as np
 import taichi as ti
 
-from engine import _runtime
+import engine
 
 from .kinds import KIND, KIND_ALBEDO
 from .world import BOX, CYLINDER, FrameWorld
@@ -235,7 +235,7 @@ def cast_rays(fw: FrameWorld, origins, dirs, t_far: float = 200.0, prims: np.nda
     Returns dict: t (R,) float32 metres (inf where nothing), id (R,) int32 primitive index,
         GROUND or NOTHING, normal (R, 3) float32, ground_kind (R,) int32 (-1 off the ground).
     """
-    _runtime.ensure_init()
+    engine.ensure_init()
     dirs = np.ascontiguousarray(dirs, dtype=np.float32)
     if dirs.ndim != 2 or dirs.shape[1] != 3:
         raise ValueError(f"cast_rays: dirs must be (R, 3), got {dirs.shape}")

@@ -13,7 +13,7 @@ Both are Taichi kernels with numpy twins (``_voxelize_reference``,
 import numpy as np
 import taichi as ti
 
-from engine import _runtime
+import engine
 
 from .kinds import KIND
 from .world import BOX, CYLINDER, FrameWorld
@@ -117,7 +117,7 @@ def voxelize(fw: FrameWorld, grid_range, voxel_size: float, thing_kinds, sub: in
     Returns: prim (X, Y, Z) int32 primitive index or -1; kind (X, Y, Z) int16 kind index or -1
     (empty), the ground layer included.
     """
-    _runtime.ensure_init()
+    engine.ensure_init()
     shape = grid_shape(grid_range, voxel_size)
     key = np.full(shape, -1, np.int32)
     if len(fw.prim_f):
@@ -245,7 +245,7 @@ def observe(occupied: np.ndarray, origins, dirs, tmax, grid_range, voxel_size: f
 
     Returns: (X, Y, Z) uint8 0/1.
     """
-    _runtime.ensure_init()
+    engine.ensure_init()
     occ = np.ascontiguousarray(occupied, dtype=np.uint8)
     dirs = np.ascontiguousarray(dirs, np.float32)
     if dirs.ndim != 2 or dirs.shape[1] != 3:

@@ -1,0 +1,38 @@
+"""Loading a checkpoint's weights into a model for evaluation."""
+from __future__ import annotations
+
+from .checkpoint import CheckpointError
+
+
+def load_weights(model, ckpt: dict, path, use_ema: bool = True) -> str:
+    """Load the EMA weights (when asked for and present) or the raw ones into ``model``.
+
+    Args:
+        model: the ``torch.nn.Module`` built from the checkpoint's config.
+        ckpt: a dict of :func:`sgetaichi.training.checkpoint.load_checkpoint`
+            (``model`` state dict, optional ``ema`` with its ``module`` state dict).
+        path: the checkpoint's file, named in errors.
+        use_ema: prefer the EMA weights.
+
+    Returns:
+        "ema" or "model": which weights were loaded.
+
+    Raises:
+        CheckpointError: the checkpoint holds no weights, or they do not fit the model.
+    """
+    ema = ckpt.get("ema")
+    if use_ema and ema:
+        which, state = "ema", ema.get("module") if isinstance(ema, dict) else None
+    else:
+        which, state = "model", ckpt.get("model")
+    if not isinstance(state, dict):
+        raise CheckpointError(f"checkpoint {path} holds no {which} weights")
+    try:
+        missing, unexpected = model.load_state_dict(state, strict=False)
+    except RuntimeError as e:      # a tensor of the wrong shape
+        raise CheckpointError(f"checkpoint {path} does not fit the model of the config: "
+                              f"{' '.join(str(e).split())[:400]}") from None
+    if missing or unexpected:
+        raise CheckpointError(f"checkpoint {path} does not fit the model of the config: "
+                              f"missing {list(missing)[:5]}, unexpected {list(unexpected)[:5]}")
+    return which
