@@ -112,7 +112,7 @@ class _SceneTracks:
     gt: dict = field(default_factory=dict)      # gt key -> |g|
     pred: dict = field(default_factory=dict)    # pred key -> |p|
     pairs: dict = field(default_factory=dict)   # (gt key, pred key) -> TPA
-    gt_class: dict = field(default_factory=dict)  # gt key -> {gt class id: voxels}
+    gt_class: dict = field(default_factory=dict)  # (gt key, gt class id) -> voxels
     confusion: np.ndarray | None = None         # (C, C) int64, this scene only
     aq1_sum: float = 0.0                        # sum over frames of the per-frame AQ numerators
     n_gt_1: int = 0                             # gt tracks counted frame by frame
@@ -129,10 +129,13 @@ class _SceneTracks:
         """sum_g 1/|g| sum_p TPA^2 / (|p| + |g| - TPA) over this scene's tracks."""
         return sum(self.track_aq().values())
 
-    def class_of(self, g) -> int:
-        """A gt track's class: the gt class of most of its voxels (ties: the lower id)."""
-        counts = self.gt_class[g]
-        return min(counts, key=lambda c: (-counts[c], c))
+    def track_classes(self) -> dict:
+        """gt key -> its class: the gt class of most of its voxels (ties: the lower id)."""
+        best: dict = {}
+        for (g, c), n in self.gt_class.items():
+            if g not in best or (-n, c) < best[g]:
+                best[g] = (-n, c)
+        return {g: c for g, (_, c) in best.items()}
 
 
 def _add_counts(table: dict, keys, counts) -> None:
@@ -314,9 +317,9 @@ class PanopticTrackingMetrics:
         # The gt classes under each gt track (for per-class AQ): one bincount over (track, class).
         in_gt = gt_mask[sel]
         cls_counts = np.bincount(ginv[in_gt] * C + g[sel][in_gt], minlength=gu.size * C).reshape(gu.size, C)[g0:]
-        for key, row in zip(gkeys, cls_counts):
-            nz = np.flatnonzero(row)
-            _add_counts(scene.gt_class.setdefault(key, {}), nz.tolist(), row[nz].tolist())
+        rows, cols = np.nonzero(cls_counts)
+        _add_counts(scene.gt_class, [(gkeys[r], c) for r, c in zip(rows.tolist(), cols.tolist())],
+                    cls_counts[rows, cols].tolist())
         _add_counts(scene.pred, pkeys, psize.tolist())
         rows, cols = np.nonzero(tpa)
         _add_counts(scene.pairs, [(gkeys[r], pkeys[c]) for r, c in zip(rows.tolist(), cols.tolist())],
@@ -339,8 +342,9 @@ class PanopticTrackingMetrics:
         C = self.num_classes
         sums, counts = np.zeros(C, dtype=np.float64), np.zeros(C, dtype=np.int64)
         per_track = s.track_aq()
+        classes = s.track_classes()
         for g, v in per_track.items():
-            c = s.class_of(g)
+            c = classes[g]
             sums[c] += v
             counts[c] += 1
         return sums, counts, sum(per_track.values())
