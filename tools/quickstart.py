@@ -3,7 +3,7 @@
 
     python tools/quickstart.py                       # everything, into out/quickstart
     python tools/quickstart.py --train-iters 0       # skip the short training
-    python tools/quickstart.py --preset test --checkpoint none --out /tmp/qs   # seconds (no shipped model)
+    python tools/quickstart.py --preset test --checkpoint none --out /tmp/qs   # a minute or two (no shipped model)
 
 Steps, each printed with its progress:
 

@@ -15,10 +15,16 @@ def results_path(checkpoint) -> Path:
     """Where test results go by default: ``<checkpoint without .pth>.results.json`` beside it.
 
     The one naming scheme of the shipped files (``checkpoints/cpu_tiny.pth``,
-    ``cpu_tiny.results.json``, ``cpu_tiny.log.csv``).
+    ``cpu_tiny.results.json``, ``cpu_tiny.log.csv``). A results file already there
+    is never overwritten (it may be the shipped one): the first free
+    ``<stem>.results.<n>.json`` is taken instead.
     """
     p = Path(checkpoint)
-    return p.with_name((p.stem if p.suffix == ".pth" else p.name) + ".results.json")
+    stem = p.stem if p.suffix == ".pth" else p.name
+    out, n = p.with_name(f"{stem}.results.json"), 1
+    while out.exists():
+        out, n = p.with_name(f"{stem}.results.{n}.json"), n + 1
+    return out
 
 
 def run_training(config, overrides=(), work_dir=None, resume=False, seed=None, ti_arch="auto",

@@ -82,11 +82,16 @@ def test_bad_files_are_named(tmp_path):
         run_training(cfg, work_dir=tmp_path / "w", resume=True, ti_arch="cpu", components=d.COMPONENTS)
 
 
-def test_results_file_naming():
-    assert results_path("checkpoints/cpu_tiny.pth") == Path("checkpoints/cpu_tiny.results.json")
-    assert results_path("w/model_final.pth") == Path("w/model_final.results.json")
-    assert results_path("w/weights.bin") == Path("w/weights.bin.results.json")
-    assert (ROOT / "checkpoints" / "cpu_tiny.results.json").is_file()     # the shipped model's, same scheme
+def test_results_file_naming(tmp_path):
+    assert results_path(tmp_path / "model_final.pth") == tmp_path / "model_final.results.json"
+    assert results_path(tmp_path / "weights.bin") == tmp_path / "weights.bin.results.json"
+    # the shipped model's results follow the scheme, and a new evaluation never overwrites them
+    assert (ROOT / "checkpoints" / "cpu_tiny.results.json").is_file()
+    assert results_path(ROOT / "checkpoints" / "cpu_tiny.pth").name.startswith("cpu_tiny.results.")
+    assert results_path(ROOT / "checkpoints" / "cpu_tiny.pth") != ROOT / "checkpoints" / "cpu_tiny.results.json"
+    (tmp_path / "model_final.results.json").write_text("{}")
+    (tmp_path / "model_final.results.1.json").write_text("{}")
+    assert results_path(tmp_path / "model_final.pth") == tmp_path / "model_final.results.2.json"
 
 
 # ------------------------------------------------------- the real model and data
