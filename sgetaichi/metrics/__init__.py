@@ -3,7 +3,7 @@
 ``PanopticTrackingMetrics`` streams frames in scene order; ``format_table``
 prints its results like the paper's Table; ``save_prediction`` /
 ``load_prediction`` are the prediction file format that ``tools/eval_predictions.py``
-scores.
+scores; :mod:`sgetaichi.metrics.offline` is that scoring of a prediction folder.
 """
 from .panoptic_tracking import PROTOCOLS, PanopticTrackingMetrics
 from .predictions import load_prediction, prediction_path, save_prediction

@@ -6,6 +6,9 @@
 - :mod:`.checkpoint`: atomic checkpoints and exact resume.
 - :mod:`.distributed`: torchrun / DDP set-up, sharding, reductions.
 - :mod:`.augment`: the 3D flip / rotation of the single-frame stage.
+- :mod:`.run`: what tools/train.py and tools/test.py do; :mod:`.grid_check` (model.grid
+  against the data's), :mod:`.weights` (checkpoint weights for evaluation),
+  :mod:`.eval_data` (the evaluation dataset of a config).
 - :mod:`.schedule`, :mod:`.ema`, :mod:`.sampler`, :mod:`.batch`, :mod:`.logging`.
 """
 from .components import Components
