@@ -20,9 +20,9 @@ exit status 2. Expected errors are the project's own (:data:`EXPECTED_ERRORS`:
 DatasetError, ConfigError, CheckpointError, BackendUnavailableError,
 :class:`CommandError`), a ValueError, TypeError, LookupError or OSError that a
 ``raise`` statement of ``engine`` or ``sgetaichi`` raised (their input checks),
-and an ``OSError`` that names a file (open() of a missing path). Anything else is a bug and keeps its traceback (exit 1), as
-do all errors under ``--debug`` (or ``SGETAICHI_DEBUG=1``). Ctrl-C prints one
-line and exits 130.
+and an ``OSError`` that names a file (open() of a missing path). Anything else
+is a bug and keeps its traceback (exit 1), as do all errors under ``--debug``
+(or ``SGETAICHI_DEBUG=1``). Ctrl-C prints one line and exits 130.
 
 A tool that has written part of its output registers :func:`on_failure` with a
 callable returning a line ("wrote 12 of 80 predictions ..."): it is printed
