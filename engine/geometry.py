@@ -3,6 +3,17 @@ from __future__ import annotations
 
 import torch
 
+# Smallest standard deviation (metres) splat and render_depth use: they clamp scales up to
+# it. In float32 the splat weight 1 / (s0 s1 s2) overflows below ~5e-13 m (NaN features)
+# and intermediate gradients earlier; 1 micrometre leaves every intermediate finite with a
+# wide margin, and it is far below what a voxel or a pixel resolves.
+SCALE_FLOOR = 1e-6
+
+
+def floor_scales(scales: torch.Tensor) -> torch.Tensor:
+    """``scales`` (..., 3) metres clamped up to :data:`SCALE_FLOOR`; no gradient flows below it."""
+    return scales.clamp_min(SCALE_FLOOR)
+
 
 def normalize_quaternion(q: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
     """Unit quaternions (..., 4), wxyz; gradients flow through the normalisation."""

@@ -21,6 +21,7 @@ import torch
 from .._runtime import check_device
 from ..cameras import Cameras
 from ..field import GaussianField
+from ..geometry import floor_scales
 from ._project import Projected, project_gaussians
 from ._taichi import composite
 from ._tiles import bin_gaussians
@@ -60,7 +61,8 @@ def render_depth(field: GaussianField, cameras: Cameras, near: float = 0.01, far
     by Gaussian index): ``alpha_i = min(alpha_cap, o_i exp(-d^T Sigma2D^-1 d / 2))``;
     a Gaussian with ``alpha_i < 1/255`` is skipped; compositing stops before the
     Gaussian that would take the transmittance to ``T (1 - alpha_i) <= 1e-4``;
-    ``w_i = alpha_i T_i``.
+    ``w_i = alpha_i T_i``. Scales below :data:`engine.geometry.SCALE_FLOOR` (1e-6 m) are
+    clamped up to it (no gradient flows to a scale below the floor), as in :func:`engine.splat`.
 
     Args:
         field: K Gaussians (float32 or float64).
@@ -77,7 +79,7 @@ def render_depth(field: GaussianField, cameras: Cameras, near: float = 0.01, far
     """
     _check_args(field, cameras, near, far, backend, alpha_cap)
     dtype = field.dtype
-    proj = project_gaussians(field.means, field.scales, field.rotations, cameras.intrinsics.to(dtype),
+    proj = project_gaussians(field.means, floor_scales(field.scales), field.rotations, cameras.intrinsics.to(dtype),
                              cameras.world_to_cam.to(dtype), cameras.width, cameras.height, float(near), float(far))
     opac = field.opacities.expand(len(cameras), -1)
     w, h = cameras.width, cameras.height

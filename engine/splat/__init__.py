@@ -27,7 +27,10 @@ def splat(field, grid, mode: str = "probabilistic", scale_multiplier: float = 3.
     Gaussian i reaches only the cube [c_i - r_i, c_i + r_i] of voxels (inclusive,
     clipped to the grid), c_i = floor((mu_i - origin) / voxel_size) clamped into
     the grid, r_i = max(min_radius, ceil(max(scale_i) * scale_multiplier / voxel_size)).
-    Gaussians with opacity exactly 0 are skipped.
+    Gaussians with opacity exactly 0 are skipped. Scales below
+    :data:`engine.geometry.SCALE_FLOOR` (1e-6 m) are clamped up to it first, in both
+    backends (no gradient flows to a scale below the floor): tinier Gaussians would
+    overflow float32 and resolve nothing more on any voxel grid.
 
     - ``"probabilistic"`` (GaussianFormer-2): occupancy alpha = 1 - prod_i (1 - e_i);
       p_i = a_i (2 pi)^(-3/2) |Sigma_i|^(-1/2) e_i; features

@@ -57,8 +57,10 @@ def precision_and_weight(scales: torch.Tensor, rotations: torch.Tensor, opacitie
     """
     prec = precision(scales, rotations)
     if mode == "probabilistic":
-        # |Sigma|^(1/2) = s0 s1 s2 because R is orthonormal.
-        weight = opacities * NORM_3D / scales.prod(dim=1)
+        # |Sigma|^(1/2) = s0 s1 s2 because R is orthonormal. A product of reciprocals, not
+        # 1 / prod: the division's backward squares the product, which underflows float32
+        # for scales near the floor (NaN gradients at 1e-7 m).
+        weight = opacities * NORM_3D * scales.reciprocal().prod(dim=1)
     else:
         weight = opacities
     return prec, weight

@@ -51,6 +51,7 @@ import taichi as ti
 import torch
 
 from .._runtime import ensure_init
+from ..geometry import floor_scales
 from ._prepare import precision_and_weight, reach_cubes, sym6
 
 # Values of sum_i p_i at or below this give zero features (issue 2's rule).
@@ -472,7 +473,7 @@ def splat_taichi(field, grid, mode: str, scale_multiplier: float, min_radius: in
     ensure_init()
     dtype, dev, c = field.dtype, field.device, field.num_channels
     keep = torch.nonzero(field.opacities != 0).squeeze(1)  # opacity exactly 0: skipped
-    means, scales = field.means[keep], field.scales[keep]
+    means, scales = field.means[keep], floor_scales(field.scales[keep])
     prec, weight = precision_and_weight(scales, field.rotations[keep], field.opacities[keep], mode)
     lo, hi = reach_cubes(means, scales, grid, scale_multiplier, min_radius)
     block = block_shape(grid.shape)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import torch
 from torch.utils.checkpoint import checkpoint
 
+from ..geometry import floor_scales
 from ._prepare import precision_and_weight, reach_cubes
 
 # Pair x channel values held by one chunk (512 MB per tensor in float32): few chunks, since
@@ -40,7 +41,9 @@ def _chunk(means, prec, weight, feats, lo, hi, grid, mode):
     origin = torch.tensor(grid.origin, dtype=means.dtype, device=means.device)
     x = origin + (idx.to(means.dtype) + 0.5) * grid.voxel_size
     d = x - means[gid]
-    q = torch.einsum("pi,pij,pj->p", d, prec[gid], d)
+    # q >= 0 in exact arithmetic; rounding of a very anisotropic precision can take it below
+    # 0, and e must stay <= 1 (the Taichi fill clamps log e to <= 0 likewise).
+    q = torch.einsum("pi,pij,pj->p", d, prec[gid], d).clamp_min(0.0)
     e = torch.exp(-0.5 * q)
     we = weight[gid] * e
     n = torch.zeros(nvox, feats.shape[1], dtype=feats.dtype, device=feats.device)
@@ -65,7 +68,7 @@ def splat_torch(field, grid, mode: str, scale_multiplier: float, min_radius: int
     nvox = grid.num_voxels
     keep = field.opacities != 0  # opacity exactly 0: skipped, as LaGS does
     idx = torch.nonzero(keep).squeeze(1)
-    means, scales = field.means[idx], field.scales[idx]
+    means, scales = field.means[idx], floor_scales(field.scales[idx])
     prec, weight = precision_and_weight(scales, field.rotations[idx], field.opacities[idx], mode)
     feats = field.features[idx]
     lo, hi = reach_cubes(means, scales, grid, scale_multiplier, min_radius)
