@@ -5,7 +5,7 @@ import operator
 
 import torch
 
-from .field import validate_tensor
+from ._checks import validate_tensor
 
 
 def _image_size(value, name: str) -> int:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 
 from .cameras import Cameras
-from .field import validate_tensor
+from ._checks import validate_tensor
 
 
 def depth_l1(expected_depth: torch.Tensor, alpha: torch.Tensor, lidar_depth: torch.Tensor,

@@ -18,9 +18,10 @@ import math
 
 import torch
 
+from .._checks import check_choice
+from .._field_data import FieldData
 from .._runtime import check_device
 from ..cameras import Cameras
-from ..field import GaussianField
 from ..geometry import floor_scales
 from ._project import Projected, project_gaussians
 from ._taichi import composite
@@ -34,12 +35,11 @@ __all__ = ["render_depth", "project_gaussians", "bin_gaussians", "composite", "c
 
 
 def _check_args(field, cameras, near, far, backend, alpha_cap):
-    if not isinstance(field, GaussianField):
+    if not isinstance(field, FieldData):
         raise TypeError(f"field must be an engine.GaussianField, got {type(field).__name__}")
     if not isinstance(cameras, Cameras):
         raise TypeError(f"cameras must be an engine.Cameras, got {type(cameras).__name__}")
-    if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    check_choice(backend, BACKENDS, "backend")
     if not (isinstance(near, (int, float)) and math.isfinite(near) and near > 0):
         raise ValueError(f"near must be a positive finite number (metres), got {near!r}")
     if not (isinstance(far, (int, float)) and far > near):
@@ -52,7 +52,7 @@ def _check_args(field, cameras, near, far, backend, alpha_cap):
         check_device(field.means, "field.means")
 
 
-def render_depth(field: GaussianField, cameras: Cameras, near: float = 0.01, far: float = 1e10,
+def render_depth(field: FieldData, cameras: Cameras, near: float = 0.01, far: float = 1e10,
                  backend: str = "taichi", alpha_cap: float = 0.999, expected: bool = False):
     """Render the depth and accumulated alpha of ``field`` on every camera.
 

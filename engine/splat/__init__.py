@@ -10,8 +10,12 @@ from __future__ import annotations
 
 import math
 
+from .._checks import check_choice
+from .._field_data import FieldData
 from .._runtime import check_device
 from ..grid import VoxelGrid
+from ._taichi import splat_taichi
+from ._torch import splat_torch
 
 MODES = ("probabilistic", "sum")
 BACKENDS = ("taichi", "torch")
@@ -56,26 +60,18 @@ def splat(field, grid, mode: str = "probabilistic", scale_multiplier: float = 3.
         engine.BackendUnavailableError: the field's tensors are not on the device the
             Taichi runtime runs on.
     """
-    from ..field import GaussianField
-
-    if not isinstance(field, GaussianField):
+    if not isinstance(field, FieldData):
         raise TypeError(f"splat: field must be an engine.GaussianField, got {type(field).__name__}")
     if not isinstance(grid, VoxelGrid):
         raise TypeError(f"splat: grid must be an engine.VoxelGrid, got {type(grid).__name__}")
-    if mode not in MODES:
-        raise ValueError(f"splat: mode must be one of {MODES}, got {mode!r}")
-    if backend not in BACKENDS:
-        raise ValueError(f"splat: backend must be one of {BACKENDS}, got {backend!r}")
+    check_choice(mode, MODES, "mode", "splat")
+    check_choice(backend, BACKENDS, "backend", "splat")
     if isinstance(scale_multiplier, bool) or not isinstance(scale_multiplier, (int, float)) \
             or not math.isfinite(scale_multiplier) or scale_multiplier <= 0:
         raise ValueError(f"splat: scale_multiplier must be a finite number > 0, got {scale_multiplier!r}")
     if isinstance(min_radius, bool) or not isinstance(min_radius, int) or min_radius < 0:
         raise ValueError(f"splat: min_radius must be an int >= 0, got {min_radius!r}")
     if backend == "torch":
-        from ._torch import splat_torch
-
         return splat_torch(field, grid, mode, float(scale_multiplier), int(min_radius))
     check_device(field.means, "splat: the field's tensors")
-    from ._taichi import splat_taichi
-
     return splat_taichi(field, grid, mode, float(scale_multiplier), int(min_radius))
