@@ -3,6 +3,11 @@
 Taichi's fields and compiled kernels live in one global runtime; a second
 ``ti.init`` silently invalidates them all. This module is the only place that
 calls ``ti.init``; every operation calls :func:`ensure_init` first.
+
+Kernel factories across the engine have one form: a ``functools.cache`` function
+taking the Taichi real type first (:func:`ti_real` of the tensors' dtype), then a
+``serial`` flag where the loop layout differs between the CPU and CUDA, then any
+further compile-time options, all positional.
 """
 from __future__ import annotations
 
@@ -29,6 +34,13 @@ _state = {"arch": None}
 
 class BackendUnavailableError(RuntimeError):
     """The requested Taichi/torch backend cannot run on this machine."""
+
+
+def ti_real(dtype) -> "ti.DataType":
+    """The Taichi real type of a torch float dtype: ti.f64 for float64, ti.f32 otherwise."""
+    import torch
+
+    return ti.f64 if dtype == torch.float64 else ti.f32
 
 
 def _cuda_present() -> bool:

@@ -29,7 +29,7 @@ import taichi as ti
 import torch
 from torch.autograd.function import once_differentiable
 
-from .._runtime import ensure_init
+from .._runtime import ensure_init, ti_real
 from ._tiles import ALPHA_MIN, TILE, Bins
 
 T_MIN = 1e-4  # compositing stops before the transmittance would fall to this
@@ -40,16 +40,16 @@ MX, MY, CA, CB, CC, OP, Z = range(7)
 
 
 @functools.cache
-def _kernels(dtype_name: str, layout: str):
-    """Forward and backward kernels for one float type and loop layout, compiled once per process."""
-    dt = {"float32": ti.f32, "float64": ti.f64}[dtype_name]
+def _kernels(real, serial: bool):
+    """Forward and backward kernels for one Taichi real type (ti.f32 / ti.f64) and loop layout
+    (``serial``: the "tile" layout, one thread per tile; else "pixel"), compiled once per process."""
+    dt = real
     mat = ti.types.ndarray(dtype=dt, ndim=2)
     img = ti.types.ndarray(dtype=dt, ndim=3)
     ivec = ti.types.ndarray(dtype=ti.i32, ndim=1)
     iimg = ti.types.ndarray(dtype=ti.i32, ndim=3)
     tile = ti.static(TILE)
     a_min, t_min, s_skip = ti.static(ALPHA_MIN), ti.static(T_MIN), ti.static(SIGMA_SKIP)
-    serial = ti.static(layout == "tile")
 
     @ti.func
     def pixel_of(t, p, tiles_x, tiles_y):
@@ -163,16 +163,12 @@ def _kernels(dtype_name: str, layout: str):
     return forward, backward
 
 
-def _dtype_name(dtype: torch.dtype) -> str:
-    return "float64" if dtype == torch.float64 else "float32"
-
-
 class _Composite(torch.autograd.Function):
     """Per-Gaussian rows (G, 7), gathered by ``ids`` (M,) into tile-list order -> depth, alpha (N, H, W)."""
 
     @staticmethod
     def forward(ctx, rows, ids, offsets, n_cam: int, width: int, height: int, cap: float, layout: str):
-        fwd, _ = _kernels(_dtype_name(rows.dtype), layout)
+        fwd, _ = _kernels(ti_real(rows.dtype), layout == "tile")
         # detached: Taichi would otherwise inspect .grad and recompile per requires_grad
         pairs = rows.detach()[ids.long()].contiguous()
         opts = dict(dtype=pairs.dtype, device=pairs.device)
@@ -190,7 +186,7 @@ class _Composite(torch.autograd.Function):
     @once_differentiable
     def backward(ctx, grad_depth, grad_alpha):
         pairs, ids, offsets, trans, last = ctx.saved_tensors
-        _, bwd = _kernels(_dtype_name(pairs.dtype), ctx.layout)
+        _, bwd = _kernels(ti_real(pairs.dtype), ctx.layout == "tile")
         grad_depth = torch.zeros_like(trans) if grad_depth is None else grad_depth.detach().contiguous()
         grad_alpha = torch.zeros_like(trans) if grad_alpha is None else grad_alpha.detach().contiguous()
         g_pairs = torch.zeros_like(pairs)

@@ -1,47 +1,21 @@
 """Taichi splatting: binned gather with a hand-written backward (CPU and CUDA).
 
-Design (why it is shaped like this):
+The grid is cut into blocks of ``1 x by x Z`` voxels (:func:`block_shape`), each one
+contiguous run of output rows, and every Gaussian is entered into the bin of each block
+its reach cube meets (:func:`bin_gaussians`). Per block the splat is a small dense
+product, ``features[block] = k * (e^T @ u[bin])``, with ``e[t, v]`` the t-th entry's
+Gaussian at voxel v (0 outside its cube), ``u_i = w_i f_i`` and ``k = alpha / S`` per
+voxel (1 in sum mode). Taichi fills ``log e``, the irregular part; torch takes the exp,
+the per-voxel factors and one batched GEMM per wave of consecutive blocks, written
+straight into the output. Why this split: Taichi's CPU loops stay scalar, torch's GEMM
+and vectorised passes do not.
 
-- The grid is cut into blocks of ``1 x by x Z`` voxels: one x, ``by`` consecutive y
-  (a divisor of Y, so no block is partial) and the whole column in z. Such a block
-  is one contiguous run of rows of the (X, Y, Z, C) output, and so is any run of
-  consecutive blocks: each wave's GEMM writes its result straight into the output
-  (no staging buffer and no scatter, forward or backward), and block-major voxel
-  slots are flat voxel indices. With ``by * Z`` about ``BLOCK_VOXELS`` = 128, the
-  ~15 x 15 x 11 reach cubes of the paper scene fill a block's (voxel, Gaussian)
-  slots densely. Each Gaussian is entered into the bin of every block its cube
-  meets (exactly those: box against box), by torch work on (K,)- and
-  (entries,)-sized tensors.
-- Per block, the splat is a small dense product: with e[t, v] the t-th entry's
-  Gaussian at voxel v (0 outside its cube) and u_i = w_i f_i (the weights folded
-  into the features once per call), ``features[block] = k * (e^T @ u[bin])`` with
-  k = alpha / S per voxel (1 in sum mode). Taichi computes the irregular part (cube
-  tests and Mahalanobis distances, as log e, into an entry-major (blocks, entries,
-  voxels) buffer); torch's vectorised passes take the exp and the per-voxel sums
-  and products (``_voxel_factors``), and the product runs as one batched GEMM per
-  wave of consecutive blocks. Measured here: Taichi's loops stay scalar (its
-  channel loops about 3 GFMA/s, its exp 3-10x slower than torch's; a fill that
-  writes every slot of a block, branch-free and unrolled, ran 2x slower than this
-  one after torch's fill_) and ``+=`` on global memory compiles to an atomic CAS,
-  while the GEMM runs at 100+ GFLOP/s. Why scalar, from Taichi 1.7.4's optimised
-  LLVM IR of a 128-channel gather: it reloads each ndarray's data pointer and
-  strides from the kernel context after every store (LLVM cannot rule out that the
-  store aliases them) and indexes in 32-bit arithmetic without no-wrap flags (so
-  neighbouring channels are not provably contiguous); fields, ndarrays of vector
-  elements, static and dynamic channel loops all ran at ~4 GFMA/s. A fill built
-  from separable parts (log e = y-terms + z-terms + a y-z cross product, per-entry
-  factors from Taichi, three broadcast torch passes) measured 10% slower than this
-  one: Taichi writing 48 factors per entry took most of what writing its ~73 pairs
-  takes, and torch building them took longer still (many small passes per wave).
-- Backward (Taichi autodiff is wrong for this loop shape, see TAICHI_NOTES.md;
-  derived by hand, formulas in ``_SplatFunction.backward``): the same waves, fill
-  and voxel factors; D = u[bin] @ G[block]^T and dL/du[bin] = (k e) @ G[block]
-  are two more GEMMs, dL/de per pair a few vectorised passes, and one Taichi
-  thread per (block, Gaussian) entry sums the pairs' gradients to mu and the
-  precision in registers. The product over j != i of (1 - e_j) is P / (1 - e_i),
-  redone exactly where a factor is zero (e_i = 1: a voxel centre on a mean).
-  Gradients to scales, rotations and opacities follow by torch autograd through
-  the (K,)-sized precision and weight (see ``_prepare``).
+The backward is written by hand (Taichi's reverse mode gets this loop shape wrong): the
+same waves and fill, two more GEMMs, and one Taichi thread per (block, Gaussian) entry
+for the gradients to the mean and the precision; formulas in
+:meth:`_SplatFunction.backward`.
+
+Measurements and the alternatives tried: ``docs/engine_performance.md``.
 """
 # No `from __future__ import annotations`: Taichi reads kernel annotations as objects.
 
@@ -50,23 +24,28 @@ import functools
 import taichi as ti
 import torch
 
-from .._runtime import ensure_init
+from .._runtime import ensure_init, ti_real
 from ..geometry import floor_scales
 from ._prepare import precision_and_weight, reach_cubes, sym6
 
-# Values of sum_i p_i at or below this give zero features (issue 2's rule).
+# Values of sum_i p_i at or below this give zero features (the specification's rule).
 S_MIN = 1e-9
 # The fill writes log e_i clamped to [LOG_E_MIN, 0]: e stays a normal float (denormals
-# measured several times slower in the passes that follow; they differ from the exact
-# value by less than 2e-38) and rounding never lifts e above 1.
+# slow the torch passes that follow, and differ from the exact value by < 2e-38) and
+# rounding never lifts e above 1.
 LOG_E_MIN = {torch.float32: -87.0, torch.float64: -708.0}
 # Target voxels per block (by * Z): 128-row GEMMs keep MKL efficient while the blocks stay
-# small next to the reach cubes (paper scene: 57% of an entry's slots are pairs; 64 and
-# 256 measured no faster: more entries to bin and gather, or more padding).
+# small next to the reach cubes.
 BLOCK_VOXELS = 128
-# Elements of the per-wave coefficient buffer (8 MB of float32): measured ~10% faster than
-# 4 MB waves and 1.6x faster than 1 MB ones (fewer launches; the passes stream anyway).
+# Elements of one wave's coefficient buffer (8 MB of float32): few launches, small next to
+# the output.
 WAVE_ELEMENTS = 1 << 21
+
+# The kernels' packed parameters, by name. ``g`` (real, the field's dtype): the grid's
+# origin x, y, z and voxel size (m), and the floor of log e.
+G_OX, G_OY, G_OZ, G_VOXEL, G_LOG_E_MIN = range(5)
+# ``dims`` (int64): the grid shape X, Y, Z; the block shape bx, by, bz; blocks along x, y, z.
+D_X, D_Y, D_Z, D_BX, D_BY, D_BZ, D_NBX, D_NBY, D_NBZ = range(9)
 
 
 def block_shape(grid_shape):
@@ -79,6 +58,13 @@ def block_shape(grid_shape):
 def block_counts(grid_shape, block):
     """Blocks along x, y, z: (nbx, nby, nbz), partial blocks included."""
     return tuple(-(-int(s) // b) for s, b in zip(grid_shape, block))
+
+
+def pack_params(grid, block, dtype: torch.dtype, device):
+    """The kernels' ``g`` (5,) in ``dtype`` and ``dims`` (9,) int64, in the order of the G_* / D_* names."""
+    g = torch.tensor([*grid.origin, grid.voxel_size, LOG_E_MIN[dtype]], dtype=dtype, device=device)
+    dims = torch.tensor([*grid.shape, *block, *block_counts(grid.shape, block)], dtype=torch.int64, device=device)
+    return g, dims
 
 
 def bin_gaussians(lo: torch.Tensor, hi: torch.Tensor, grid_shape, block):
@@ -116,15 +102,13 @@ def bin_gaussians(lo: torch.Tensor, hi: torch.Tensor, grid_shape, block):
 
 
 @functools.cache
-def _kernels(real_name: str):
-    """Compile-once kernels for one dtype: the fill of log e and the per-entry gradient sums.
+def _kernels(real):
+    """The fill of log e and the per-entry gradient sums for one Taichi real type (ti.f32 / ti.f64).
 
-    ``dims`` is (X, Y, Z, bx, by, bz, nbx, nby, nbz); a block's voxel slot is
-    lv = (lx * by + ly) * bz + lz, so block-major slots b * BV + lv are flat voxel
-    indices for the blocks of :func:`block_shape`. Both modes share the kernels: what
-    differs between them is per-voxel torch work.
+    A block's voxel slot is lv = (lx * by + ly) * bz + lz, so block-major slots
+    b * BV + lv are flat voxel indices for the blocks of :func:`block_shape`. Both modes
+    share the kernels: what differs between them is per-voxel torch work.
     """
-    real = {"f32": ti.f32, "f64": ti.f64}[real_name]
     r1 = ti.types.ndarray(dtype=real, ndim=1)
     r2 = ti.types.ndarray(dtype=real, ndim=2)
     r3 = ti.types.ndarray(dtype=real, ndim=3)
@@ -135,33 +119,32 @@ def _kernels(real_name: str):
     @ti.func
     def _block_origin(b, dims: ti.template()):
         """Block b's first voxel (x0, y0, z0)."""
-        bk = b % dims[8]
-        bj = (b // dims[8]) % dims[7]
-        bi = b // (dims[8] * dims[7])
-        return ti.cast(bi * dims[3], ti.i32), ti.cast(bj * dims[4], ti.i32), ti.cast(bk * dims[5], ti.i32)
+        bk = b % dims[D_NBZ]
+        bj = (b // dims[D_NBZ]) % dims[D_NBY]
+        bi = b // (dims[D_NBZ] * dims[D_NBY])
+        return (ti.cast(bi * dims[D_BX], ti.i32), ti.cast(bj * dims[D_BY], ti.i32),
+                ti.cast(bk * dims[D_BZ], ti.i32))
 
     @ti.func
     def _box(b, dims: ti.template(), lo: ti.template(), hi: ti.template(), i):
         """Block b's first voxel (x0, y0, z0) and its intersection with cube i, inclusive."""
         x0, y0, z0 = _block_origin(b, dims)
         xa = ti.max(lo[i, 0], x0)
-        xb = ti.min(hi[i, 0], x0 + ti.cast(dims[3], ti.i32) - 1)
+        xb = ti.min(hi[i, 0], x0 + ti.cast(dims[D_BX], ti.i32) - 1)
         ya = ti.max(lo[i, 1], y0)
-        yb = ti.min(hi[i, 1], y0 + ti.cast(dims[4], ti.i32) - 1)
+        yb = ti.min(hi[i, 1], y0 + ti.cast(dims[D_BY], ti.i32) - 1)
         za = ti.max(lo[i, 2], z0)
-        zb = ti.min(hi[i, 2], z0 + ti.cast(dims[5], ti.i32) - 1)
+        zb = ti.min(hi[i, 2], z0 + ti.cast(dims[D_BZ], ti.i32) - 1)
         return x0, y0, z0, xa, xb, ya, yb, za, zb
 
     @ti.kernel
     def fill_e(means: r2, prec: r2, lo: i2, hi: i2, entry: i1, start: l1, g: r1, dims: l1, b0: ti.i64, e_buf: r3):
-        """log e_i(x), clamped to [g[5], 0], at every pair of the wave's blocks: e_buf (blocks, entries, voxels).
+        """log e_i(x), clamped to [g[G_LOG_E_MIN], 0], at every pair of the wave's blocks b0 + bw.
 
-        e_buf comes in at g[5] (e ~ 1e-38 off the pairs: zero to any tolerance) and the
-        caller exponentiates it in torch (vectorised: Taichi's exp stays scalar here).
-        Entry-major, so each entry's z-runs are contiguous and the GEMM takes A^T as is.
-
-        One thread per entry (a per-voxel loop testing every entry's cube was measured
-        3x slower: indirect loads and branches per slot).
+        e_buf (blocks, entries, voxels) comes in at the floor (e ~ 1e-38 off the pairs:
+        zero to any tolerance); the caller takes the exp in torch, vectorised. Entry-major,
+        so each entry's z-runs are contiguous and the GEMM takes A^T as is. One thread
+        per entry: it owns its slots, so no atomics.
         """
         for bw, t in ti.ndrange(e_buf.shape[0], e_buf.shape[1]):
             b = b0 + bw
@@ -171,22 +154,22 @@ def _kernels(real_name: str):
                 # Per-entry constants in registers: the compiler cannot hoist ndarray loads
                 # past the stores into e_buf. Along z, q is a quadratic in d2.
                 half = ti.cast(0.5, real)
-                vs = g[3]
+                vs = g[G_VOXEL]
                 m0, m1, m2 = means[i, 0], means[i, 1], means[i, 2]
                 q00, q11, q22, q01, q02, q12 = prec[i, 0], prec[i, 1], prec[i, 2], prec[i, 3], prec[i, 4], prec[i, 5]
-                by, bz = ti.cast(dims[4], ti.i32), ti.cast(dims[5], ti.i32)
+                by, bz = ti.cast(dims[D_BY], ti.i32), ti.cast(dims[D_BZ], ti.i32)
                 x0, y0, z0, xa, xb, ya, yb, za, zb = _box(b, dims, lo, hi, i)
                 for x in range(xa, xb + 1):
-                    d0 = g[0] + (ti.cast(x, real) + half) * vs - m0
+                    d0 = g[G_OX] + (ti.cast(x, real) + half) * vs - m0
                     for y in range(ya, yb + 1):
-                        d1 = g[1] + (ti.cast(y, real) + half) * vs - m1
+                        d1 = g[G_OY] + (ti.cast(y, real) + half) * vs - m1
                         c0 = q00 * d0 * d0 + q11 * d1 * d1 + 2.0 * q01 * d0 * d1
                         c1 = 2.0 * (q02 * d0 + q12 * d1)
                         row = ((x - x0) * by + (y - y0)) * bz - z0
                         for z in range(za, zb + 1):
-                            d2 = g[2] + (ti.cast(z, real) + half) * vs - m2
+                            d2 = g[G_OZ] + (ti.cast(z, real) + half) * vs - m2
                             q = c0 + d2 * (c1 + q22 * d2)
-                            e_buf[bw, t, row + z] = ti.min(ti.max(-0.5 * q, g[5]), 0.0)
+                            e_buf[bw, t, row + z] = ti.min(ti.max(-0.5 * q, g[G_LOG_E_MIN]), 0.0)
 
     @ti.kernel
     def entry_grads(means: r2, prec: r2, lo: i2, hi: i2, entry: i1, start: l1, g: r1, dims: l1, b0: ti.i64,
@@ -200,9 +183,9 @@ def _kernels(real_name: str):
             if t < start[b + 1] - s0:
                 i = entry[s0 + t]
                 half = ti.cast(0.5, real)
-                vs = g[3]
+                vs = g[G_VOXEL]
                 m0, m1, m2 = means[i, 0], means[i, 1], means[i, 2]
-                by, bz = ti.cast(dims[4], ti.i32), ti.cast(dims[5], ti.i32)
+                by, bz = ti.cast(dims[D_BY], ti.i32), ti.cast(dims[D_BZ], ti.i32)
                 # First (f) and second (p) moments of c d over the pairs; P d and d d^T follow per entry.
                 f0 = ti.cast(0.0, real)
                 f1 = ti.cast(0.0, real)
@@ -215,16 +198,16 @@ def _kernels(real_name: str):
                 p5 = ti.cast(0.0, real)
                 x0, y0, z0, xa, xb, ya, yb, za, zb = _box(b, dims, lo, hi, i)
                 for x in range(xa, xb + 1):
-                    d0 = g[0] + (ti.cast(x, real) + half) * vs - m0
+                    d0 = g[G_OX] + (ti.cast(x, real) + half) * vs - m0
                     for y in range(ya, yb + 1):
-                        d1 = g[1] + (ti.cast(y, real) + half) * vs - m1
+                        d1 = g[G_OY] + (ti.cast(y, real) + half) * vs - m1
                         row = ((x - x0) * by + (y - y0)) * bz - z0
                         # Sums over the z-run first (d0, d1 are constant on it): c, c d2, c d2^2.
                         run = ti.cast(0.0, real)
                         run_z = ti.cast(0.0, real)
                         run_zz = ti.cast(0.0, real)
                         for z in range(za, zb + 1):
-                            d2 = g[2] + (ti.cast(z, real) + half) * vs - m2
+                            d2 = g[G_OZ] + (ti.cast(z, real) + half) * vs - m2
                             c = c_buf[bw, t, row + z]
                             run += c
                             run_z += c * d2
@@ -297,8 +280,8 @@ def _voxel_factors(e, wt, mode: str, scratch):
     S = sum_t w_t e_t. probabilistic: P = prod_t (1 - e_t) with 1 - e left in
     ``scratch`` (e's size, reused across waves: a fresh 8 MB tensor per wave is faulted
     in anew), alpha = 1 - P (e <= 1 by the fill's clamp, and e = 1 gives alpha = 1
-    exactly; a product measured faster than -expm1(sum log1p(-e))), k = alpha / S and
-    0 where S <= S_MIN (issue 2's rule). sum: alpha = S (the occupancy), P = k = None.
+    exactly), k = alpha / S and 0 where S <= S_MIN (the specification's rule).
+    sum: alpha = S (the occupancy), P = k = None.
     Vectorised torch passes: Taichi's per-voxel loops stay scalar.
 
     Returns:
@@ -353,11 +336,12 @@ class _Pass:
     compute the same coefficients."""
 
     def __init__(self, means, prec6, weight, feats, lo, hi, entry, start, g, dims):
-        self.fill_e, self.entry_grads = _kernels("f64" if means.dtype == torch.float64 else "f32")
+        self.fill_e, self.entry_grads = _kernels(ti_real(means.dtype))
         self.means, self.prec, self.weight, self.feats = means.detach(), prec6.detach(), weight.detach(), feats.detach()
         self.lo, self.hi, self.entry, self.start, self.g, self.dims = lo, hi, entry, start, g, dims
         self.k, self.c = feats.shape
-        self.bv, self.nvox = int(dims[3] * dims[4] * dims[5]), int(dims[0] * dims[1] * dims[2])
+        self.bv = int(dims[D_BX] * dims[D_BY] * dims[D_BZ])
+        self.nvox = int(dims[D_X] * dims[D_Y] * dims[D_Z])
         self.opts = dict(dtype=feats.dtype, device=feats.device)
         self.upad = torch.cat([self.feats * self.weight[:, None], feats.new_zeros(1, self.c)])
         self.wpad = torch.cat([self.weight, weight.new_zeros(1)])
@@ -478,9 +462,7 @@ def splat_taichi(field, grid, mode: str, scale_multiplier: float, min_radius: in
     lo, hi = reach_cubes(means, scales, grid, scale_multiplier, min_radius)
     block = block_shape(grid.shape)
     entry, start = bin_gaussians(lo, hi, grid.shape, block)
-    # origin x y z, voxel size, the 1e-9 threshold and the floor of log e, in the field's dtype.
-    g = torch.tensor([*grid.origin, grid.voxel_size, S_MIN, LOG_E_MIN[dtype]], dtype=dtype, device=dev)
-    dims = torch.tensor([*grid.shape, *block, *block_counts(grid.shape, block)], dtype=torch.int64, device=dev)
+    g, dims = pack_params(grid, block, dtype, dev)
     out, occ = _SplatFunction.apply(
         means.contiguous(), sym6(prec).contiguous(), weight.contiguous(), field.features[keep].contiguous(),
         lo.to(torch.int32).contiguous(), hi.to(torch.int32).contiguous(), entry, start, g, dims, mode)
