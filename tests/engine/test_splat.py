@@ -188,7 +188,7 @@ def test_gaussian_outside_reaches_the_clamped_border_voxels():
 
 
 def test_features_vanish_where_the_density_sum_is_at_most_1e_9():
-    """probabilistic: F = 0 where sum_i p_i <= 1e-9 even though alpha > 0 there (issue 2's rule).
+    """probabilistic: F = 0 where sum_i p_i <= 1e-9 even though alpha > 0 there (the specification's rule).
 
     One Gaussian of unit scale (|Sigma| = 1) and opacity 1e-6: p = 1e-6 (2 pi)^(-3/2) e,
     at most 1e-9 exactly where e <= 1e-3 (2 pi)^(3/2) = 0.0157, i.e. at voxels 3 or more
