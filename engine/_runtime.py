@@ -4,6 +4,21 @@ Taichi's fields and compiled kernels live in one global runtime; a second
 ``ti.init`` silently invalidates them all. This module is the only place that
 calls ``ti.init``; every operation calls :func:`ensure_init` first.
 
+Process defaults, set with ``os.environ.setdefault`` (a value the user gave wins)
+when the engine is imported:
+
+- ``TI_SKIP_VERSION_CHECK=ON``: no network version check at each ``ti.init``.
+- ``OMP_WAIT_POLICY=PASSIVE``: torch's idle OpenMP workers otherwise spin and take
+  the cores from Taichi's threads between a torch op and a kernel.
+- ``THP_MEM_ALLOC_ENABLE=1``: torch backs large CPU tensors with huge pages (fewer
+  page faults on a fresh splat output).
+
+The last two are read when torch loads (its OpenMP runtime reads the wait policy
+once, and nothing changes it afterwards), so they take effect only where the engine
+(or ``sgetaichi``) is imported before torch or the environment sets them. Where
+torch came first without the wait policy, :func:`init` warns on the CPU arch.
+Measured effects: ``docs/engine_performance.md``.
+
 Kernel factories across the engine have one form: a ``functools.cache`` function
 taking the Taichi real type first (:func:`ti_real` of the tensors' dtype), then a
 ``serial`` flag where the loop layout differs between the CPU and CUDA, then any
@@ -12,18 +27,14 @@ further compile-time options, all positional.
 from __future__ import annotations
 
 import os
+import sys
+import warnings
 
-# Set before taichi is imported anywhere: otherwise each ti.init starts a thread
-# that reaches for the network to check the version.
-os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
-# torch's idle OpenMP workers spin by default and take the cores from Taichi's threads
-# between a torch op and a kernel (measured 1.5-6x slower splats and rasterization on
-# 2 cores). Only effective if set before torch is first imported: import engine first.
+# torch already loaded with no wait policy in the environment: its OpenMP runtime spins,
+# whatever is set below.
+_LATE_FOR_TORCH = "torch" in sys.modules and "OMP_WAIT_POLICY" not in os.environ
+os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")  # before taichi is imported (below)
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-# torch's CPU allocator backs tensors of 2 MB and more with transparent huge pages: a
-# fresh splat output (hundreds of MB) is faulted in 512x fewer times (measured: writing a
-# new 313 MiB tensor 0.070 -> 0.038 s). Read by torch at its first allocation, so like the
-# line above it only works if set before torch is imported.
 os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")
 
 import taichi as ti  # noqa: E402
@@ -41,6 +52,12 @@ def ti_real(dtype) -> "ti.DataType":
     import torch
 
     return ti.f64 if dtype == torch.float64 else ti.f32
+
+
+def omp_wait_policy_late() -> bool:
+    """True when torch was imported before the engine with OMP_WAIT_POLICY unset: its OpenMP
+    workers then spin (the default policy), whatever the environment says now."""
+    return _LATE_FOR_TORCH
 
 
 def _cuda_present() -> bool:
@@ -99,6 +116,12 @@ def init(arch: str = "auto", **ti_kwargs) -> str:
             f"(it fell back to {got}); check the NVIDIA driver."
         )
     _state["arch"] = resolved
+    if resolved == "cpu" and _LATE_FOR_TORCH:
+        warnings.warn(
+            "engine.init('cpu'): torch was imported before engine with OMP_WAIT_POLICY unset, so "
+            "torch's idle OpenMP workers spin and can slow the Taichi kernels several-fold. "
+            "Import engine (or sgetaichi) before torch, or run with OMP_WAIT_POLICY=PASSIVE.",
+            RuntimeWarning, stacklevel=2)
     return resolved
 
 

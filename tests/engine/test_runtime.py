@@ -71,3 +71,68 @@ def test_public_api_resolves_after_import_engine():
         print('MISSING', missing, callable(engine.export.export_voxels))
     """)
     assert "MISSING [] True" in r.stdout, r.stdout + r.stderr
+
+
+def _run_clean_env(code: str, **env) -> subprocess.CompletedProcess:
+    """``code`` in a fresh interpreter whose environment lacks OMP_WAIT_POLICY (unless given)."""
+    import os
+
+    base = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    return subprocess.run([sys.executable, "-W", "always::RuntimeWarning", "-c", textwrap.dedent(code)],
+                          capture_output=True, text=True, timeout=180, env={**base, **env})
+
+
+_SPLAT_WITH_TORCH_OPS = """
+    engine.init('cpu')
+    g = torch.Generator().manual_seed(0)
+    field = engine.GaussianField(torch.rand(32, 3, generator=g) * 2 - 1, 0.1 + 0.3 * torch.rand(32, 3, generator=g),
+                                 torch.randn(32, 4, generator=g), torch.rand(32, generator=g),
+                                 torch.randn(32, 8, generator=g))
+    grid = engine.VoxelGrid((-1, -1, -1), 0.25, (8, 8, 8))
+    total = 0.0
+    for _ in range(3):
+        x = torch.tanh(torch.randn(1 << 16, generator=g)).sum()  # a torch op between kernels
+        feats, occ = field.splat(grid)
+        total += float(feats.abs().sum() + occ.sum() + 0 * x)
+    print('ENV', os.environ.get('OMP_WAIT_POLICY'), 'LATE', engine._runtime.omp_wait_policy_late(),
+          'FINITE', math.isfinite(total) and total > 0)
+"""
+
+
+def test_engine_first_sets_the_passive_wait_policy_before_torch_loads():
+    """engine before torch: OMP_WAIT_POLICY=PASSIVE is in the environment when torch (and its
+    OpenMP runtime) loads, no warning, and a splat between torch ops runs."""
+    r = _run_clean_env(textwrap.dedent("""
+        import math, os, sys
+
+
+        class Spy:  # records the policy at the moment torch is first imported (by the engine)
+            seen = []
+
+            def find_spec(self, name, path=None, target=None):
+                if name == "torch" and not Spy.seen:
+                    Spy.seen.append(os.environ.get("OMP_WAIT_POLICY"))
+
+
+        sys.meta_path.insert(0, Spy())
+        import engine
+        import torch
+        print("AT_TORCH_IMPORT", Spy.seen)
+    """) + textwrap.dedent(_SPLAT_WITH_TORCH_OPS))
+    assert "AT_TORCH_IMPORT ['PASSIVE']" in r.stdout, r.stdout + r.stderr
+    assert "ENV PASSIVE LATE False FINITE True" in r.stdout, r.stdout + r.stderr
+    assert "OMP_WAIT_POLICY unset" not in r.stderr, r.stderr
+
+
+def test_torch_first_without_the_policy_warns_at_cpu_init_and_still_runs():
+    """torch before engine: libgomp has read its (spinning) default already, so the engine's
+    default comes too late; engine.init('cpu') says so and what to do, and the splat still runs."""
+    r = _run_clean_env("import math, os\nimport torch\nimport engine\n" + textwrap.dedent(_SPLAT_WITH_TORCH_OPS))
+    assert "LATE True FINITE True" in r.stdout, r.stdout + r.stderr
+    assert "RuntimeWarning" in r.stderr and "OMP_WAIT_POLICY unset" in r.stderr, r.stderr
+    assert "OMP_WAIT_POLICY=PASSIVE" in r.stderr and "before torch" in r.stderr, r.stderr
+    # Set by the user before torch: nothing to warn about, whatever the import order.
+    r = _run_clean_env("import math, os\nimport torch\nimport engine\n" + textwrap.dedent(_SPLAT_WITH_TORCH_OPS),
+                       OMP_WAIT_POLICY="PASSIVE")
+    assert "ENV PASSIVE LATE False FINITE True" in r.stdout, r.stdout + r.stderr
+    assert "OMP_WAIT_POLICY unset" not in r.stderr, r.stderr
