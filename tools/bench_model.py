@@ -29,9 +29,8 @@ import time
 
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 
+import engine  # noqa: E402  (before torch: it sets torch's OpenMP wait policy, see engine._runtime)
 import torch  # noqa: E402
-
-import engine  # noqa: E402
 from sgetaichi.classes import OCC3D_NUSCENES  # noqa: E402
 from sgetaichi.models import CPU_TINY, build_model, merge, DEFAULTS  # noqa: E402
 from sgetaichi.models.gaussian_encoder import FrameInputs  # noqa: E402
