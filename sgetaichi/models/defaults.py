@@ -35,9 +35,14 @@ DEFAULTS = {
     "fusion": {"channels": 256, "mid_channels": 64},
     "decoder": {"layers": 4, "dim": 256, "heads": 8, "instance_queries": 500, "semantic_queries": 100,
                 "deform_points": 8, "deform_radius_m": 2.0, "ffn_ratio": 4.0},
-    # stuff_label: "owner" (the owning query's class) or "sum" (semantic inference, see panoptic.py)
-    "panoptic": {"score_threshold": 0.3, "mask_threshold": 0.5, "stuff_label": "owner"},
-    "tracker": {"max_missed": 3},
+    # stuff_label: "owner" (the owning query's class) or "sum" (semantic inference, see panoptic.py);
+    # class_activation: "softmax" | "sigmoid"; overlap_threshold: 0 = off (LaGS: sigmoid, 0.2, 0.5, on)
+    "panoptic": {"score_threshold": 0.3, "mask_threshold": 0.5, "stuff_label": "owner",
+                 "class_activation": "softmax", "overlap_threshold": 0.0},
+    # a track starts above new_score, is seen above record_score, is written out above
+    # output_score and ends after more than max_missed unseen frames (tracker.py); the
+    # zeros keep the plain detected-or-not life cycle (LaGS: 0.4 / 0.4 / 0.2, 7)
+    "tracker": {"max_missed": 3, "new_score": 0.0, "record_score": 0.0, "output_score": 0.0},
     "loss": {
         "class_weight": 2.0, "mask_weight": 5.0, "dice_weight": 5.0, "no_object_weight": 0.1,
         "matcher": {"class": 2.0, "mask": 5.0, "dice": 5.0},

@@ -26,7 +26,7 @@ from .point_transformer import ImageContext
 from .position_encoding import CameraRayEncoder
 from .pyramid3d import Pyramid3D
 from .splat_fusion import SplatFusion, splat_gaussians
-from .tracker import init_tracks, reset_tracks, slots_to_instances, update_tracks
+from .tracker import init_tracks, reset_tracks, slots_to_instances, step_tracks
 
 _BATCH_KEYS = ("images", "intrinsics", "cam_to_ego", "is_first")
 
@@ -239,11 +239,11 @@ class OccupancyModel(nn.Module):
     @torch.no_grad()
     def predict(self, outputs: dict, state: dict):
         """{"semantics": (B, X, Y, Z) class ids, "instances": (B, X, Y, Z) track ids (0 = stuff/free)}."""
-        sem, slot, detected = panoptic_fusion(outputs["class_logits"][-1], outputs["mask_embed"][-1],
-                                              outputs["mask_feats"], self.labels, self.num_instance,
-                                              self.cfg["panoptic"])
-        tracks = update_tracks(state["tracks"], detected, self.cfg["tracker"]["max_missed"])
-        inst = slots_to_instances(slot, tracks["track_ids"])
+        sem, slot, detected, scores = panoptic_fusion(outputs["class_logits"][-1], outputs["mask_embed"][-1],
+                                                      outputs["mask_feats"], self.labels, self.num_instance,
+                                                      self.cfg["panoptic"])
+        tracks, shown = step_tracks(state["tracks"], torch.where(detected, scores, 0.0), self.cfg["tracker"])
+        inst = slots_to_instances(slot, shown)
         new_state = dict(state)
         new_state["tracks"] = tracks
         if not state.get("carry_set", False):  # losses() already set the training-time carry

@@ -5,15 +5,41 @@ import torch
 
 from .mask_decoder import mask_logits
 
+ACTIVATIONS = ("softmax", "sigmoid")
+
+
+def class_scores(class_logits: torch.Tensor, activation: str = "softmax") -> torch.Tensor:
+    """Per-class probabilities (B, Q, C) of class logits (B, Q, C+1) (last index = no object).
+
+    "softmax": over the C+1 logits, no-object column dropped (Mask2Former with
+    cross-entropy); "sigmoid": independent sigmoids of the C class logits, the
+    no-object logit unused (a focal-loss head, as LaGS).
+    """
+    if activation == "softmax":
+        return class_logits.softmax(-1)[..., :-1]
+    if activation == "sigmoid":
+        return class_logits[..., :-1].sigmoid()
+    raise ValueError(f"model.panoptic.class_activation must be one of {ACTIVATIONS}, got {activation!r}")
+
 
 def panoptic_fusion(class_logits, mask_embed, mask_feats, labels, num_instance: int, cfg: dict, chunk: int = 64):
     """Fuse one frame's query predictions into voxels.
+
+    Every voxel goes to the query with the largest score * mask probability among the
+    queries scoring above ``score_threshold`` (argmax over queries); it is occupied
+    where that query's own mask probability exceeds ``mask_threshold``.
 
     Args:
         class_logits: (B, Q, C+1) (last index = no object); mask_embed: (B, Q, D);
         mask_feats: (B, D, X, Y, Z); labels: the LabelSpace; num_instance: the first
         ``num_instance`` queries are instance queries.
-        cfg: ``score_threshold`` (queries kept above it), ``mask_threshold`` (a voxel is occupied where its best mask probability exceeds it),
+        cfg: ``score_threshold`` (queries kept above it), ``mask_threshold`` (a voxel is
+            occupied where its best mask probability exceeds it),
+            ``class_activation``: "softmax" (default) or "sigmoid" (see :func:`class_scores`),
+            ``overlap_threshold`` (default 0 = off): a query whose winning region (the
+            occupied voxels it owns) is <= this fraction of its occupied region (voxels
+            where its own mask exceeds ``mask_threshold``) is dropped and its voxels
+            left free (Mask2Former's filter of queries mostly covered by others),
             ``stuff_label``: "owner" (a voxel takes the class of the query that owns it) or
             "sum" (a voxel owned by a stuff-labelled query takes the stuff class c with the
             largest sum over kept queries of p_q(c) * mask_q, Mask2Former's semantic
@@ -21,15 +47,17 @@ def panoptic_fusion(class_logits, mask_embed, mask_feats, labels, num_instance: 
     Returns:
         semantics (B, X, Y, Z) int64 class ids; slot (B, X, Y, Z) int64 index of the
         instance query owning each thing voxel, -1 elsewhere; detected (B, Q_i) bool,
-        whether each instance query owns at least one thing voxel.
+        whether each instance query owns at least one thing voxel; scores (B, Q_i) the
+        instance queries' class scores (the probability of their predicted class).
     """
     b, q, _ = class_logits.shape
     shape = mask_feats.shape[-3:]
-    probs = class_logits.softmax(-1)[..., :-1]
+    probs = class_scores(class_logits, cfg.get("class_activation", "softmax"))
     score, label = probs.max(-1)
     mode = cfg.get("stuff_label", "owner")
     if mode not in ("owner", "sum"):
         raise ValueError(f"model.panoptic.stuff_label must be 'owner' or 'sum', got {mode!r}")
+    overlap = float(cfg.get("overlap_threshold", 0.0) or 0.0)
     is_thing_idx = labels.index_is_thing.to(class_logits.device)
     stuff_idx = torch.nonzero(~is_thing_idx[:-1]).squeeze(1)
     sem_out, slot_out, det_out = [], [], []
@@ -39,6 +67,7 @@ def panoptic_fusion(class_logits, mask_embed, mask_feats, labels, num_instance: 
         best = torch.full((nvox,), -1.0, device=mask_feats.device)
         owner = torch.full((nvox,), -1, dtype=torch.long, device=mask_feats.device)
         best_mask = torch.zeros(nvox, device=mask_feats.device)
+        occ_count = torch.zeros(q, dtype=torch.long, device=mask_feats.device)
         stuff_score = torch.zeros(len(stuff_idx), nvox, device=mask_feats.device) if mode == "sum" else None
         for s in range(0, len(keep), chunk):  # chunked so paper-scale masks never sit in memory at once
             ids = keep[s:s + chunk]
@@ -48,9 +77,15 @@ def panoptic_fusion(class_logits, mask_embed, mask_feats, labels, num_instance: 
             best = torch.where(better, val, best)
             owner = torch.where(better, ids[arg], owner)
             best_mask = torch.where(better, m.gather(0, arg[None])[0], best_mask)
+            if overlap > 0:
+                occ_count[ids] = (m > cfg["mask_threshold"]).sum(1)
             if stuff_score is not None:
                 stuff_score += probs[i, ids][:, stuff_idx].T.to(m.dtype) @ m
         occupied = (owner >= 0) & (best_mask > cfg["mask_threshold"])
+        if overlap > 0:
+            won = torch.bincount(owner[occupied], minlength=q)
+            dropped = (occ_count > 0) & (won <= overlap * occ_count)
+            occupied = occupied & ~dropped[owner.clamp_min(0)]
         idx = torch.where(occupied, label[i][owner.clamp_min(0)], torch.full_like(owner, labels.num_nonfree))
         if stuff_score is not None and len(stuff_idx):
             relabel = occupied & ~is_thing_idx[idx]
@@ -63,4 +98,4 @@ def panoptic_fusion(class_logits, mask_embed, mask_feats, labels, num_instance: 
         sem_out.append(sem.reshape(shape))
         slot_out.append(slot.reshape(shape))
         det_out.append(det)
-    return torch.stack(sem_out), torch.stack(slot_out), torch.stack(det_out)
+    return torch.stack(sem_out), torch.stack(slot_out), torch.stack(det_out), score[:, :num_instance]

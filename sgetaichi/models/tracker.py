@@ -3,7 +3,20 @@
 A slot that detects an object keeps that object's track id (and carries its query
 into the next frame); a free slot that detects something starts a new track; a
 track ends after more than ``max_missed`` consecutive frames without detection.
-Track ids count from 1 per sequence and are stable over a scene.
+Track ids count from 1 per sequence, grow monotonically and are never reused
+within a scene.
+
+Three score thresholds shape a track's life (LaGS: 0.4 / 0.4 / 0.2, max age 7):
+
+- ``new_score``: a free slot whose score exceeds it starts a track;
+- ``record_score``: a live track whose score exceeds it counts as seen this frame
+  (its miss count resets); otherwise the miss count grows;
+- ``output_score``: a live track is written to the output (its voxels get its id)
+  only where its score exceeds it; a kept but unseen track stays alive silently.
+
+A slot's score is its class score where it owns at least one thing voxel after
+panoptic fusion and 0 elsewhere. With all three thresholds at 0 the life cycle is
+the plain "detected or not" one (every detection starts, refreshes and shows a track).
 """
 from __future__ import annotations
 
@@ -25,22 +38,47 @@ def reset_tracks(tracks: dict, reset: torch.Tensor) -> dict:
             "next_id": torch.where(r, 1, tracks["next_id"])}
 
 
-def update_tracks(tracks: dict, detected: torch.Tensor, max_missed: int) -> dict:
-    """Advance one frame given which slots detected an object, (B, S) bool.
+def _as_scores(scores: torch.Tensor) -> torch.Tensor:
+    return scores.float() if scores.dtype == torch.bool else scores
 
-    Returns the new state; ``track_ids`` of detected slots are their identities this frame.
+
+def update_tracks(tracks: dict, scores: torch.Tensor, max_missed: int, new_score: float = 0.0,
+                  record_score: float = 0.0) -> dict:
+    """Advance one frame given each slot's detection score.
+
+    Args:
+        scores: (B, S) float scores (0 = no detection) or bool "detected" (True = 1).
+        max_missed: a track survives up to this many consecutive unseen frames.
+        new_score / record_score: see the module docstring.
+    Returns:
+        the new state; ``track_ids`` of live slots are their identities this frame.
     """
+    s = _as_scores(scores)
     ids, missed, next_id = tracks["track_ids"], tracks["missed"], tracks["next_id"]
     active = ids > 0
-    new = detected & ~active
+    new = (s > new_score) & ~active
     order = torch.cumsum(new.long(), dim=1)  # new tracks numbered in slot order
     ids = torch.where(new, next_id[:, None] + order - 1, ids)
     next_id = next_id + new.sum(dim=1)
-    missed = torch.where(detected, 0, missed + (ids > 0).long())
+    seen = new | (s > record_score)
+    missed = torch.where(seen, 0, missed + (ids > 0).long())
     ended = (ids > 0) & (missed > max_missed)
     ids = torch.where(ended, 0, ids)
     missed = torch.where(ended, 0, missed)
     return {"track_ids": ids, "missed": missed, "next_id": next_id}
+
+
+def output_ids(tracks: dict, scores: torch.Tensor, output_score: float = 0.0) -> torch.Tensor:
+    """(B, S) track ids to write out this frame: live tracks scoring above ``output_score``, else 0."""
+    ids = tracks["track_ids"]
+    return torch.where(_as_scores(scores) > output_score, ids, torch.zeros_like(ids))
+
+
+def step_tracks(tracks: dict, scores: torch.Tensor, cfg: dict) -> tuple[dict, torch.Tensor]:
+    """One frame of the tracker with the ``model.tracker`` config: (new state, (B, S) output ids)."""
+    new = update_tracks(tracks, scores, int(cfg["max_missed"]), float(cfg.get("new_score", 0.0)),
+                        float(cfg.get("record_score", 0.0)))
+    return new, output_ids(new, scores, float(cfg.get("output_score", 0.0)))
 
 
 def slots_to_instances(slot: torch.Tensor, track_ids: torch.Tensor) -> torch.Tensor:

@@ -5,7 +5,7 @@ from sgetaichi.models.labels import LabelSpace
 from sgetaichi.models.losses import dice_loss, gaussian_semantic_loss
 from sgetaichi.models.matching import build_segments, match_queries, sample_points
 from sgetaichi.models.panoptic import panoptic_fusion
-from sgetaichi.models.tracker import init_tracks, reset_tracks, slots_to_instances, update_tracks
+from sgetaichi.models.tracker import init_tracks, output_ids, reset_tracks, slots_to_instances, step_tracks, update_tracks
 
 from synthetic import TABLE
 
@@ -97,10 +97,12 @@ def test_panoptic_fusion_assigns_voxels_to_confident_queries():
     logits[0, 0, LABELS.to_index(torch.tensor(CAR))] = 10.0   # instance query 0: car
     logits[0, 1, LABELS.to_index(torch.tensor(ROAD))] = 10.0  # instance query 1: road (stuff)
     logits[0, 2, -1] = 10.0                                   # query 2: no object
-    sem, slot, det = panoptic_fusion(logits, embed, feats, LABELS, 2, {"score_threshold": 0.3, "mask_threshold": 0.5})
+    sem, slot, det, score = panoptic_fusion(logits, embed, feats, LABELS, 2, {"score_threshold": 0.3,
+                                                                               "mask_threshold": 0.5})
     assert sem[0, :, :, 0].tolist() == [[CAR, CAR], [ROAD, TABLE.free_class]]
     assert slot[0, :, :, 0].tolist() == [[0, 0], [-1, -1]]
     assert det.tolist() == [[True, False]]
+    assert score.shape == (1, 2) and bool((score > 0.99).all())
 
 
 def test_panoptic_fusion_stuff_label_sum_keeps_a_class_its_queries_lean_to():
@@ -177,3 +179,132 @@ def test_balanced_point_sampling_gives_small_segments_their_share():
         assert "segments" in str(e)
     else:
         raise AssertionError("balanced sampling without segments must raise")
+
+
+LAGS_TRACKER = {"max_missed": 7, "new_score": 0.4, "record_score": 0.4, "output_score": 0.2}
+
+
+def test_tracker_life_cycle_with_the_lags_thresholds():
+    """Born above 0.4, written out above 0.2, kept up to 7 unseen frames, then ended; ids never reused."""
+    tr = init_tracks(1, 2)
+
+    def step(s0, s1=0.0):
+        nonlocal tr
+        tr, shown = step_tracks(tr, torch.tensor([[s0, s1]]), LAGS_TRACKER)
+        return int(tr["track_ids"][0, 0]), int(shown[0, 0])
+
+    assert step(0.39) == (0, 0)     # below the new-track score: no track
+    assert step(0.41) == (1, 1)     # born
+    assert step(0.30) == (1, 1)     # kept and written out (> 0.2) but not seen (< 0.4): miss 1
+    assert int(tr["missed"][0, 0]) == 1
+    assert step(0.45) == (1, 1) and int(tr["missed"][0, 0]) == 0  # seen again: misses reset
+    for k in range(1, 8):           # 7 frames unseen and below the output score: alive, silent
+        assert step(0.1 if k % 2 else 0.0) == (1, 0), k
+        assert int(tr["missed"][0, 0]) == k
+    assert step(0.15) == (0, 0)     # the 8th unseen frame ends it
+    assert step(0.19) == (0, 0)     # a free slot below 0.4 does not start one
+    assert step(0.9, 0.9) == (2, 2)  # a new object in the same slot: id 2, never 1 again
+    assert int(tr["track_ids"][0, 1]) == 3 and int(tr["next_id"][0]) == 4
+    # thresholds are strict: exactly 0.4 starts nothing
+    fresh = update_tracks(init_tracks(1, 1), torch.tensor([[0.4]]), 7, 0.4, 0.4)
+    assert int(fresh["track_ids"][0, 0]) == 0
+
+
+def test_ids_are_never_reused_within_a_scene():
+    g = torch.Generator().manual_seed(0)
+    tr = init_tracks(2, 6)
+    seen = [set(), set()]
+    for t in range(60):
+        tr, _ = step_tracks(tr, torch.rand(2, 6, generator=g) * 0.6, LAGS_TRACKER)
+        for b in range(2):
+            live = tr["track_ids"][b]
+            ids = live[live > 0].tolist()
+            assert len(ids) == len(set(ids))  # one slot per id
+            born = set(ids) - seen[b]
+            assert all(i > max(seen[b], default=0) for i in born)  # new ids only ever grow
+            seen[b] |= set(ids)
+    assert min(len(s) for s in seen) > 6  # tracks did end and new ones start
+    tr = reset_tracks(tr, torch.tensor([True, False]))
+    assert int(tr["next_id"][0]) == 1 and int(tr["next_id"][1]) > 6  # a new scene starts again at 1
+
+
+def test_output_ids_with_zero_thresholds_is_the_detected_or_not_cycle():
+    det = torch.tensor([[True, False, True]])
+    tr = update_tracks(init_tracks(1, 3), det, 3)
+    assert output_ids(tr, det).tolist() == [[1, 0, 2]]
+    tr2, shown = step_tracks(init_tracks(1, 3), torch.where(det, 0.31, 0.0),
+                             {"max_missed": 3, "new_score": 0.0, "record_score": 0.0, "output_score": 0.0})
+    assert torch.equal(tr2["track_ids"], tr["track_ids"]) and shown.tolist() == [[1, 0, 2]]
+
+
+def _one_hot_volume(n):
+    """(1, n, n, 1, 1) features: voxel x reads channel x, so a query's mask logits are its embedding."""
+    return torch.eye(n).reshape(1, n, n, 1, 1)
+
+
+def _logits(probs_per_query, c_index, activation="sigmoid"):
+    """(1, Q, C+1) class logits where query q has probability p of class c_index[q]."""
+    c = LABELS.num_nonfree + 1
+    if activation == "sigmoid":
+        lg = torch.full((1, len(probs_per_query), c), -20.0)
+        for q, (p, ci) in enumerate(zip(probs_per_query, c_index)):
+            lg[0, q, ci] = torch.logit(torch.tensor(p))
+        return lg
+    raise AssertionError(activation)
+
+
+def test_fusion_sigmoid_scores_and_class_threshold():
+    car = int(LABELS.to_index(torch.tensor(CAR)))
+    feats = _one_hot_volume(2)
+    embed = torch.logit(torch.tensor([[[0.9, 0.9]]]))  # one query, both voxels at mask 0.9
+    cfg = {"score_threshold": 0.2, "mask_threshold": 0.5, "class_activation": "sigmoid"}
+    lg = _logits([0.25], [car])
+    lg[0, 0, -1] = 20.0  # a confident "no object" logit: ignored by sigmoid scores...
+    sem, slot, det, score = panoptic_fusion(lg, embed, feats, LABELS, 1, cfg)
+    assert sem.flatten().tolist() == [CAR, CAR] and det.tolist() == [[True]]
+    assert abs(float(score[0, 0]) - 0.25) < 1e-5
+    # ...but it wins under softmax, where the car probability is tiny
+    sem = panoptic_fusion(lg, embed, feats, LABELS, 1, {**cfg, "class_activation": "softmax"})[0]
+    assert sem.flatten().tolist() == [TABLE.free_class] * 2
+    # a score of 0.25 is dropped by a threshold of 0.3
+    sem, _, det, _ = panoptic_fusion(lg, embed, feats, LABELS, 1, {**cfg, "score_threshold": 0.3})
+    assert sem.flatten().tolist() == [TABLE.free_class] * 2 and det.tolist() == [[False]]
+    try:
+        panoptic_fusion(lg, embed, feats, LABELS, 1, {**cfg, "class_activation": "relu"})
+    except ValueError as e:
+        assert "class_activation" in str(e)
+    else:
+        raise AssertionError("an unknown class_activation must raise")
+
+
+def test_fusion_argmax_of_class_times_mask_and_the_mask_threshold():
+    car, truck = (int(LABELS.to_index(torch.tensor(TABLE.id_of(n)))) for n in ("car", "truck"))
+    feats = _one_hot_volume(3)
+    # voxel 0: A 0.9 * 0.6 = 0.54 beats B 0.5 * 0.99 = 0.495 although B's mask is larger;
+    # voxel 1: B wins (0.5 * 0.9 against 0.9 * 0.3); voxel 2: A wins but its mask 0.45 < 0.5: free
+    embed = torch.logit(torch.tensor([[[0.6, 0.3, 0.45], [0.99, 0.9, 0.1]]]))
+    lg = _logits([0.9, 0.5], [car, truck])
+    cfg = {"score_threshold": 0.2, "mask_threshold": 0.5, "class_activation": "sigmoid"}
+    sem, slot, det, _ = panoptic_fusion(lg, embed, feats, LABELS, 2, cfg)
+    assert sem.flatten().tolist() == [CAR, TABLE.id_of("truck"), TABLE.free_class]
+    assert slot.flatten().tolist() == [0, 1, -1] and det.tolist() == [[True, True]]
+
+
+def test_fusion_overlap_filter_drops_a_query_mostly_covered_by_another():
+    car = int(LABELS.to_index(torch.tensor(CAR)))
+    feats = _one_hot_volume(5)
+    # A (score 0.9) occupies voxels 0-3; B (score 0.5) occupies voxels 1-4 and wins only voxel 4
+    # (A's 0.9 * 0.8 beats B's 0.5 * 0.9 on 1-3): B's winning region is 1/4 of its occupied one
+    a = [0.8, 0.8, 0.8, 0.8, 0.1]
+    b = [0.1, 0.9, 0.9, 0.9, 0.9]
+    embed = torch.logit(torch.tensor([[a, b]]))
+    lg = _logits([0.9, 0.5], [car, car])
+    base = {"score_threshold": 0.2, "mask_threshold": 0.5, "class_activation": "sigmoid"}
+    sem, slot, det, _ = panoptic_fusion(lg, embed, feats, LABELS, 2, base)  # filter off
+    assert slot.flatten().tolist() == [0, 0, 0, 0, 1] and det.tolist() == [[True, True]]
+    for thr, kept in ((0.8, False), (0.25, False), (0.24, True)):  # 1/4 <= 0.25 drops it: "<=" is inclusive
+        sem, slot, det, _ = panoptic_fusion(lg, embed, feats, LABELS, 2, {**base, "overlap_threshold": thr})
+        assert slot.flatten().tolist()[:4] == [0, 0, 0, 0], thr
+        assert slot.flatten().tolist()[4] == (1 if kept else -1), thr
+        assert sem.flatten().tolist()[4] == (CAR if kept else TABLE.free_class), thr
+        assert det.tolist() == [[True, kept]], thr
