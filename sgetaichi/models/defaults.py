@@ -33,8 +33,9 @@ DEFAULTS = {
     "splat": {"mode": "probabilistic", "scale_multiplier": 3.0, "min_radius": 1, "backend": "taichi",
               "embed_dim": 256},
     "fusion": {"channels": 256, "mid_channels": 64},
+    # box_head: a 10-d box per instance query and layer, box-driven reference points (mask_decoder.py)
     "decoder": {"layers": 4, "dim": 256, "heads": 8, "instance_queries": 500, "semantic_queries": 100,
-                "deform_points": 8, "deform_radius_m": 2.0, "ffn_ratio": 4.0},
+                "deform_points": 8, "deform_radius_m": 2.0, "ffn_ratio": 4.0, "box_head": False},
     # stuff_label: "owner" (the owning query's class) or "sum" (semantic inference, see panoptic.py);
     # class_activation: "softmax" | "sigmoid"; overlap_threshold: 0 = off (LaGS: sigmoid, 0.2, 0.5, on)
     "panoptic": {"score_threshold": 0.3, "mask_threshold": 0.5, "stuff_label": "owner",
@@ -44,8 +45,18 @@ DEFAULTS = {
     # zeros keep the plain detected-or-not life cycle (LaGS: 0.4 / 0.4 / 0.2, 7)
     "tracker": {"max_missed": 3, "new_score": 0.0, "record_score": 0.0, "output_score": 0.0},
     "loss": {
+        # decoder set losses (criterion.py); the weights are the instance queries' and, where
+        # semantic.* is null, the semantic queries' too (LaGS: instance class 2 / mask BCE 100
+        # with positives x8 / Dice 5, semantic 2 / 5 / 5, box 0.25, class_loss focal)
         "class_weight": 2.0, "mask_weight": 5.0, "dice_weight": 5.0, "no_object_weight": 0.1,
-        "matcher": {"class": 2.0, "mask": 5.0, "dice": 5.0},
+        "class_loss": "ce", "focal_alpha": 0.25, "focal_gamma": 2.0,  # "ce" (softmax) | "focal" (sigmoid)
+        "mask_pos_weight": 1.0,  # BCE weight of the positive points of instance masks
+        "box_weight": 0.25,      # box L1 (only with model.decoder.box_head)
+        "semantic": {"class_weight": None, "mask_weight": None, "dice_weight": None},
+        # matching costs; class_cost "prob" (-softmax) | "focal"; box: L1 cost weight (0 = off);
+        # per_layer: match every decoder layer on its own predictions (else the last layer's
+        # assignment supervises all) (LaGS: focal 2 / mask 1 / Dice 1 / box 0.25, per layer)
+        "matcher": {"class": 2.0, "mask": 5.0, "dice": 5.0, "class_cost": "prob", "box": 0.0, "per_layer": False},
         "num_points": 12544, "occupied_point_fraction": 0.5,
         # of the occupied points, the share drawn segment-balanced (an ablation: 0.5 on
         # configs/cpu_tiny.yaml gave val mIoU 12.8 / IoU 42.4 against 17.9 / 67.0 at 0:

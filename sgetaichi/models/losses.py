@@ -12,31 +12,72 @@ def dice_loss(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
     return (1 - (2 * (s * t).sum(-1) + 1) / (s.sum(-1) + t.sum(-1) + 1)).sum()
 
 
-def set_losses(class_logits, point_logits, targets_cls, matched_q, matched_pts, num_masks: float, cfg: dict) -> dict:
-    """Mask2Former losses of one decoder layer, over the batch.
+def sigmoid_focal_loss(logits: torch.Tensor, targets: torch.Tensor, alpha: float = 0.25,
+                       gamma: float = 2.0) -> torch.Tensor:
+    """Element-wise focal loss (RetinaNet) of logits and {0, 1} targets of the same shape.
+
+    ``alpha`` weighs positives (``1 - alpha`` negatives); a negative ``alpha`` turns the
+    weighting off. ``(1 - p_t) ** gamma`` scales down the easy elements.
+    """
+    t = targets.to(logits.dtype)
+    p = logits.sigmoid()
+    ce = F.binary_cross_entropy_with_logits(logits, t, reduction="none")
+    p_t = p * t + (1 - p) * (1 - t)
+    loss = ce * (1 - p_t) ** gamma
+    if alpha >= 0:
+        loss = loss * (alpha * t + (1 - alpha) * (1 - t))
+    return loss
+
+
+def class_loss(class_logits: torch.Tensor, targets_cls: torch.Tensor, num_masks: float, cfg: dict,
+               query_weight: torch.Tensor | None = None) -> torch.Tensor:
+    """The classification loss of one decoder layer (unweighted scalar).
 
     Args:
-        class_logits: (B, Q, C+1); targets_cls: (B, Q) class index per query
-            (C = no object); point_logits: (B, Q, P) mask logits at the sampled points.
-        matched_q: list per sample of (M_b,) matched query indices;
-        matched_pts: list per sample of (M_b, P) targets at the points.
-        num_masks: the normaliser (matched segments in the batch, at least 1).
-    Returns:
-        {"cls", "mask", "dice"} unweighted scalars.
+        class_logits: (B, Q, C+1), last index = no object; targets_cls: (B, Q) class index
+            per query (C = no object).
+        num_masks: matched segments in the batch (the focal loss's normaliser).
+        cfg: the ``model.loss`` section: ``class_loss`` "ce" (softmax cross-entropy over
+            C+1, the no-object class weighted ``no_object_weight``, weighted mean over
+            queries) or "focal" (sigmoid focal loss over the C classes, no object = all
+            zeros, the no-object logit unused, summed and divided by ``num_masks``, as
+            Deformable DETR / LaGS), ``focal_alpha``, ``focal_gamma``.
+        query_weight: optional (Q,) per-query factor (a stream's class weight relative to
+            ``class_weight``); None = 1.
     """
+    kind = cfg.get("class_loss", "ce")
     n_cls = class_logits.shape[-1]
-    weight = torch.ones(n_cls, dtype=class_logits.dtype, device=class_logits.device)
-    weight[-1] = cfg["no_object_weight"]
-    cls = F.cross_entropy(class_logits.flatten(0, 1), targets_cls.flatten(), weight=weight)
-    mask = point_logits.sum() * 0.0
-    dice = point_logits.sum() * 0.0
-    for b, (q, t) in enumerate(zip(matched_q, matched_pts)):
-        if len(q) == 0:
-            continue
-        lg = point_logits[b, q]
-        mask = mask + F.binary_cross_entropy_with_logits(lg, t.to(lg.dtype), reduction="none").mean(-1).sum()
-        dice = dice + dice_loss(lg, t)
-    return {"cls": cls, "mask": mask / num_masks, "dice": dice / num_masks}
+    if kind == "ce":
+        weight = torch.ones(n_cls, dtype=class_logits.dtype, device=class_logits.device)
+        weight[-1] = cfg["no_object_weight"]
+        if query_weight is None:
+            return F.cross_entropy(class_logits.flatten(0, 1), targets_cls.flatten(), weight=weight)
+        ce = F.cross_entropy(class_logits.flatten(0, 1), targets_cls.flatten(), weight=weight, reduction="none")
+        w = weight[targets_cls.flatten()]
+        qw = query_weight.to(ce.dtype).repeat(class_logits.shape[0])
+        return (ce * qw).sum() / w.sum()
+    if kind == "focal":
+        onehot = F.one_hot(targets_cls, n_cls)[..., :-1]
+        fl = sigmoid_focal_loss(class_logits[..., :-1].float(), onehot, cfg.get("focal_alpha", 0.25),
+                                cfg.get("focal_gamma", 2.0)).sum(-1)
+        if query_weight is not None:
+            fl = fl * query_weight.to(fl.dtype)
+        return fl.sum() / num_masks
+    raise ValueError(f"model.loss.class_loss must be 'ce' or 'focal', got {kind!r}")
+
+
+def mask_bce(logits: torch.Tensor, targets: torch.Tensor, pos_weight: float = 1.0) -> torch.Tensor:
+    """Sum over rows of the mean over points of BCE between mask logits (M, P) and targets (M, P);
+    positives weighted ``pos_weight`` (LaGS weighs instance-mask positives 8: a mask is mostly negatives)."""
+    pw = None if pos_weight == 1.0 else torch.tensor(pos_weight, dtype=logits.dtype, device=logits.device)
+    return F.binary_cross_entropy_with_logits(logits, targets.to(logits.dtype), reduction="none",
+                                              pos_weight=pw).mean(-1).sum()
+
+
+def box_l1_loss(pred: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """Sum of ``weight`` * |pred - target| over boxes (M, 10) and their components (unweighted scalar;
+    ``weight`` (M, 10) is 0 for components without a target, e.g. an unknown velocity)."""
+    return ((pred.float() - target.float()).abs() * weight.float()).sum()
 
 
 def gaussian_semantic_loss(class_probs: torch.Tensor, occupancy: torch.Tensor, target_index: torch.Tensor,

@@ -5,16 +5,29 @@ Per layer: self-attention among all queries, cross-attention to the image tokens
 volume (features sampled around each query's reference point), FFN. After each
 layer a shared head predicts class logits (non-free classes + "no object") and
 mask embeddings; masks are dot products of mask embeddings with voxel features.
+
+With ``box_head`` on, a shared head also predicts a 10-d box per instance query and
+layer (centre, log size, yaw sin / cos, velocity; see :data:`matching.BOX_DIM`). The
+centre is a refinement of the query's reference point, and each layer's centre is the
+next layer's reference point; a tracked query starts the next frame from its last
+box moved by its velocity and the ego motion (:meth:`MaskDecoder.tracked_reference`),
+so a moving object stays within reach of the deformable sampling.
 """
 from __future__ import annotations
+
+import math
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from .attention import FFN, DeformableSampler, MultiHeadAttention
+from .matching import BOX_DIM
 from .point_transformer import ImageContext
 from .position_encoding import PositionEncoder3D, denormalise_points, normalise_points
+
+
+_REF_EPS = 1e-4  # reference points are kept strictly inside (0, 1) so their logits stay finite
 
 
 def sample_volume(volume: torch.Tensor, points01: torch.Tensor) -> torch.Tensor:
@@ -69,7 +82,10 @@ class MaskDecoder(nn.Module):
     embeddings, with tracked slots replaced by their previous outputs). Output keys:
     ``class_logits`` and ``mask_embed`` (lists per layer of (B, Q, C+1) and (B, Q, D),
     Q = Q_i + Q_s, instance queries first), ``mask_feats`` (B, D, X, Y, Z),
-    ``query_out`` (B, Q_i, D) the last layer's instance query outputs.
+    ``query_out`` (B, Q_i, D) the last layer's instance query outputs, ``reference``
+    (B, Q, 3) the first layer's reference points in [0, 1] and, with ``box_head``,
+    ``boxes``: list per layer of (B, Q_i, 10) [cx, cy, cz (m, ego), log dx, log dy,
+    log dz (log m), sin yaw, cos yaw, vx, vy (m per frame)].
     """
 
     def __init__(self, cfg: dict, vox_ch: int, num_classes: int, grid):
@@ -87,21 +103,61 @@ class MaskDecoder(nn.Module):
         self.out_norm = nn.LayerNorm(d)
         self.class_head = nn.Linear(d, num_classes + 1)
         self.mask_head = nn.Sequential(nn.Linear(d, d), nn.ReLU(inplace=True), nn.Linear(d, d))
+        self.grid = grid
+        # built only when enabled, so checkpoints without it load strictly
+        self.box_head = None
+        if cfg.get("box_head", False):
+            self.box_head = nn.Sequential(nn.Linear(d, d), nn.ReLU(inplace=True), nn.Linear(d, BOX_DIM))
+            with torch.no_grad():  # start at the reference point, 2 m cubes, yaw 0, at rest
+                self.box_head[-1].weight.mul_(0.01)
+                self.box_head[-1].bias.zero_()
+                self.box_head[-1].bias[3:6] = math.log(2.0)
+                self.box_head[-1].bias[7] = 1.0
 
     def initial_instance_queries(self, batch: int) -> torch.Tensor:
         return self.instance_embed.weight[None].expand(batch, -1, -1)
 
-    def forward(self, vox, img: ImageContext, instance_queries):
+    def tracked_reference(self, boxes: torch.Tensor, ego_motion: torch.Tensor) -> torch.Tensor:
+        """Where last frame's boxes (B, Q_i, 10) are expected now: (B, Q_i, 3) in [0, 1] (clamped).
+
+        The centre moves by the predicted velocity (last frame's ego frame, metres per
+        frame), then by ``ego_motion`` (B, 4, 4) previous ego -> current ego.
+        """
+        c = boxes[..., :3].detach().double()
+        c = torch.cat([c[..., :2] + boxes[..., 8:10].detach().double(), c[..., 2:]], dim=-1)
+        m = ego_motion.to(c.device, torch.float64)
+        moved = torch.einsum("bij,bqj->bqi", m[:, :3, :3], c) + m[:, None, :3, 3]
+        return normalise_points(moved, self.grid).clamp(_REF_EPS, 1 - _REF_EPS).to(boxes.dtype)
+
+    def forward(self, vox, img: ImageContext, instance_queries, instance_reference=None, tracked=None):
+        """See the class docstring. ``instance_reference`` (B, Q_i, 3) in [0, 1] replaces the learned
+        reference points of the instance slots where ``tracked`` (B, Q_i) is True."""
         b = vox.shape[0]
+        qi = self.num_instance
         feats = self.mask_proj(vox)
         q = torch.cat([instance_queries, self.semantic_embed.weight[None].expand(b, -1, -1)], dim=1)
         ref01 = torch.sigmoid(self.ref_logits)[None].expand(b, -1, -1)
+        if instance_reference is not None:
+            keep = tracked.to(ref01.device)[..., None] if tracked is not None else True
+            inst = torch.where(keep, instance_reference.to(ref01.dtype), ref01[:, :qi])
+            ref01 = torch.cat([inst, ref01[:, qi:]], dim=1)
+        first_ref = ref01
         pos = self.pos(ref01)
-        classes, embeds = [], []
+        classes, embeds, boxes = [], [], []
         for layer in self.layers:
             q = layer(q, pos, ref01, feats, img)
             y = self.out_norm(q)
             classes.append(self.class_head(y))
             embeds.append(self.mask_head(y))
-        return {"class_logits": classes, "mask_embed": embeds, "mask_feats": feats,
-                "query_out": q[:, :self.num_instance]}
+            if self.box_head is not None:
+                raw = self.box_head(y[:, :qi])
+                c01 = torch.sigmoid(torch.logit(ref01[:, :qi].clamp(_REF_EPS, 1 - _REF_EPS)) + raw[..., :3])
+                boxes.append(torch.cat([denormalise_points(c01, self.grid), raw[..., 3:]], dim=-1))
+                # the next layer looks around the refined centre (no gradient through the chain, as DETR3D)
+                ref01 = torch.cat([c01.detach(), ref01[:, qi:]], dim=1)
+                pos = self.pos(ref01)
+        out = {"class_logits": classes, "mask_embed": embeds, "mask_feats": feats,
+               "query_out": q[:, :qi], "reference": first_ref}
+        if self.box_head is not None:
+            out["boxes"] = boxes
+        return out

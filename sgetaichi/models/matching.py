@@ -120,8 +120,32 @@ def hungarian(cost: torch.Tensor):
     return torch.as_tensor(r, dtype=torch.long), torch.as_tensor(c, dtype=torch.long)
 
 
+def class_costs(class_logits: torch.Tensor, labels: torch.Tensor, kind: str = "prob", alpha: float = 0.25,
+                gamma: float = 2.0) -> torch.Tensor:
+    """Classification matching costs (Q, S) of class logits (Q, C+1) for segment labels (S,).
+
+    "prob": minus the softmax probability of the segment's class (Mask2Former);
+    "focal": the focal-loss difference of predicting the class and not predicting it,
+    on sigmoid scores (Deformable DETR / LaGS).
+    """
+    if kind == "prob":
+        return -class_logits.softmax(-1)[:, labels]
+    if kind == "focal":
+        p = class_logits[:, :-1].float().sigmoid()[:, labels]
+        pos = alpha * (1 - p) ** gamma * -(p + 1e-8).log()
+        neg = (1 - alpha) * p ** gamma * -(1 - p + 1e-8).log()
+        return pos - neg
+    raise ValueError(f"model.loss.matcher.class_cost must be 'prob' or 'focal', got {kind!r}")
+
+
+def box_costs(pred_boxes: torch.Tensor, target_boxes: torch.Tensor, target_weight: torch.Tensor) -> torch.Tensor:
+    """L1 matching costs (Q, S) of predicted boxes (Q, 10) against targets (S, 10), components
+    weighted by ``target_weight`` (S, 10) (0 where a target component is unknown)."""
+    return ((pred_boxes.float()[:, None] - target_boxes.float()[None]).abs() * target_weight.float()[None]).sum(-1)
+
+
 def match_queries(class_logits, point_logits, seg_points, segs: Segments, num_instance: int,
-                  carried: torch.Tensor, cfg: dict) -> torch.Tensor:
+                  carried: torch.Tensor, cfg: dict, extra_cost: torch.Tensor | None = None) -> torch.Tensor:
     """Assign each GT segment of one sample to a query.
 
     Instance queries (the first ``num_instance``) take thing segments; semantic queries
@@ -131,6 +155,9 @@ def match_queries(class_logits, point_logits, seg_points, segs: Segments, num_in
 
     Args:
         class_logits: (Q, C+1); point_logits: (Q, P); seg_points: (S, P) targets.
+        cfg: ``class``, ``mask``, ``dice`` cost weights; ``class_cost`` "prob" (default)
+            or "focal" (see :func:`class_costs`).
+        extra_cost: optional (Q, S) cost added as is (the weighted box cost).
     Returns:
         (S,) int64 query index per segment.
     """
@@ -140,9 +167,11 @@ def match_queries(class_logits, point_logits, seg_points, segs: Segments, num_in
     if s == 0:
         return assign
     with torch.no_grad():
-        prob = class_logits.softmax(-1)
         bce, dice = batch_mask_costs(point_logits, seg_points)
-        cost = -cfg["class"] * prob[:, segs.labels] + cfg["mask"] * bce + cfg["dice"] * dice  # (Q, S)
+        cls = class_costs(class_logits, segs.labels, cfg.get("class_cost", "prob"))
+        cost = cfg["class"] * cls + cfg["mask"] * bce + cfg["dice"] * dice  # (Q, S)
+        if extra_cost is not None:
+            cost = cost + extra_cost.to(cost.dtype)
         cost = cost.cpu()
     taken = torch.zeros(q, dtype=torch.bool)
     carried = carried.cpu()
@@ -160,3 +189,49 @@ def match_queries(class_logits, point_logits, seg_points, segs: Segments, num_in
         r, c = hungarian(cost[rows][:, cols])
         assign[cols[c]] = rows[r]
     return assign
+
+
+BOX_DIM = 10  # centre (3, m), log size (3, log m), yaw sin / cos, velocity (2, m per frame)
+
+
+def box_targets(segs: Segments, instances: torch.Tensor, grid, carried: torch.Tensor | None = None,
+                carried_centres: torch.Tensor | None = None, ego_motion: torch.Tensor | None = None):
+    """10-d box targets of one sample's segments, derived from the instance voxels.
+
+    The datasets deliver no per-instance boxes in the batch, so each thing segment's box
+    is its instance's axis-aligned voxel extent over the whole grid (camera mask or not):
+    centre and size in metres (size = extent, at least one voxel), yaw 0 (sin 0, cos 1).
+    The velocity (x, y, metres per frame in the current ego frame) is known where the
+    instance was tracked by a slot last frame (``carried`` (Q_i,) GT ids, -1 none, with
+    ``carried_centres`` (Q_i, 3) its centre then, moved by ``ego_motion`` (4, 4) previous
+    ego -> current); elsewhere it is unknown and weighted 0.
+
+    Args:
+        segs: from :func:`build_segments`; instances: (X, Y, Z) instance ids.
+    Returns:
+        targets (S, 10) [cx, cy, cz, log dx, log dy, log dz, sin, cos, vx, vy] and weights
+        (S, 10) in {0, 1} (all 0 for stuff segments).
+    """
+    s = len(segs.labels)
+    dev = instances.device
+    t = torch.zeros(s, BOX_DIM, dtype=torch.float32, device=dev)
+    w = torch.zeros(s, BOX_DIM, dtype=torch.float32, device=dev)
+    vs = float(grid.voxel_size)
+    origin = torch.tensor(grid.origin, dtype=torch.float32, device=dev)
+    for j in torch.nonzero(segs.is_thing).squeeze(1).tolist():
+        idx = torch.nonzero(instances == int(segs.instance_ids[j])).float()  # (n, 3) voxel indices
+        lo, hi = idx.min(0).values, idx.max(0).values
+        t[j, :3] = origin + (lo + hi + 1) * 0.5 * vs
+        t[j, 3:6] = ((hi - lo + 1) * vs).log()
+        t[j, 7] = 1.0
+        w[j, :8] = 1.0
+    if carried is not None and carried_centres is not None:
+        motion = torch.eye(4, dtype=torch.float64) if ego_motion is None else ego_motion.detach().double().cpu()
+        for j in torch.nonzero(segs.is_thing).squeeze(1).tolist():
+            hit = torch.nonzero(carried.cpu() == int(segs.instance_ids[j])).squeeze(1)
+            if len(hit):
+                prev = carried_centres[hit[0]].detach().double().cpu()
+                moved = motion[:3, :3] @ prev + motion[:3, 3]
+                t[j, 8:10] = (t[j, :2].double().cpu() - moved[:2]).float().to(dev)
+                w[j, 8:10] = 1.0
+    return t, w

@@ -17,9 +17,10 @@ from .backbones import build_backbone
 from .gaussian_encoder import FrameInputs, build_encoder
 from .labels import LabelSpace
 from .lifting import Lifting, depth_loss
-from .losses import gaussian_semantic_loss, set_losses, voxel_semantic_loss
-from .mask_decoder import MaskDecoder, mask_logits
-from .matching import build_segments, match_queries, sample_points
+from .criterion import assigned_slots, decoder_losses
+from .losses import gaussian_semantic_loss, voxel_semantic_loss
+from .mask_decoder import MaskDecoder
+from .matching import box_targets, build_segments, sample_points
 from .neck import FPNNeck
 from .panoptic import panoptic_fusion
 from .point_transformer import ImageContext
@@ -157,7 +158,10 @@ class OccupancyModel(nn.Module):
         dec_img = self.decoder_tokens(feats, intr, c2e, hw, self.stride, self.grid)
         init_q = self.decoder.initial_instance_queries(b)
         inst_q = torch.where(state["carry"][..., None], state["queries"].to(init_q.dtype), init_q)
-        dec = self.decoder(vox, dec_img, inst_q)
+        ref = None  # tracked slots start from their last box, moved (box head only)
+        if self.decoder.box_head is not None and state.get("boxes") is not None:
+            ref = self.decoder.tracked_reference(state["boxes"], ego_motion)
+        dec = self.decoder(vox, dec_img, inst_q, ref, state["carry"])
         outputs = dict(dec)
         outputs.update({"depth_logits": depth_logits, "gaussians": gaussians, "query_feats": query_feats,
                         "gauss_class_probs": class_probs, "gauss_occupancy": occupancy})
@@ -165,6 +169,8 @@ class OccupancyModel(nn.Module):
             outputs["voxel_sem_logits"] = self.voxel_sem_head(vox)
         new_state = dict(state)
         new_state["encoder"] = enc_state
+        if "boxes" in dec:
+            new_state["boxes"] = dec["boxes"][-1].detach()
         new_state["carry_set"] = False
         return outputs, new_state
 
@@ -175,9 +181,6 @@ class OccupancyModel(nn.Module):
         sem, inst = batch["semantics"], batch["instances"]
         b = sem.shape[0]
         valid = batch["mask_camera"].bool() if lc["use_camera_mask"] and "mask_camera" in batch else None
-        last_cls = outputs["class_logits"][-1]
-        q_total = last_cls.shape[1]
-        n_cls = last_cls.shape[-1] - 1
         pts, seg_pts, segments = [], [], []
         gen = torch.Generator().manual_seed(int(lc["seed"]) * 1_000_003 + int(self.loss_calls))
         self.loss_calls += 1
@@ -189,35 +192,17 @@ class OccupancyModel(nn.Module):
             seg_pts.append(segs.masks[:, p])
             segments.append(segs)
         pts = torch.stack(pts)
-        # match with the last layer; every layer is supervised with that one assignment
-        last_pl = mask_logits(outputs["mask_embed"][-1], outputs["mask_feats"], pts)
-        matched_q, matched_t, target_cls = [], [], []
-        new_slot_gt = torch.full_like(state["slot_gt"], -1)
-        for i in range(b):
-            a = match_queries(last_cls[i], last_pl[i], seg_pts[i], segments[i], self.num_instance,
-                              state["slot_gt"][i], lc["matcher"])
-            ok = torch.nonzero(a >= 0).squeeze(1)
-            q_idx = a[ok].to(sem.device)
-            matched_q.append(q_idx)
-            matched_t.append(seg_pts[i][ok.to(sem.device)])
-            t = torch.full((q_total,), n_cls, dtype=torch.long, device=sem.device)
-            t[q_idx] = segments[i].labels[ok.to(sem.device)]
-            target_cls.append(t)
-            thing = segments[i].is_thing[ok.to(sem.device)]
-            slots = q_idx[thing]
-            new_slot_gt[i, slots] = segments[i].instance_ids[ok.to(sem.device)][thing]
-        target_cls = torch.stack(target_cls)
-        num_masks = max(1.0, float(sum(len(q) for q in matched_q)))
-        out = {}
-        total_cls = total_mask = total_dice = 0.0
-        layers = len(outputs["class_logits"])
-        for li in range(layers):
-            pl = last_pl if li == layers - 1 else mask_logits(outputs["mask_embed"][li], outputs["mask_feats"], pts)
-            l = set_losses(outputs["class_logits"][li], pl, target_cls, matched_q, matched_t, num_masks, lc)
-            total_cls, total_mask, total_dice = total_cls + l["cls"], total_mask + l["mask"], total_dice + l["dice"]
-        out["loss_cls"] = total_cls * lc["class_weight"]
-        out["loss_mask"] = total_mask * lc["mask_weight"]
-        out["loss_dice"] = total_dice * lc["dice_weight"]
+        box_t = box_w = None
+        if "boxes" in outputs:
+            carried, centres = state["slot_gt"], state.get("gt_centres")
+            motion = batch.get("ego_motion")
+            tw = [box_targets(segments[i], inst[i], self.grid, carried[i], None if centres is None else centres[i],
+                              None if motion is None else motion[i]) for i in range(b)]
+            box_t, box_w = [t for t, _ in tw], [w for _, w in tw]
+        out, assign = decoder_losses(outputs, segments, pts, seg_pts, state["slot_gt"], self.num_instance, lc,
+                                     box_t, box_w)
+        new_slot_gt, new_centres = assigned_slots(assign, segments, state["slot_gt"],
+                                                  None if box_t is None else [t[:, :3] for t in box_t])
         sem_index = self.labels.to_index(sem)
         out["loss_gauss_sem"] = lc["gaussian_semantic_weight"] * gaussian_semantic_loss(
             outputs["gauss_class_probs"], outputs["gauss_occupancy"], sem_index, valid, lc["free_weight"])
@@ -230,6 +215,8 @@ class OccupancyModel(nn.Module):
         out["loss"] = sum(out.values())
         new_state = dict(state)
         new_state["slot_gt"] = new_slot_gt
+        if new_centres is not None:
+            new_state["gt_centres"] = new_centres
         new_state["carry"] = new_slot_gt >= 0
         new_state["queries"] = outputs["query_out"]
         new_state["carry_set"] = True
