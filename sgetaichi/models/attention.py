@@ -26,13 +26,19 @@ class MultiHeadAttention(nn.Module):
     def _split(self, x):
         return x.reshape(x.shape[0], x.shape[1], self.heads, -1).transpose(1, 2)
 
-    def forward(self, q, k, v, mask=None):
+    def forward(self, q, k, v, mask=None, attn_mask=None):
+        """``attn_mask``: optional bool (..., Lq, Lk) (True = may attend), broadcast over the
+        leading dims of ``q``; every query must be allowed at least one key."""
         # leading dims are folded into one batch dim: the fused CPU/GPU kernels take 4-D inputs
         lead = q.shape[:-2]
         q, k, v = q.reshape(-1, *q.shape[-2:]), k.reshape(-1, *k.shape[-2:]), v.reshape(-1, *v.shape[-2:])
         qh, kh, vh = self._split(self.q(q)), self._split(self.k(k)), self._split(self.v(v))
-        attn_mask = None
-        if mask is not None:
+        if attn_mask is not None:
+            am = attn_mask.expand(*lead, *attn_mask.shape[-2:]).reshape(-1, 1, *attn_mask.shape[-2:])
+            if mask is not None:
+                am = am & ~mask.reshape(-1, mask.shape[-1])[:, None, None, :]
+            attn_mask = am
+        elif mask is not None:
             attn_mask = ~mask.reshape(-1, mask.shape[-1])[:, None, None, :]
         out = F.scaled_dot_product_attention(qh, kh, vh, attn_mask=attn_mask)
         out = self.o(out.transpose(1, 2).flatten(-2))
@@ -93,6 +99,43 @@ def window_attention(attn: MultiHeadAttention, x: torch.Tensor, order: torch.Ten
         owner[(n_win - 1) * w:] = tail >= (n_win - 1) * w
     keep = torch.nonzero(owner).squeeze(1)
     return out.new_empty(b, k, d).scatter_(1, idx[:, keep], out[:, keep])
+
+
+def sliding_window_attention(attn: MultiHeadAttention, x: torch.Tensor, order: torch.Tensor, window: int,
+                             pos: torch.Tensor | None = None) -> torch.Tensor:
+    """Self-attention over a serialised order where token i attends to the tokens j with
+    |rank(i) - rank(j)| <= window // 2 (a band around each token, no block edges).
+
+    Computed blockwise: the serial sequence is cut into blocks of ``window // 2`` and
+    each block attends to itself and its two neighbours under the band mask, so the
+    cost is linear in K. Same arguments and result layout as :func:`window_attention`.
+    """
+    b, k, d = x.shape
+    half = window // 2
+    idx = order[..., None].expand(-1, -1, d)
+    xs = x.gather(1, idx)
+    qk = xs if pos is None else xs + pos.gather(1, idx)
+    if half >= k - 1:  # the band covers everything: plain attention
+        out = attn(qk, qk, xs)
+        return out.new_empty(b, k, d).scatter_(1, idx, out)
+    blk = max(half, 1)
+    n_blk = -(-k // blk)
+    padded = n_blk * blk
+    pad = padded - k + 2 * blk  # a block of padding on each side, plus the tail
+    qk_p = F.pad(qk, (0, 0, blk, pad - blk))
+    xs_p = F.pad(xs, (0, 0, blk, pad - blk))
+    # keys of block n: serial positions [(n - 1) * blk, (n + 2) * blk) (shifted by the front padding)
+    key_pos = (torch.arange(n_blk, device=x.device)[:, None] * blk + torch.arange(3 * blk, device=x.device))
+    q_pos = torch.arange(n_blk, device=x.device)[:, None] * blk + torch.arange(blk, device=x.device)  # (n, blk)
+    kq = qk_p[:, key_pos]  # (B, n, 3 blk, D)
+    kv = xs_p[:, key_pos]
+    qq = qk_p[:, q_pos + blk]  # (B, n, blk, D)
+    rel = (key_pos - blk)[:, None, :] - q_pos[:, :, None]  # (n, blk, 3 blk) serial j - i
+    real = (key_pos - blk >= 0) & (key_pos - blk < k)
+    band = (rel.abs() <= half) & real[:, None, :]
+    out = attn(qq, kq, kv, attn_mask=band[None].expand(b, -1, -1, -1))  # (B, n, blk, D)
+    out = out.reshape(b, padded, d)[:, :k]
+    return out.new_empty(b, k, d).scatter_(1, idx, out)
 
 
 class DeformableSampler(nn.Module):

@@ -27,8 +27,11 @@ DEFAULTS = {
         "sampling_backend": "taichi",  # engine.state.sample_new backend: "taichi" | "torch"
         "coarse": {"num_queries": 512, "scale_range": [1.0, 3.0]},
         "fine": {"num_queries": 8192, "scale_range": [0.1, 1.5]},
+        # attention: "blocks" (consecutive windows of `window` serialised tokens) | "sliding"
+        # (each token sees |i - j| <= window / 2, LaGS)
         "point_transformer": {"layers": 4, "dim": 256, "heads": 8, "window": 1024, "curve": "hilbert",
-                              "curve_depth": 8, "deform_points": 8, "deform_radius_m": 2.0, "ffn_ratio": 4.0},
+                              "curve_depth": 8, "deform_points": 8, "deform_radius_m": 2.0, "ffn_ratio": 4.0,
+                              "attention": "blocks"},
     },
     "splat": {"mode": "probabilistic", "scale_multiplier": 3.0, "min_radius": 1, "backend": "taichi",
               "embed_dim": 256},

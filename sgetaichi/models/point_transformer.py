@@ -1,8 +1,9 @@
 """Two-stream point transformer over Gaussian queries (coarse and fine), with image cross-attention.
 
 Per layer: the coarse stream does full self-attention, cross-attention to the image
-tokens and an FFN; the fine stream does sliding-window self-attention over its
-serialised order, deformable image cross-attention (features sampled at the
+tokens and an FFN; the fine stream does window self-attention over its serialised
+order (``attention``: "blocks", consecutive windows of ``window`` tokens, or
+"sliding", a band |i - j| <= window / 2 around every token as LaGS), deformable image cross-attention (features sampled at the
 projections of learned points around each query) and an FFN; then both streams,
 serialised jointly with level embeddings, exchange information by window attention,
 followed by an FFN per stream.
@@ -12,10 +13,13 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .attention import FFN, DeformableSampler, MultiHeadAttention, window_attention
+from .attention import FFN, DeformableSampler, MultiHeadAttention, sliding_window_attention, window_attention
 from .camera_geometry import sample_across_cameras
 from .position_encoding import PositionEncoder3D, denormalise_points
 from .serialization import serialize
+
+
+WINDOW_ATTENTION = {"blocks": window_attention, "sliding": sliding_window_attention}
 
 
 class ImageContext:
@@ -36,6 +40,11 @@ class PointTransformerLayer(nn.Module):
         super().__init__()
         d, h = cfg["dim"], cfg["heads"]
         self.window, self.curve, self.depth, self.grid = cfg["window"], cfg["curve"], cfg["curve_depth"], grid
+        kind = cfg.get("attention", "blocks")
+        if kind not in WINDOW_ATTENTION:
+            raise ValueError(f"model.encoder.point_transformer.attention must be one of {sorted(WINDOW_ATTENTION)}, "
+                             f"got {kind!r}")
+        self.window_attention = WINDOW_ATTENTION[kind]
         self.norms = nn.ModuleDict({k: nn.LayerNorm(d) for k in
                                     ("c_self", "c_cross", "c_ffn", "f_self", "f_cross", "f_ffn", "x_attn", "x_ffn_c", "x_ffn_f")})
         self.c_self, self.c_cross = MultiHeadAttention(d, h), MultiHeadAttention(d, h)
@@ -53,7 +62,7 @@ class PointTransformerLayer(nn.Module):
         coarse = coarse + self.c_cross(n["c_cross"](coarse) + c_pos, img.tokens + img.pos, img.tokens)
         coarse = coarse + self.c_ffn(n["c_ffn"](coarse))
         # fine stream
-        fine = fine + window_attention(self.f_self, n["f_self"](fine), f_order, self.window, pos=f_pos)
+        fine = fine + self.window_attention(self.f_self, n["f_self"](fine), f_order, self.window, pos=f_pos)
         q = n["f_cross"](fine)
         pts = self.f_cross.points(q, f_xyz)  # (B, K, P, 3) metres
         b, k, p, _ = pts.shape
@@ -65,7 +74,7 @@ class PointTransformerLayer(nn.Module):
         kc = coarse.shape[1]
         joint = torch.cat([coarse + self.level_embed.weight[0], fine + self.level_embed.weight[1]], dim=1)
         joint_pos = torch.cat([c_pos, f_pos], dim=1)
-        joint = joint + window_attention(self.x_attn, n["x_attn"](joint), joint_order, self.window, pos=joint_pos)
+        joint = joint + self.window_attention(self.x_attn, n["x_attn"](joint), joint_order, self.window, pos=joint_pos)
         coarse, fine = joint[:, :kc] - self.level_embed.weight[0], joint[:, kc:] - self.level_embed.weight[1]
         coarse = coarse + self.x_ffn_c(n["x_ffn_c"](coarse))
         fine = fine + self.x_ffn_f(n["x_ffn_f"](fine))

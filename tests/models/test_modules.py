@@ -1,10 +1,11 @@
 """Shapes, values and gradients of the model's small modules on tiny inputs."""
 import math
 
+import pytest
 import torch
 
 import engine
-from sgetaichi.models.attention import MultiHeadAttention, window_attention
+from sgetaichi.models.attention import MultiHeadAttention, sliding_window_attention, window_attention
 from sgetaichi.models.camera_geometry import feature_pixel_centres, project, unproject
 from sgetaichi.models.gaussian_head import GaussianHead, inverse_sigmoid
 from sgetaichi.models.lifting import Lifting, depth_loss, downsample_lidar_depth, pool_frustum
@@ -135,6 +136,44 @@ def test_window_attention_with_one_window_is_full_attention():
         t = order[0, win]
         alone = attn(x[:1, t], x[:1, t], x[:1, t])[0]
         assert torch.allclose(out[0, t[own]], alone[own], atol=1e-6)
+
+
+def _dense_band_reference(attn, x, order, window, pos=None):
+    """Full attention over all K tokens with the mask |rank(i) - rank(j)| <= window // 2."""
+    b, k, _ = x.shape
+    rank = torch.empty_like(order)
+    rank.scatter_(1, order, torch.arange(k).expand(b, -1))
+    band = (rank[:, :, None] - rank[:, None, :]).abs() <= window // 2  # (B, K, K)
+    qk = x if pos is None else x + pos
+    return attn(qk, qk, x, attn_mask=band)
+
+
+@pytest.mark.parametrize("k,window", [(37, 8), (40, 8), (12, 5), (9, 2), (6, 64), (7, 1)])
+def test_sliding_window_attention_matches_a_dense_band_mask(k, window):
+    g = torch.Generator().manual_seed(k * 100 + window)
+    attn = MultiHeadAttention(8, 2).double()
+    x = torch.randn(2, k, 8, generator=g, dtype=torch.float64)
+    pos = torch.randn(2, k, 8, generator=g, dtype=torch.float64)
+    order = torch.stack([torch.randperm(k, generator=g) for _ in range(2)])
+    got = sliding_window_attention(attn, x, order, window, pos=pos)
+    want = _dense_band_reference(attn, x, order, window, pos=pos)
+    torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-10)
+    # and it is not the block scheme (except where the band covers everything or only the token)
+    if 0 < window // 2 < k - 1:
+        assert not torch.allclose(got, window_attention(attn, x, order, window, pos=pos))
+
+
+def test_sliding_window_attention_gradients():
+    g = torch.Generator().manual_seed(1)
+    attn = MultiHeadAttention(4, 2).double()
+    x = torch.randn(1, 11, 4, generator=g, dtype=torch.float64, requires_grad=True)
+    order = torch.randperm(11, generator=g)[None]
+    assert torch.autograd.gradcheck(lambda t: sliding_window_attention(attn, t, order, 4), (x,))
+    out = sliding_window_attention(attn, x, order, 4)
+    ref = _dense_band_reference(attn, x, order, 4)
+    gx1, = torch.autograd.grad(out.square().sum(), x)
+    gx2, = torch.autograd.grad(ref.square().sum(), x)
+    torch.testing.assert_close(gx1, gx2, rtol=1e-10, atol=1e-10)
 
 
 def test_gaussian_head_ranges_and_centre_at_start():
