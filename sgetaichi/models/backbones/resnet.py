@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from torch import nn
 
-from .checkpoint import load_state_dict_file
+from .checkpoint import load_backbone_state
 
 
 class BasicBlock(nn.Module):
@@ -92,13 +92,11 @@ class ResNet(nn.Module):
         return [c4, c5]
 
     def load_pretrained(self, path) -> list[str]:
-        """Load a torchvision-named checkpoint from ``path``; returns the keys it did not set."""
-        state = load_state_dict_file(path, prefixes=("module.", "backbone.", "img_backbone."))
-        state = {k: v for k, v in state.items() if not k.startswith("fc.")}
-        result = self.load_state_dict(state, strict=False)
-        if result.unexpected_keys:
-            raise ValueError(f"{path}: keys not in a torchvision ResNet: {result.unexpected_keys[:5]} ...")
-        return list(result.missing_keys)
+        """Load a torchvision-named checkpoint from ``path`` (plain, or under a detector's
+        ``backbone.`` / ``img_backbone.`` prefix); the classifier (``fc.*``) is ignored.
+        Returns the keys it did not set (BatchNorm batch counters only); raises
+        ``ValueError`` listing missing / unexpected keys otherwise."""
+        return load_backbone_state(self, path, "torchvision ResNet", ignore=("fc.",))
 
 
 def resnet50() -> ResNet:

@@ -3,8 +3,8 @@
 Module names follow the public VoVNet-detectron2 / DD3D checkpoints, e.g.
 ``stem.stem_1/conv.weight``, ``stage2.OSA2_1.layers.0.OSA2_1_0/conv.weight``,
 ``stage4.OSA4_3.concat.OSA4_3_concat/norm.running_var``,
-``stage5.OSA5_1.ese.fc.weight``; ``load_pretrained`` strips the
-``backbone.bottom_up.`` prefix those files carry.
+``stage5.OSA5_1.ese.fc.weight``; ``load_pretrained`` finds them under the
+``backbone.bottom_up.`` (DD3D) or ``img_backbone.`` (mmdetection3d) prefix those files carry.
 """
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .checkpoint import load_state_dict_file
+from .checkpoint import load_backbone_state
 
 # name: (stem channels, stage conv channels, stage out channels, layers per block, blocks per stage)
 SPECS = {
@@ -98,12 +98,8 @@ class VoVNet(nn.Module):
         return [c4, self.stage5(c4)]
 
     def load_pretrained(self, path) -> list[str]:
-        """Load a VoVNet-detectron2 / DD3D-named checkpoint; returns the keys it did not set."""
-        state = load_state_dict_file(path, prefixes=("module.", "model.", "backbone.", "bottom_up.", "img_backbone."))
-        state = {k: v for k, v in state.items() if k.startswith(("stem.", "stage"))}
-        if not state:
-            raise ValueError(f"{path}: no VoVNet keys (stem.*, stage*) found")
-        result = self.load_state_dict(state, strict=False)
-        if result.unexpected_keys:
-            raise ValueError(f"{path}: keys not in this VoVNet: {result.unexpected_keys[:5]} ...")
-        return list(result.missing_keys)
+        """Load VoVNet weights: the DD3D / detectron2 layout (``{"model": {"backbone.bottom_up.stem...``,
+        FrozenBN without batch counters) or the mmdetection3d remap of it used by FCOS3D / PETR-family
+        configs (``img_backbone.stem...``). Returns the keys it did not set (BatchNorm batch counters);
+        raises ``ValueError`` listing missing / unexpected keys otherwise."""
+        return load_backbone_state(self, path, "VoVNet")
