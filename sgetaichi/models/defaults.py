@@ -1,8 +1,12 @@
-"""Every model config key with its default: the paper-scale (LaGS, Occ3D-nuScenes) values.
+"""Every model config key with its default: the paper-scale (LaGS, Occ3D-nuScenes) sizes.
 
 Configs are data: a config file overrides some of these keys; the config loader
 rejects keys that are not here. ``presets.CPU_TINY`` holds the overrides for the
-CPU scale.
+CPU scale. The LaGS decoder / fusion / tracker / loss options (sigmoid classes and
+focal losses, box head, per-layer matching, sliding-window attention, track score
+thresholds) default to the earlier behaviour that ``checkpoints/cpu_tiny.pth`` was
+trained and scored with; ``configs/_base_/lags_model.yaml`` sets the LaGS values for
+the paper-scale configs.
 """
 from __future__ import annotations
 
@@ -36,9 +40,11 @@ DEFAULTS = {
     "splat": {"mode": "probabilistic", "scale_multiplier": 3.0, "min_radius": 1, "backend": "taichi",
               "embed_dim": 256},
     "fusion": {"channels": 256, "mid_channels": 64},
-    # box_head: a 10-d box per instance query and layer, box-driven reference points (mask_decoder.py)
+    # box_head: a 10-d box per instance query and layer, box-driven reference points (mask_decoder.py);
+    # class_prior: initial class probability of a sigmoid (focal) class head, null = default init
     "decoder": {"layers": 4, "dim": 256, "heads": 8, "instance_queries": 500, "semantic_queries": 100,
-                "deform_points": 8, "deform_radius_m": 2.0, "ffn_ratio": 4.0, "box_head": False},
+                "deform_points": 8, "deform_radius_m": 2.0, "ffn_ratio": 4.0, "box_head": False,
+                "class_prior": None},
     # stuff_label: "owner" (the owning query's class) or "sum" (semantic inference, see panoptic.py);
     # class_activation: "softmax" | "sigmoid"; overlap_threshold: 0 = off (LaGS: sigmoid, 0.2, 0.5, on)
     "panoptic": {"score_threshold": 0.3, "mask_threshold": 0.5, "stuff_label": "owner",

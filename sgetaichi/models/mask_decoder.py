@@ -102,6 +102,11 @@ class MaskDecoder(nn.Module):
         self.layers = nn.ModuleList([DecoderLayer(cfg, grid) for _ in range(cfg["layers"])])
         self.out_norm = nn.LayerNorm(d)
         self.class_head = nn.Linear(d, num_classes + 1)
+        if cfg.get("class_prior") is not None:
+            # sigmoid (focal) classification starts every class at this probability (RetinaNet), so
+            # the first steps are not swamped by the loss of hundreds of unmatched queries
+            with torch.no_grad():
+                self.class_head.bias[:-1] = math.log(cfg["class_prior"] / (1 - cfg["class_prior"]))
         self.mask_head = nn.Sequential(nn.Linear(d, d), nn.ReLU(inplace=True), nn.Linear(d, d))
         self.grid = grid
         # built only when enabled, so checkpoints without it load strictly

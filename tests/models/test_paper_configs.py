@@ -1,0 +1,85 @@
+"""Each paper-scale config (configs/lags_*.yaml) builds its model and runs one training step on the CPU.
+
+Kept fast by shrinking only what sets the cost, not the architecture: images at 1/5 of
+the configured size, a 12.8 m x 12.8 m patch of the grid (same 0.4 m voxels and height),
+1024 fine Gaussians and 2048 loss points (about 12 s of one core per config); backbones, widths, the 500 + 100 decoder
+queries, the box head, sliding-window attention and the LaGS losses stay as configured.
+"""
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from sgetaichi.config import load_config
+from sgetaichi.models import build_model
+
+from synthetic import TABLE, cam_to_ego
+
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+PAPER = sorted(p.stem for p in CONFIGS.glob("lags_*.yaml"))
+
+
+def test_paper_configs_carry_the_lags_settings():
+    assert PAPER == ["lags_nusc_r50", "lags_nusc_vov99", "lags_waymo_r50"]
+    for name in PAPER:
+        m = load_config(CONFIGS / f"{name}.yaml")["model"]
+        assert m["tracker"] == {"max_missed": 7, "new_score": 0.4, "record_score": 0.4, "output_score": 0.2}
+        p = m["panoptic"]
+        assert (p["class_activation"], p["score_threshold"], p["mask_threshold"]) == ("sigmoid", 0.2, 0.5)
+        assert p["overlap_threshold"] > 0
+        d = m["decoder"]
+        assert (d["instance_queries"], d["semantic_queries"], d["box_head"]) == (500, 100, True)
+        lc = m["loss"]
+        assert (lc["class_loss"], lc["class_weight"], lc["mask_weight"], lc["mask_pos_weight"], lc["dice_weight"],
+                lc["box_weight"]) == ("focal", 2.0, 100.0, 8.0, 5.0, 0.25)
+        assert lc["semantic"] == {"class_weight": 2.0, "mask_weight": 5.0, "dice_weight": 5.0}
+        assert lc["gaussian_semantic_weight"] == 10.0 and lc["use_camera_mask"]
+        assert lc["matcher"] == {"class": 2.0, "mask": 1.0, "dice": 1.0, "box": 0.25, "class_cost": "focal",
+                                 "per_layer": True}
+        pt = m["encoder"]["point_transformer"]
+        assert (pt["attention"], pt["window"], pt["curve"]) == ("sliding", 1024, "hilbert")
+
+
+def _batch(shape, h, w, n):
+    sem = torch.full((1, *shape), TABLE.free_class)
+    sem[..., 0] = TABLE.id_of("driveable_surface")
+    inst = torch.zeros((1, *shape), dtype=torch.long)
+    x, y = shape[0] // 2 + 3, shape[1] // 2
+    sem[:, x:x + 4, y:y + 3, 1:4], inst[:, x:x + 4, y:y + 3, 1:4] = TABLE.id_of("car"), 1
+    k = torch.tensor([[w / 2.0, 0, w / 2.0], [0, w / 2.0, h / 2.0], [0, 0, 1.0]])
+    yaws = [2 * math.pi * i / n for i in range(n)]
+    g = torch.Generator().manual_seed(0)
+    return {"images": torch.rand(1, n, 3, h, w, generator=g), "intrinsics": k.expand(1, n, 3, 3).clone(),
+            "cam_to_ego": torch.stack([cam_to_ego(a) for a in yaws]).float()[None],
+            "ego_motion": torch.eye(4, dtype=torch.float64)[None], "is_first": torch.ones(1, dtype=torch.bool),
+            "semantics": sem, "instances": inst, "mask_camera": torch.ones((1, *shape), dtype=torch.bool),
+            "lidar_depth": torch.rand(1, n, h, w, generator=g) * 40}
+
+
+@pytest.mark.parametrize("name", PAPER)
+def test_paper_config_trains_one_step_on_the_cpu(name):
+    cfg = load_config(CONFIGS / f"{name}.yaml")
+    mc = cfg["model"]
+    lo, hi = mc["grid"]["pc_range"][2], mc["grid"]["pc_range"][5]
+    mc["grid"]["pc_range"] = [-6.4, -6.4, lo, 6.4, 6.4, hi]
+    mc["encoder"]["fine"]["num_queries"] = 1024
+    mc["loss"]["num_points"] = 2048
+    torch.manual_seed(0)
+    model = build_model(mc, TABLE)
+    model.train()
+    h, w = (s // 5 // 32 * 32 for s in cfg["data"]["image_size"])
+    n = 5 if cfg["data"]["format"] == "waymo" else 6
+    batch = _batch(model.grid.shape, h, w, n)
+    out, state = model(batch)
+    losses, state = model.losses(out, batch, state)
+    assert {"loss_cls", "loss_mask", "loss_dice", "loss_box", "loss_gauss_sem", "loss_depth"} <= set(losses)
+    assert all(bool(torch.isfinite(v)) for v in losses.values())
+    losses["loss"].backward()
+    unused = [k for k, p in model.named_parameters() if p.requires_grad and p.grad is None]
+    assert unused == []
+    assert all(bool(torch.isfinite(p.grad).all()) for p in model.parameters() if p.grad is not None)
+    # inference on this frame's outputs: sigmoid fusion with the overlap filter, then the tracker
+    pred, state = model.predict(out, state)
+    assert pred["semantics"].shape == pred["instances"].shape == (1, *model.grid.shape)
+    assert state["boxes"].shape == (1, 500, 10)
