@@ -6,10 +6,14 @@ model:
   encoder:
     # sliding-window attention over the Hilbert order: every Gaussian sees |i - j| <= 512
     point_transformer: {attention: sliding, window: 1024, curve: hilbert}
-  # 500 instance + 100 semantic queries; a 10-d box head on the instance queries drives their
-  # reference points (layer to layer, and frame to frame for tracked queries); the sigmoid class
-  # head starts at probability 0.01 (ours: the usual focal-loss prior)
-  decoder: {instance_queries: 500, semantic_queries: 100, box_head: true, class_prior: 0.01}
+  # 500 instance + 100 semantic queries; each layer: self-attention per stream -> image
+  # cross-attention -> 3D deformable cross-attention into the fused volume -> cross-attention to
+  # the coarse Gaussians ("keypoints") -> cross-attention to the other stream -> FFN; a 10-d box
+  # head on the instance queries drives their reference points (layer to layer, and frame to frame
+  # for tracked queries); the sigmoid class head starts at probability 0.01 (ours: the usual
+  # focal-loss prior)
+  decoder: {instance_queries: 500, semantic_queries: 100, streams: separate, keypoint_attention: true,
+            box_head: true, class_prior: 0.01}
   # sigmoid class scores, class threshold 0.2, argmax over queries of class * mask, occupancy 0.5;
   # overlap filter: ours 0.8 (Mask2Former's panoptic default)
   panoptic: {class_activation: sigmoid, score_threshold: 0.2, mask_threshold: 0.5, overlap_threshold: 0.8}

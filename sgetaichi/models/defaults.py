@@ -41,10 +41,12 @@ DEFAULTS = {
               "embed_dim": 256},
     "fusion": {"channels": 256, "mid_channels": 64},
     # box_head: a 10-d box per instance query and layer, box-driven reference points (mask_decoder.py);
-    # class_prior: initial class probability of a sigmoid (focal) class head, null = default init
+    # class_prior: initial class probability of a sigmoid (focal) class head, null = default init;
+    # streams: "joint" (one self-attention over all queries) | "separate" (per stream + cross-attention
+    # to the other stream); keypoint_attention: cross-attention to the coarse Gaussians (LaGS: separate, on)
     "decoder": {"layers": 4, "dim": 256, "heads": 8, "instance_queries": 500, "semantic_queries": 100,
                 "deform_points": 8, "deform_radius_m": 2.0, "ffn_ratio": 4.0, "box_head": False,
-                "class_prior": None},
+                "class_prior": None, "streams": "joint", "keypoint_attention": False},
     # stuff_label: "owner" (the owning query's class) or "sum" (semantic inference, see panoptic.py);
     # class_activation: "softmax" | "sigmoid"; overlap_threshold: 0 = off (LaGS: sigmoid, 0.2, 0.5, on)
     "panoptic": {"score_threshold": 0.3, "mask_threshold": 0.5, "stuff_label": "owner",

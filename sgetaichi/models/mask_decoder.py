@@ -2,7 +2,9 @@
 
 Per layer: self-attention among all queries, cross-attention to the image tokens
 (3D position encodings on both sides), deformable cross-attention into the voxel
-volume (features sampled around each query's reference point), FFN. After each
+volume (features sampled around each query's reference point), optionally
+cross-attention to the decoded coarse Gaussians ("keypoints") and, with separate
+streams, cross-attention of each query stream to the other (LaGS's layer), FFN. After each
 layer a shared head predicts class logits (non-free classes + "no object") and
 mask embeddings; masks are dot products of mask embeddings with voxel features.
 
@@ -53,25 +55,63 @@ def mask_logits(mask_embed: torch.Tensor, mask_feats: torch.Tensor, points: torc
     return torch.einsum("bqd,bdp->bqp", mask_embed, f)
 
 
+STREAMS = ("joint", "separate")
+
+
 class DecoderLayer(nn.Module):
-    def __init__(self, cfg: dict, grid):
+    """One decoder layer over Q = Q_i + Q_s queries (instance first).
+
+    ``streams``: "joint" (one self-attention over all queries) or "separate" (self-attention
+    within each stream, and after the volume and keypoint steps each stream cross-attends
+    to the other, as LaGS); ``keypoint_attention``: cross-attention to keypoint tokens
+    (the decoded coarse Gaussians) after the volume step. Both add parameters only when on.
+    """
+
+    def __init__(self, cfg: dict, grid, num_instance: int):
         super().__init__()
         d, h = cfg["dim"], cfg["heads"]
-        self.grid = grid
+        self.grid, self.num_instance = grid, num_instance
+        self.streams = cfg.get("streams", "joint")
+        if self.streams not in STREAMS:
+            raise ValueError(f"model.decoder.streams must be one of {STREAMS}, got {self.streams!r}")
         self.n_self, self.n_img, self.n_vox, self.n_ffn = (nn.LayerNorm(d) for _ in range(4))
         self.self_attn, self.img_attn = MultiHeadAttention(d, h), MultiHeadAttention(d, h)
         self.vox = DeformableSampler(d, cfg["deform_points"], cfg["deform_radius_m"])
         self.ffn = FFN(d, cfg["ffn_ratio"])
+        if cfg.get("keypoint_attention", False):
+            self.n_kp, self.kp_attn = nn.LayerNorm(d), MultiHeadAttention(d, h)
+        if self.streams == "separate":
+            self.n_x, self.x_attn = nn.LayerNorm(d), MultiHeadAttention(d, h)
 
-    def forward(self, q, pos, ref01, vox, img: ImageContext):
-        y = self.n_self(q)
-        q = q + self.self_attn(y + pos, y + pos, y)
+    def _self(self, q, pos):
+        v = self.n_self(q)
+        y = v + pos
+        if self.streams == "joint":
+            return q + self.self_attn(y, y, v)
+        qi = self.num_instance
+        return q + torch.cat([self.self_attn(y[:, :qi], y[:, :qi], v[:, :qi]),
+                              self.self_attn(y[:, qi:], y[:, qi:], v[:, qi:])], dim=1)
+
+    def forward(self, q, pos, ref01, vox, img: ImageContext, keypoints=None):
+        """``keypoints``: (tokens (B, K, D), pos (B, K, D)) or None (needed with keypoint_attention)."""
+        q = self._self(q, pos)
         q = q + self.img_attn(self.n_img(q) + pos, img.tokens + img.pos, img.tokens)
         y = self.n_vox(q)
         pts = self.vox.points(y, denormalise_points(ref01, self.grid))  # (B, Q, P, 3) metres
         b, nq, p, _ = pts.shape
         samples = sample_volume(vox, normalise_points(pts, self.grid).reshape(b, nq * p, 3)).reshape(b, nq, p, -1)
         q = q + self.vox.combine(samples, y)
+        if hasattr(self, "kp_attn"):
+            if keypoints is None:
+                raise ValueError("model.decoder.keypoint_attention is on but the decoder got no keypoints")
+            tok, kpos = keypoints
+            q = q + self.kp_attn(self.n_kp(q) + pos, tok + kpos, tok)
+        if hasattr(self, "x_attn"):
+            qi = self.num_instance
+            v = self.n_x(q)
+            y = v + pos
+            q = q + torch.cat([self.x_attn(y[:, :qi], y[:, qi:], v[:, qi:]),
+                               self.x_attn(y[:, qi:], y[:, :qi], v[:, :qi])], dim=1)
         return q + self.ffn(self.n_ffn(q))
 
 
@@ -88,7 +128,7 @@ class MaskDecoder(nn.Module):
     log dz (log m), sin yaw, cos yaw, vx, vy (m per frame)].
     """
 
-    def __init__(self, cfg: dict, vox_ch: int, num_classes: int, grid):
+    def __init__(self, cfg: dict, vox_ch: int, num_classes: int, grid, keypoint_ch: int | None = None):
         super().__init__()
         d = cfg["dim"]
         self.num_instance, self.num_semantic = cfg["instance_queries"], cfg["semantic_queries"]
@@ -99,7 +139,12 @@ class MaskDecoder(nn.Module):
                                                    .clamp(0.05, 0.95)))
         self.mask_proj = nn.Conv3d(vox_ch, d, 1)
         self.pos = PositionEncoder3D(d)
-        self.layers = nn.ModuleList([DecoderLayer(cfg, grid) for _ in range(cfg["layers"])])
+        self.layers = nn.ModuleList([DecoderLayer(cfg, grid, self.num_instance) for _ in range(cfg["layers"])])
+        self.keypoint_proj = None
+        if cfg.get("keypoint_attention", False):
+            if keypoint_ch is None:
+                raise ValueError("model.decoder.keypoint_attention needs the keypoint feature width")
+            self.keypoint_proj = nn.Linear(keypoint_ch, d)
         self.out_norm = nn.LayerNorm(d)
         self.class_head = nn.Linear(d, num_classes + 1)
         if cfg.get("class_prior") is not None:
@@ -134,9 +179,11 @@ class MaskDecoder(nn.Module):
         moved = torch.einsum("bij,bqj->bqi", m[:, :3, :3], c) + m[:, None, :3, 3]
         return normalise_points(moved, self.grid).clamp(_REF_EPS, 1 - _REF_EPS).to(boxes.dtype)
 
-    def forward(self, vox, img: ImageContext, instance_queries, instance_reference=None, tracked=None):
+    def forward(self, vox, img: ImageContext, instance_queries, instance_reference=None, tracked=None,
+                keypoints=None):
         """See the class docstring. ``instance_reference`` (B, Q_i, 3) in [0, 1] replaces the learned
-        reference points of the instance slots where ``tracked`` (B, Q_i) is True."""
+        reference points of the instance slots where ``tracked`` (B, Q_i) is True; ``keypoints``:
+        (features (B, K, C_k), points (B, K, 3) metres) for ``keypoint_attention``."""
         b = vox.shape[0]
         qi = self.num_instance
         feats = self.mask_proj(vox)
@@ -148,9 +195,13 @@ class MaskDecoder(nn.Module):
             ref01 = torch.cat([inst, ref01[:, qi:]], dim=1)
         first_ref = ref01
         pos = self.pos(ref01)
+        kp = None
+        if self.keypoint_proj is not None and keypoints is not None:
+            kp_feats, kp_xyz = keypoints
+            kp = (self.keypoint_proj(kp_feats), self.pos(normalise_points(kp_xyz, self.grid).clamp(0, 1)))
         classes, embeds, boxes = [], [], []
         for layer in self.layers:
-            q = layer(q, pos, ref01, feats, img)
+            q = layer(q, pos, ref01, feats, img, kp)
             y = self.out_norm(q)
             classes.append(self.class_head(y))
             embeds.append(self.mask_head(y))

@@ -74,7 +74,8 @@ class OccupancyModel(nn.Module):
                                   cfg["fusion"]["mid_channels"])
         dd = cfg["decoder"]["dim"]
         self.decoder_tokens = ImageTokens(nc, dd)
-        self.decoder = MaskDecoder(cfg["decoder"], cfg["fusion"]["channels"], self.labels.num_nonfree, self.grid)
+        self.decoder = MaskDecoder(cfg["decoder"], cfg["fusion"]["channels"], self.labels.num_nonfree, self.grid,
+                                   keypoint_ch=ed)
         self.num_instance = cfg["decoder"]["instance_queries"]
         # Optional dense supervision of the volume the masks are read from (classes + free).
         self.voxel_sem_head = (nn.Conv3d(cfg["fusion"]["channels"], self.labels.num_nonfree + 1, 1)
@@ -161,7 +162,8 @@ class OccupancyModel(nn.Module):
         ref = None  # tracked slots start from their last box, moved (box head only)
         if self.decoder.box_head is not None and state.get("boxes") is not None:
             ref = self.decoder.tracked_reference(state["boxes"], ego_motion)
-        dec = self.decoder(vox, dec_img, inst_q, ref, state["carry"])
+        kc = self.cfg["encoder"]["coarse"]["num_queries"]  # keypoints: the coarse Gaussians (listed first)
+        dec = self.decoder(vox, dec_img, inst_q, ref, state["carry"], (query_feats[:, :kc], gaussians.means[:, :kc]))
         outputs = dict(dec)
         outputs.update({"depth_logits": depth_logits, "gaussians": gaussians, "query_feats": query_feats,
                         "gauss_class_probs": class_probs, "gauss_occupancy": occupancy})

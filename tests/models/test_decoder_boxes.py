@@ -243,3 +243,73 @@ def test_semantic_stream_weights_split_the_mask_losses():
     assert torch.allclose(cw["loss_cls"], both["loss_cls"])
     cw0 = decoder_losses(outputs, segs, pts, seg_pts, slot_gt, 2, {**LC, "semantic": {"class_weight": 0.0}})[0]
     assert float(cw0["loss_cls"]) < float(both["loss_cls"])
+
+
+def _layer_inputs(d=16, qi=3, qs=2, grid=GRID, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    q = torch.randn(1, qi + qs, d, generator=g)
+    pos = torch.randn(1, qi + qs, d, generator=g)
+    ref = torch.rand(1, qi + qs, 3, generator=g)
+    vox = torch.randn(1, d, *grid.shape, generator=g)
+
+    class Img:
+        tokens = torch.randn(1, 5, d, generator=g)
+        pos = torch.randn(1, 5, d, generator=g)
+    kp = (torch.randn(1, 4, d, generator=g), torch.randn(1, 4, d, generator=g))
+    return q, pos, ref, vox, Img(), kp
+
+
+def test_separate_streams_exchange_only_through_the_stream_cross_attention():
+    from sgetaichi.models.mask_decoder import DecoderLayer
+
+    cfg = {"dim": 16, "heads": 2, "deform_points": 2, "deform_radius_m": 2.0, "ffn_ratio": 1.0}
+    torch.manual_seed(0)
+    joint = DecoderLayer(cfg, GRID, 3)
+    sep = DecoderLayer({**cfg, "streams": "separate"}, GRID, 3)
+    assert not hasattr(joint, "x_attn") and not hasattr(joint, "kp_attn")
+    q, pos, ref, vox, img, _ = _layer_inputs()
+    q2 = q.clone()
+    q2[:, 3:] += torch.randn(1, 2, 16, generator=torch.Generator().manual_seed(5))  # other semantic queries
+    with torch.no_grad():
+        assert not torch.allclose(joint(q, pos, ref, vox, img)[:, :3], joint(q2, pos, ref, vox, img)[:, :3])
+        assert not torch.allclose(sep(q, pos, ref, vox, img)[:, :3], sep(q2, pos, ref, vox, img)[:, :3])
+        sep.x_attn.o.weight.zero_()
+        sep.x_attn.o.bias.zero_()  # the stream cross-attention silenced: the streams no longer meet
+        torch.testing.assert_close(sep(q, pos, ref, vox, img)[:, :3], sep(q2, pos, ref, vox, img)[:, :3])
+    with pytest.raises(ValueError, match="streams"):
+        DecoderLayer({**cfg, "streams": "mixed"}, GRID, 3)
+
+
+def test_keypoint_attention_reads_the_keypoints():
+    from sgetaichi.models.mask_decoder import DecoderLayer
+
+    cfg = {"dim": 16, "heads": 2, "deform_points": 2, "deform_radius_m": 2.0, "ffn_ratio": 1.0,
+           "keypoint_attention": True}
+    torch.manual_seed(0)
+    layer = DecoderLayer(cfg, GRID, 3)
+    q, pos, ref, vox, img, kp = _layer_inputs()
+    moved = (kp[0] + torch.randn(kp[0].shape, generator=torch.Generator().manual_seed(5)), kp[1])
+    with torch.no_grad():
+        assert not torch.allclose(layer(q, pos, ref, vox, img, kp), layer(q, pos, ref, vox, img, moved))
+    with pytest.raises(ValueError, match="keypoints"):
+        layer(q, pos, ref, vox, img)
+
+
+def test_lags_decoder_layer_options_train_in_the_model():
+    torch.manual_seed(0)
+    plain = build_model(tiny_cfg(), TABLE)
+    m = build_model(tiny_cfg(decoder={"box_head": True, "streams": "separate", "keypoint_attention": True,
+                                      "class_prior": 0.01}, loss={"class_loss": "focal"}), TABLE)
+    extra = set(m.state_dict()) - set(plain.state_dict())
+    assert set(plain.state_dict()) <= set(m.state_dict())
+    assert {k.split(".")[1] for k in extra} == {"box_head", "keypoint_proj", "layers"}
+    assert {k.split(".")[3] for k in extra if k.startswith("decoder.layers.")} == {"n_x", "x_attn", "n_kp", "kp_attn"}
+    assert torch.allclose(m.decoder.class_head.bias[:-1].sigmoid(), torch.tensor(0.01))
+    m.train()
+    batch = make_batch(1)
+    out, state = m(batch)
+    losses, state = m.losses(out, batch, state)
+    losses["loss"].backward()
+    assert [n for n, p in m.named_parameters() if p.grad is None] == []
+    assert float(m.decoder.keypoint_proj.weight.grad.abs().sum()) > 0
+    assert float(m.decoder.layers[0].x_attn.q.weight.grad.abs().sum()) > 0

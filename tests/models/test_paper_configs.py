@@ -30,6 +30,7 @@ def test_paper_configs_carry_the_lags_settings():
         assert p["overlap_threshold"] > 0
         d = m["decoder"]
         assert (d["instance_queries"], d["semantic_queries"], d["box_head"]) == (500, 100, True)
+        assert (d["streams"], d["keypoint_attention"]) == ("separate", True)
         lc = m["loss"]
         assert (lc["class_loss"], lc["class_weight"], lc["mask_weight"], lc["mask_pos_weight"], lc["dice_weight"],
                 lc["box_weight"]) == ("focal", 2.0, 100.0, 8.0, 5.0, 0.25)
