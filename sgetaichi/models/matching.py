@@ -235,3 +235,22 @@ def box_targets(segs: Segments, instances: torch.Tensor, grid, carried: torch.Te
                 t[j, 8:10] = (t[j, :2].double().cpu() - moved[:2]).float().to(dev)
                 w[j, 8:10] = 1.0
     return t, w
+
+
+def batch_box_targets(segments: list, instances: torch.Tensor, grid, slot_gt: torch.Tensor,
+                      slot_centres: torch.Tensor | None, ego_motion: torch.Tensor | None):
+    """:func:`box_targets` of every sample of a batch: (list of (S_b, 10) targets, list of (S_b, 10) weights).
+
+    Args:
+        segments: list per sample of :class:`Segments`; instances: (B, X, Y, Z);
+        slot_gt: (B, Q_i) GT id each slot tracked last frame; slot_centres: (B, Q_i, 3)
+        those instances' centres then (None on a sequence's first frame);
+        ego_motion: (B, 4, 4) previous ego -> current ego or None (identity).
+    """
+    out_t, out_w = [], []
+    for i, segs in enumerate(segments):
+        t, w = box_targets(segs, instances[i], grid, slot_gt[i], None if slot_centres is None else slot_centres[i],
+                           None if ego_motion is None else ego_motion[i])
+        out_t.append(t)
+        out_w.append(w)
+    return out_t, out_w

@@ -20,7 +20,7 @@ from .lifting import Lifting, depth_loss
 from .criterion import assigned_slots, decoder_losses
 from .losses import gaussian_semantic_loss, voxel_semantic_loss
 from .mask_decoder import MaskDecoder
-from .matching import box_targets, build_segments, sample_points
+from .matching import batch_box_targets, build_segments, sample_points
 from .neck import FPNNeck
 from .panoptic import panoptic_fusion
 from .point_transformer import ImageContext
@@ -195,12 +195,9 @@ class OccupancyModel(nn.Module):
             segments.append(segs)
         pts = torch.stack(pts)
         box_t = box_w = None
-        if "boxes" in outputs:
-            carried, centres = state["slot_gt"], state.get("gt_centres")
-            motion = batch.get("ego_motion")
-            tw = [box_targets(segments[i], inst[i], self.grid, carried[i], None if centres is None else centres[i],
-                              None if motion is None else motion[i]) for i in range(b)]
-            box_t, box_w = [t for t, _ in tw], [w for _, w in tw]
+        if "boxes" in outputs:  # box head: targets from the instance voxels (velocity from the carried slots)
+            box_t, box_w = batch_box_targets(segments, inst, self.grid, state["slot_gt"], state.get("gt_centres"),
+                                             batch.get("ego_motion"))
         out, assign = decoder_losses(outputs, segments, pts, seg_pts, state["slot_gt"], self.num_instance, lc,
                                      box_t, box_w)
         new_slot_gt, new_centres = assigned_slots(assign, segments, state["slot_gt"],

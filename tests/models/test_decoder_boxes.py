@@ -137,7 +137,7 @@ def test_box_head_is_a_config_switch_and_trains():
         batch = make_batch(1, frame=f)
         out, state = m(batch, state)
         losses, state = m.losses(out, batch, state)
-        assert "loss_box" in losses and bool(torch.isfinite(losses["loss_box"])) and float(losses["loss_box"]) > 0
+        assert "loss_box" in losses and bool(torch.isfinite(losses["loss_box"])) and float(losses["loss_box"].detach()) > 0
         m.zero_grad()
         losses["loss"].backward()
         assert [n for n, p in m.named_parameters() if p.grad is None] == []
