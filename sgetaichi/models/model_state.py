@@ -47,6 +47,10 @@ class ModelState:
             training keeps a matched object on its slot.
         tracks: the tracker's state (track ids per slot, missed frames, next id).
         encoder: the Gaussian encoder's state, or None (per-frame encoder, or nothing seen yet).
+        boxes: (B, Q, 10) the box head's last boxes (None without a box head): where tracked
+            slots start their next frame; read only for carried slots.
+        gt_centres: training only, the centres of the objects the slots were matched to (for
+            velocity targets); read only for slots with a ``slot_gt``.
     """
 
     queries: torch.Tensor
@@ -54,6 +58,8 @@ class ModelState:
     slot_gt: torch.Tensor
     tracks: dict
     encoder: Any = None
+    boxes: torch.Tensor | None = None
+    gt_centres: Any = None
 
     @classmethod
     def fresh(cls, batch: int, num_queries: int, dim: int, device) -> "ModelState":
@@ -71,8 +77,9 @@ class ModelState:
         return dataclasses.replace(self, **changes)
 
     def detach(self) -> "ModelState":
-        return ModelState(self.queries.detach(), self.carry, self.slot_gt, detach_tree(self.tracks),
-                          None if self.encoder is None else self.encoder.detach())
+        return dataclasses.replace(self, queries=self.queries.detach(), tracks=detach_tree(self.tracks),
+                                   encoder=None if self.encoder is None else self.encoder.detach(),
+                                   boxes=detach_tree(self.boxes), gt_centres=detach_tree(self.gt_centres))
 
     def reset(self, mask: torch.Tensor) -> "ModelState":
         """Fresh state where ``mask`` (B,) bool is True."""
@@ -82,6 +89,7 @@ class ModelState:
         if not bool(r.any()):
             return self
         encoder = None if self.encoder is None else self.encoder.reset(r)
-        return ModelState(queries=self.queries, carry=self.carry & ~r[:, None],
-                          slot_gt=torch.where(r[:, None], -1, self.slot_gt),
-                          tracks=reset_tracks(self.tracks, r), encoder=encoder)
+        # boxes and gt_centres are read only through carry / slot_gt, which the reset clears
+        return dataclasses.replace(self, carry=self.carry & ~r[:, None],
+                                   slot_gt=torch.where(r[:, None], -1, self.slot_gt),
+                                   tracks=reset_tracks(self.tracks, r), encoder=encoder)

@@ -19,9 +19,10 @@ from .backbones import build_backbone
 from .gaussian_encoder import FrameInputs, build_encoder
 from .labels import LabelSpace
 from .lifting import Lifting, depth_loss
-from .losses import gaussian_semantic_loss, set_losses, voxel_semantic_loss
-from .mask_decoder import MaskDecoder, mask_logits
-from .matching import build_segments, match_queries, sample_points
+from .criterion import assigned_slots, decoder_losses
+from .losses import gaussian_semantic_loss, voxel_semantic_loss
+from .mask_decoder import MaskDecoder
+from .matching import batch_box_targets, build_segments, sample_points
 from .model_state import ModelState
 from .neck import FPNNeck
 from .panoptic import panoptic_fusion
@@ -29,7 +30,7 @@ from .point_transformer import ImageContext
 from .position_encoding import CameraRayEncoder
 from .pyramid3d import Pyramid3D
 from .splat_fusion import SplatFusion, splat_gaussians
-from .tracker import slots_to_instances, update_tracks
+from .tracker import slots_to_instances, step_tracks
 
 _BATCH_KEYS = ("images", "intrinsics", "cam_to_ego", "is_first")
 ENCODER_LOSSES = ("depth_splat", "fov", "consistency", "accuracy")  # weights: model.loss.<name>_weight
@@ -85,7 +86,8 @@ class OccupancyModel(nn.Module):
                                   cfg["fusion"]["mid_channels"])
         dd = cfg["decoder"]["dim"]
         self.decoder_tokens = ImageTokens(nc, dd)
-        self.decoder = MaskDecoder(cfg["decoder"], cfg["fusion"]["channels"], self.labels.num_nonfree, self.grid)
+        self.decoder = MaskDecoder(cfg["decoder"], cfg["fusion"]["channels"], self.labels.num_nonfree, self.grid,
+                                   keypoint_ch=ed)
         self.num_instance = cfg["decoder"]["instance_queries"]
         # Optional dense supervision of the volume the masks are read from (classes + free).
         self.voxel_sem_head = (nn.Conv3d(cfg["fusion"]["channels"], self.labels.num_nonfree + 1, 1)
@@ -175,7 +177,12 @@ class OccupancyModel(nn.Module):
         dec_img = self.decoder_tokens(feats, intr, c2e, hw, self.stride, self.grid)
         init_q = self.decoder.initial_instance_queries(b)
         inst_q = torch.where(state.carry[..., None], state.queries.to(init_q.dtype), init_q)
-        dec = self.decoder(vox, dec_img, inst_q)
+        ref = None  # tracked slots start from their last box, moved (box head only)
+        if self.decoder.box_head is not None and state.boxes is not None:
+            ref = self.decoder.tracked_reference(state.boxes, frame.ego_motion)
+        kc = self.cfg["encoder"]["coarse"]["num_queries"]  # keypoints: the coarse Gaussians (listed first)
+        dec = self.decoder(vox, dec_img, inst_q, ref, state.carry,
+                           (enc.query_feats[:, :kc], gaussians.means[:, :kc]))
         outputs = dict(dec)
         outputs.update({"depth_logits": depth_logits, "gaussians": gaussians, "query_feats": enc.query_feats,
                         "gauss_class_probs": class_probs, "gauss_occupancy": occupancy,
@@ -183,7 +190,8 @@ class OccupancyModel(nn.Module):
         if self.voxel_sem_head is not None:
             outputs["voxel_sem_logits"] = self.voxel_sem_head(vox)
         enc_state = self.encoder.observe(enc.state, occupancy) if enc.state is not None else None
-        return outputs, state.replace(encoder=enc_state)
+        boxes = dec["boxes"][-1].detach() if "boxes" in dec else state.boxes
+        return outputs, state.replace(encoder=enc_state, boxes=boxes)
 
     # ----------------------------------------------------------------- losses
     def losses(self, outputs: dict, batch: dict, state: ModelState):
@@ -206,35 +214,14 @@ class OccupancyModel(nn.Module):
             seg_pts.append(segs.masks[:, p])
             segments.append(segs)
         pts = torch.stack(pts)
-        # match with the last layer; every layer is supervised with that one assignment
-        last_pl = mask_logits(outputs["mask_embed"][-1], outputs["mask_feats"], pts)
-        matched_q, matched_t, target_cls = [], [], []
-        new_slot_gt = torch.full_like(state.slot_gt, -1)
-        for i in range(b):
-            a = match_queries(last_cls[i], last_pl[i], seg_pts[i], segments[i], self.num_instance,
-                              state.slot_gt[i], lc["matcher"])
-            ok = torch.nonzero(a >= 0).squeeze(1)
-            q_idx = a[ok].to(sem.device)
-            matched_q.append(q_idx)
-            matched_t.append(seg_pts[i][ok.to(sem.device)])
-            t = torch.full((q_total,), n_cls, dtype=torch.long, device=sem.device)
-            t[q_idx] = segments[i].labels[ok.to(sem.device)]
-            target_cls.append(t)
-            thing = segments[i].is_thing[ok.to(sem.device)]
-            slots = q_idx[thing]
-            new_slot_gt[i, slots] = segments[i].instance_ids[ok.to(sem.device)][thing]
-        target_cls = torch.stack(target_cls)
-        num_masks = max(1.0, float(sum(len(q) for q in matched_q)))
-        out = {}
-        total_cls = total_mask = total_dice = 0.0
-        layers = len(outputs["class_logits"])
-        for li in range(layers):
-            pl = last_pl if li == layers - 1 else mask_logits(outputs["mask_embed"][li], outputs["mask_feats"], pts)
-            l = set_losses(outputs["class_logits"][li], pl, target_cls, matched_q, matched_t, num_masks, lc)
-            total_cls, total_mask, total_dice = total_cls + l["cls"], total_mask + l["mask"], total_dice + l["dice"]
-        out["loss_cls"] = total_cls * lc["class_weight"]
-        out["loss_mask"] = total_mask * lc["mask_weight"]
-        out["loss_dice"] = total_dice * lc["dice_weight"]
+        box_t = box_w = None
+        if "boxes" in outputs:  # box head: targets from the instance voxels (velocity from the carried slots)
+            box_t, box_w = batch_box_targets(segments, inst, self.grid, state.slot_gt, state.gt_centres,
+                                             batch.get("ego_motion"))
+        out, assign = decoder_losses(outputs, segments, pts, seg_pts, state.slot_gt, self.num_instance, lc,
+                                     box_t, box_w)
+        new_slot_gt, new_centres = assigned_slots(assign, segments, state.slot_gt,
+                                                  None if box_t is None else [t[:, :3] for t in box_t])
         sem_index = self.labels.to_index(sem)
         out["loss_gauss_sem"] = lc["gaussian_semantic_weight"] * gaussian_semantic_loss(
             outputs["gauss_class_probs"], outputs["gauss_occupancy"], sem_index, valid, lc["free_weight"])
@@ -247,7 +234,8 @@ class OccupancyModel(nn.Module):
         out.update(self._encoder_losses(outputs, batch, sem_index, valid))
         out["loss"] = sum(out.values())
         # training carries the queries matched to objects (inference: those holding a track)
-        return out, state.replace(slot_gt=new_slot_gt, carry=new_slot_gt >= 0, queries=outputs["query_out"])
+        return out, state.replace(slot_gt=new_slot_gt, carry=new_slot_gt >= 0, queries=outputs["query_out"],
+                                  gt_centres=new_centres if new_centres is not None else state.gt_centres)
 
     def _encoder_losses(self, outputs: dict, batch: dict, sem_index, valid) -> dict:
         """The encoder's own losses (SGE: depth splatting, FoV, consistency, accuracy), weighted."""
@@ -261,11 +249,11 @@ class OccupancyModel(nn.Module):
     @torch.no_grad()
     def predict(self, outputs: dict, state: ModelState):
         """{"semantics": (B, X, Y, Z) class ids, "instances": (B, X, Y, Z) track ids (0 = stuff/free)}."""
-        sem, slot, detected = panoptic_fusion(outputs["class_logits"][-1], outputs["mask_embed"][-1],
-                                              outputs["mask_feats"], self.labels, self.num_instance,
-                                              self.cfg["panoptic"])
-        tracks = update_tracks(state.tracks, detected, self.cfg["tracker"]["max_missed"])
-        inst = slots_to_instances(slot, tracks["track_ids"])
+        sem, slot, detected, scores = panoptic_fusion(outputs["class_logits"][-1], outputs["mask_embed"][-1],
+                                                      outputs["mask_feats"], self.labels, self.num_instance,
+                                                      self.cfg["panoptic"])
+        tracks, shown = step_tracks(state.tracks, torch.where(detected, scores, 0.0), self.cfg["tracker"])
+        inst = slots_to_instances(slot, shown)
         # inference carries the queries that hold a track (training: losses() carries the matched ones)
         new_state = state.replace(tracks=tracks, carry=tracks["track_ids"] > 0, queries=outputs["query_out"])
         return {"semantics": sem, "instances": inst}, new_state
