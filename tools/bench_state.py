@@ -1,10 +1,15 @@
-"""Benchmark one GaussianState refresh: the Taichi backend against the torch reference, step by step.
+"""Benchmark the GaussianState step: the Taichi backend against the torch reference, stage by stage.
 
-K = 8192 slots, M = 2048 new per refresh, the Occ3D-nuScenes grid (200 x 200 x 16) as the
-priority volume, a 6-camera ring. Prints a table (milliseconds, median and best of the
-repeats, torch / taichi ratios) and writes JSON with ``--out``.
+K = 8192 slots, M = 2048 new per refresh, the Occ3D-nuScenes grid (200 x 200 x 16 = 640 000
+voxels of priority), a 6-camera ring. Times the full ``refresh`` (EMC + eligibility ->
+select_survivors -> sample_new -> assemble) and, separately, ``with_decoded`` (the fused
+confidence pass), plus each refresh stage on its own with the refresh's inputs, so the
+breakdown says where the time goes ("glue" = refresh minus its stages). Prints a table
+(milliseconds, median and best of the repeats, torch / taichi ratios) and writes JSON with
+``--out``; the issue's target (refresh <= 10 ms median and >= 3x the reference) is checked
+and reported, not asserted.
 
-    python tools/bench_state.py --repeat 20 --out /tmp/bench_state.json
+    nice python tools/bench_state.py --repeat 30 --out /tmp/bench_state.json
 """
 import argparse
 import json
@@ -21,8 +26,9 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import torch  # noqa: E402
 
 import engine  # noqa: E402
-from engine.state import (GaussianState, StateConfig, confidence_step, propagate, sample_new,  # noqa: E402
-                          select_survivors)
+from engine.state import (GaussianState, StateConfig, eligible, propagate, pruning_region,  # noqa: E402
+                          sample_new)
+from engine.state.selection import select_from_eligible  # noqa: E402
 
 
 def ring_cameras(n, width, height, device):
@@ -56,6 +62,77 @@ def timed(fn, repeat):
             "cpu_median_ms": statistics.median(cpu)}
 
 
+def bench_setup(k, m, device, seed):
+    """A decoded state of K slots on the Occ3D grid, its priority volume, cameras and ego motion."""
+    grid = engine.VoxelGrid.occ3d()
+    cfg = StateConfig(num_slots=k, num_new=m)
+    g = torch.Generator(device=device).manual_seed(seed)
+    # the model's priority: |f|_2 of a lifted feature volume (a random stand-in, about 30 % empty)
+    prio = torch.rand(grid.shape, generator=g, device=device) * (torch.rand(grid.shape, generator=g, device=device) > 0.3)
+    cams = ring_cameras(6, 800, 320, device)
+    state, _ = GaussianState.fresh(prio, grid, g, cfg)
+    decoded = (state.ref_positions + 0.2 * torch.randn(k, 3, generator=g, device=device),
+               torch.rand(k, generator=g, device=device), torch.randint(0, 17, (k,), generator=g, device=device))
+    state = state.with_decoded(*decoded, cams, DYNAMIC)
+    # a state several frames old: confidences spread over [0, 1] (nearly all slots eligible)
+    state = GaussianState(grid, cfg, state.ref_positions, state.means, state.opacities, state.classes,
+                          torch.rand(k, generator=g, device=device), state.age, state.slot_id, state.next_id)
+    motion = torch.eye(4, dtype=torch.float64)
+    motion[0, 3] = 0.5
+    motion[:2, :2] = torch.tensor([[math.cos(0.02), -math.sin(0.02)], [math.sin(0.02), math.cos(0.02)]])
+    return grid, cfg, prio, cams, state, decoded, motion
+
+
+DYNAMIC = [2, 3, 4, 5, 6, 7, 9, 10]  # Occ3D-nuScenes' dynamic classes (the engine itself knows none)
+
+
+def stage_functions(grid, cfg, prio, cams, state, decoded, motion, device):
+    """name -> fn(backend): the refresh's stages on the refresh's own inputs, then the whole steps."""
+    k = cfg.num_slots
+    box = pruning_region(grid, cfg.margin_xy, cfg.margin_z)
+    pos = propagate(state.means, motion)[0]
+    elig = eligible(state.rho, state.opacities, pos, box, cfg.tau_rho, cfg.tau_alpha)
+    keep = select_from_eligible(elig, state.rho, state.opacities, k - cfg.num_new, cfg.policy,
+                                torch.Generator(device=device).manual_seed(1), backend="torch")
+    n_new = k - keep.numel()
+    voxels = sample_new(prio, n_new, torch.Generator(device=device).manual_seed(2), backend="torch")
+
+    def prune(b):
+        if b == "torch":
+            p = propagate(state.means, motion)[0]
+            el = eligible(state.rho, state.opacities, p, box, cfg.tau_rho, cfg.tau_alpha)
+            return select_from_eligible(el, state.rho, state.opacities, k - cfg.num_new, cfg.policy,
+                                        torch.Generator(device=device).manual_seed(1), backend=b)
+        if device.type == "cpu":  # the fused kernel: EMC, eligibility, ranks, policy, survivors' rows
+            return state._prune_fused(motion, torch.Generator(device=device).manual_seed(1), None, box)
+        _, _, el = state._emc(motion, box)
+        return select_from_eligible(el, state.rho, state.opacities, k - cfg.num_new, cfg.policy,
+                                    torch.Generator(device=device).manual_seed(1), backend=b)
+
+    fused = state._prune_fused(motion, torch.Generator(device=device).manual_seed(1), None, box) \
+        if device.type == "cpu" else None
+
+    def place(b):
+        if b == "taichi" and fused is not None:  # writes the new slots into the packed rows S..
+            return state._place_fused(fused[0], fused[1], voxels)
+        return GaussianState._assemble(grid, cfg, keep, voxels, pos, state.opacities, state.classes, state.rho,
+                                       state.age, state.slot_id, state.next_id, state.dtype, device, b)
+
+    stages = {
+        "1 prune: EMC + eligibility + policy (+ survivors' rows)": prune,
+        f"2 sample_new ({n_new} of {grid.num_voxels} voxels)":
+            lambda b: sample_new(prio, n_new, torch.Generator(device=device).manual_seed(2), backend=b),
+        "3 assemble / place the new slots": place,
+    }
+    whole = {
+        "refresh (all of the above + glue)":
+            lambda b: state.refresh(motion, prio, torch.Generator(device=device).manual_seed(3), backend=b),
+        "with_decoded (fov x6, obs, update, decay)":
+            lambda b: state.with_decoded(*decoded, cams, DYNAMIC, backend=b),
+    }
+    return stages, whole, int(elig.sum()), n_new
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--slots", type=int, default=8192)
@@ -71,52 +148,32 @@ def main():
 
     arch = engine.init(args.arch)
     device = torch.device("cuda" if arch == "cuda" else "cpu")
-    grid = engine.VoxelGrid.occ3d()
-    cfg = StateConfig(num_slots=args.slots, num_new=args.new)
-    g = torch.Generator(device=device).manual_seed(args.seed)
-    k = cfg.num_slots
-    # the model's priority: |f|_2 of a lifted feature volume (a random stand-in, about 30 % empty)
-    prio = torch.rand(grid.shape, generator=g, device=device) * (torch.rand(grid.shape, generator=g, device=device) > 0.3)
-    cams = ring_cameras(6, 800, 320, device)
-    state, _ = GaussianState.fresh(prio, grid, g, cfg)
-    state = state.with_decoded(state.ref_positions + 0.2 * torch.randn(k, 3, generator=g, device=device),
-                               torch.rand(k, generator=g, device=device),
-                               torch.randint(0, 17, (k,), generator=g, device=device))
-    state = GaussianState(grid, cfg, state.ref_positions, state.means, state.opacities, state.classes,
-                          torch.rand(k, generator=g, device=device), state.age, state.slot_id, state.next_id)
-    motion = torch.eye(4, dtype=torch.float64)
-    motion[0, 3] = 0.5
-    motion[:2, :2] = torch.tensor([[math.cos(0.02), -math.sin(0.02)], [math.sin(0.02), math.cos(0.02)]])
-    dyn = [2, 3, 4, 5, 6, 7, 9, 10]
-    means = propagate(state.means, motion)[0]
-    _, _, _, elig = confidence_step(state.rho, state.opacities, means, state.classes, cams, dyn, grid, backend="torch")
-
-    steps = {
-        "propagate (torch, both)": lambda b: (propagate(state.ref_positions, motion), propagate(state.means, motion)),
-        "confidence_step (fov x6, obs, update, decay, eligible)":
-            lambda b: confidence_step(state.rho, state.opacities, means, state.classes, cams, dyn, grid, backend=b),
-        "select_survivors (multinomial, budget K-M)":
-            lambda b: select_survivors(state.rho, state.opacities, means, grid, k - cfg.num_new, "multinomial",
-                                       torch.Generator(device=device).manual_seed(1), backend=b),
-        "sample_new (M of 640000 voxels)":
-            lambda b: sample_new(prio, cfg.num_new, torch.Generator(device=device).manual_seed(2), backend=b),
-        "refresh (all of the above + assemble)":
-            lambda b: state.refresh(motion, cams, prio, torch.Generator(device=device).manual_seed(3),
-                                    dynamic_classes=dyn, backend=b),
-    }
+    setup = bench_setup(args.slots, args.new, device, args.seed)
+    grid, cfg = setup[0], setup[1]
+    stages, whole, n_elig, n_new = stage_functions(*setup, device)
     rows = []
-    for name, fn in steps.items():
-        res = {b: timed(lambda: fn(b), args.repeat) for b in ("taichi", "torch")}
-        rows.append({"step": name, "taichi": res["taichi"], "torch": res["torch"],
-                     "ratio_median": res["torch"]["median_ms"] / res["taichi"]["median_ms"],
-                     "ratio_best": res["torch"]["best_ms"] / res["taichi"]["best_ms"]})
+    for kind, steps in (("stage", stages), ("whole", whole)):
+        for name, fn in steps.items():
+            res = {b: timed(lambda: fn(b), args.repeat) for b in ("taichi", "torch")}
+            rows.append({"step": name, "kind": kind, "taichi": res["taichi"], "torch": res["torch"],
+                         "ratio_median": res["torch"]["median_ms"] / res["taichi"]["median_ms"],
+                         "ratio_best": res["torch"]["best_ms"] / res["taichi"]["best_ms"]})
+    refresh = next(r for r in rows if r["step"].startswith("refresh"))
+    glue = {b: refresh[b]["median_ms"] - sum(r[b]["median_ms"] for r in rows if r["kind"] == "stage")
+            for b in ("taichi", "torch")}
+    stage_rows = [r for r in rows if r["kind"] == "stage"]
+    bound = max(stage_rows, key=lambda r: r["taichi"]["median_ms"])
+    target = {"refresh_median_ms_max": 10.0, "ratio_min": 3.0,
+              "refresh_median_ms": refresh["taichi"]["median_ms"], "ratio_median": refresh["ratio_median"],
+              "met": refresh["taichi"]["median_ms"] <= 10.0 and refresh["ratio_median"] >= 3.0,
+              "largest_stage": bound["step"], "largest_stage_share": bound["taichi"]["median_ms"] / refresh["taichi"]["median_ms"]}
 
-    info = {"K": k, "M": cfg.num_new, "grid": list(grid.shape), "cameras": 6, "arch": arch,
-            "eligible": int(elig.sum()), "repeat": args.repeat, "torch_threads": torch.get_num_threads(),
+    info = {"K": cfg.num_slots, "M": cfg.num_new, "grid": list(grid.shape), "cameras": 6, "arch": arch,
+            "eligible": n_elig, "new_slots": n_new, "repeat": args.repeat, "torch_threads": torch.get_num_threads(),
             "cpu_count": os.cpu_count(), "load_avg": os.getloadavg(), "python": platform.python_version(),
             "torch": torch.__version__}
-    print(f"GaussianState refresh, K={k}, M={cfg.num_new}, grid {grid.shape}, 6 cameras, arch={arch}, "
-          f"{info['eligible']} eligible, load {info['load_avg'][0]:.1f} on {info['cpu_count']} cores")
+    print(f"GaussianState step, K={cfg.num_slots}, M={cfg.num_new}, grid {grid.shape}, 6 cameras, arch={arch}, "
+          f"{n_elig} eligible, {n_new} new, load {info['load_avg'][0]:.1f} on {info['cpu_count']} cores")
     print(f"{'step':56s} {'taichi wall ms':>18s} {'torch wall ms':>18s} {'torch/taichi':>13s} "
           f"{'cpu ms taichi / torch':>22s}")
     print(f"{'':56s} {'median / best':>18s} {'median / best':>18s} {'median, best':>13s}")
@@ -124,9 +181,14 @@ def main():
         ti_, to = r["taichi"], r["torch"]
         print(f"{r['step']:56s} {ti_['median_ms']:8.2f} / {ti_['best_ms']:7.2f} {to['median_ms']:8.2f} / {to['best_ms']:7.2f}"
               f"  {r['ratio_median']:5.2f}x {r['ratio_best']:5.2f}x {ti_['cpu_median_ms']:9.2f} / {to['cpu_median_ms']:8.2f}")
+        if r["kind"] == "stage" and r is stage_rows[-1]:
+            print(f"{'5 glue (refresh - stages 1-3, medians)':56s} {glue['taichi']:8.2f}{'':10s} {glue['torch']:8.2f}")
+    print(f"target: refresh <= 10 ms median and >= 3x the reference: {'met' if target['met'] else 'NOT met'} "
+          f"({target['refresh_median_ms']:.2f} ms, {target['ratio_median']:.2f}x); largest stage: "
+          f"{target['largest_stage']} ({100 * target['largest_stage_share']:.0f} % of the refresh)")
     if args.out:
         with open(args.out, "w") as f:
-            json.dump({"config": info, "results": rows}, f, indent=2)
+            json.dump({"config": info, "results": rows, "glue_ms": glue, "target": target}, f, indent=2)
         print(f"wrote {args.out}")
 
 

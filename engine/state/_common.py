@@ -11,6 +11,7 @@ from .._runtime import check_device, ensure_init
 from ..field import validate_tensor
 
 BACKENDS = ("taichi", "torch")
+NO_CLASS = -1  # class of a slot that has not been decoded yet
 _INTS = (torch.int32, torch.int64)
 
 

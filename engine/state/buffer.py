@@ -22,14 +22,14 @@ import taichi as ti
 import torch
 
 from ..grid import VoxelGrid
-from ._common import (check_backend, check_generator, check_int_tensor, pruning_region, region_bounds, ti_real,
+from ._common import (NO_CLASS, check_backend, check_generator, check_int_tensor, pruning_region, region_bounds, ti_real,
                       validate_tensor)
 from .confidence import confidence_step, eligible
+from .fused import place_kernel, prune_kernel
 from .motion import _check_motion, propagate
 from .sampling import sample_new
 from .selection import POLICIES, SCORED, check_score, select_from_eligible
 
-NO_CLASS = -1  # class of a slot that has not been decoded yet
 
 
 @dataclasses.dataclass(frozen=True)
@@ -255,11 +255,11 @@ class GaussianState:
         with torch.no_grad():
             rho, _, fov = confidence_step(self.rho, opacities, means, classes, cameras, dynamic_classes,
                                           cfg.lam, cfg.lam_dist, cfg.lam_dyn, backend)
-        return GaussianState(self.grid, cfg, self.ref_positions, means, opacities, classes, rho, self.age,
-                             self.slot_id, self.next_id, fov)
+        return GaussianState._make(self.grid, cfg, self.ref_positions, means, opacities, classes, rho, self.age,
+                                   self.slot_id, self.next_id, fov)
 
     def refresh(self, ego_motion: torch.Tensor, priority: torch.Tensor, generator: torch.Generator,
-                density=None, score=None, region="pruning", backend: str = "taichi"):
+                density=None, score=None, region="pruning", backend: str = "taichi", fused: bool = True):
         """One frame's state step before decoding: EMC, prune, keep at most K - M, fill the rest.
 
         Args:
@@ -274,6 +274,8 @@ class GaussianState:
                 ``margin_z``, see :func:`pruning_region`), "grid" (the grid's extent), None
                 (unbounded), six numbers [x0, y0, z0, x1, y1, z1] metres or a (2, 3) tensor.
             backend: "taichi" or "torch" for every step.
+            fused: on the CPU, run the Taichi backend as one fused kernel (:mod:`engine.state.fused`)
+                instead of the composed kernels CUDA uses (the same function; False is for tests).
 
         Returns:
             ``(new_state, Refresh)``. Survivors (rho >= tau_rho, alpha >= tau_alpha, inside the
@@ -291,24 +293,90 @@ class GaussianState:
         check_score(score, cfg.policy, k, self.device)
         box = _region(region, self.grid, cfg)
         with torch.no_grad():
-            if backend == "torch":
-                pos, disp = propagate(self.means, ego_motion)
-                elig = eligible(self.rho, self.opacities, pos, box, cfg.tau_rho, cfg.tau_alpha)
-            else:
-                t = _check_motion(ego_motion)[:3].reshape(12).to(self.device).contiguous()
-                lo, hi = region_bounds(box, self.dtype, self.device)
-                pos, disp = torch.empty_like(self.means), torch.empty_like(self.means)
-                elig = torch.empty(k, dtype=torch.uint8, device=self.device)
-                _emc_kernel(ti_real(self.dtype))(self.means.contiguous(), self.rho.contiguous(),
-                                                 self.opacities.contiguous(), t, torch.cat([lo, hi]),
-                                                 cfg.tau_rho, cfg.tau_alpha, pos, disp, elig)
-                elig = elig.view(torch.bool)
+            if backend == "taichi" and self.device.type == "cpu" and fused:
+                return self._refresh_fused(ego_motion, priority, generator, density, score, box)
+            pos, disp, elig = self._emc(ego_motion, box, backend)
             keep = select_from_eligible(elig, self.rho, self.opacities, k - cfg.num_new, cfg.policy, generator,
                                         score, backend)
             voxels = sample_new(priority, k - keep.shape[0], generator, density, cfg.beta, backend)
             state = self._assemble(self.grid, cfg, keep, voxels, pos, self.opacities, self.classes, self.rho,
                                    self.age, self.slot_id, self.next_id, self.dtype, self.device, backend)
         return state, Refresh(keep, voxels, disp)
+
+    _POLICY_COLUMNS = {"multinomial": (3, 4), "topk": (3, 4), "opacity": (4, 4), "multinomial_acc": (5, 4),
+                       "score": (5, 5)}  # the value columns each policy ranks, in _refresh_fused's packing
+
+    def _refresh_fused(self, ego_motion, priority, generator, density, score, box):
+        """The Taichi refresh on the CPU: prune kernel, sample_new, place kernel (see engine.state.fused)."""
+        rows, rows_i, keep, disp = self._prune_fused(ego_motion, generator, score, box)
+        voxels = sample_new(priority, len(self) - keep.numel(), generator, density, self.config.beta, "taichi")
+        return self._place_fused(rows, rows_i, voxels), Refresh(keep, voxels, disp)
+
+    def _prune_fused(self, ego_motion, generator, score, box):
+        """EMC, eligibility and policy: the survivors' rows (K, 8) and (K, 3) (first S filled), keep (S,),
+        displacement (K, 3)."""
+        cfg, k, dtype, device = self.config, len(self), self.dtype, self.device
+        sampled = cfg.policy != "topk"
+        f64 = dict(dtype=torch.float64, device=device)
+        lo, hi = region_bounds(box, dtype, device)
+        u = torch.rand(k, generator=generator, **f64) if sampled else torch.zeros(k, **f64)
+        par = torch.cat([_check_motion(ego_motion)[:3].reshape(12).to(device), lo.double(), hi.double(),
+                         torch.tensor([cfg.tau_rho, cfg.tau_alpha], dtype=dtype, device=device).double(), u,
+                         torch.empty(k, **f64)])
+        sc = score.detach().to(dtype) if score is not None else self.rho
+        src = torch.cat([self.means, self.rho[:, None], self.opacities[:, None], sc[:, None]], 1)
+        out = torch.empty(k, 11, dtype=dtype, device=device)
+        work = torch.empty(8, max(k, 258), dtype=torch.int64, device=device)
+        budget = k - cfg.num_new
+        prune_kernel(ti_real(dtype), sampled, *self._POLICY_COLUMNS[cfg.policy])(src, par, work, out, budget)
+        n = int(work[5, 0])
+        if n <= budget:
+            keep = work[0, :n].clone()
+        else:
+            mask = torch.zeros(k, dtype=torch.bool, device=device)
+            mask[torch.topk(par[-k:], budget, sorted=False).indices] = True  # ascending slots without a sort
+            keep = torch.nonzero(mask).flatten()
+        rows = torch.empty(k, 8, dtype=dtype, device=device)
+        rows_i = torch.empty(k, 3, dtype=torch.int64, device=device)
+        s = keep.numel()
+        torch.index_select(out[:, :8], 0, keep, out=rows[:s])
+        rows_i[:s, 0] = self.classes[keep]
+        rows_i[:s, 1] = self.age[keep] + 1
+        rows_i[:s, 2] = self.slot_id[keep]
+        return rows, rows_i, keep, out[:, 8:11]
+
+    def _place_fused(self, rows, rows_i, voxels):
+        """The new slots' rows S.. (S = K - len(voxels)) and the new state viewing the packed rows."""
+        g, m, k = self.grid, voxels.numel(), len(self)
+        par = torch.tensor([*g.origin, g.voxel_size, g.shape[1], g.shape[2], k - m, self.next_id],
+                           dtype=torch.float64, device=self.device)
+        place_kernel(ti_real(self.dtype))(voxels, par, rows, rows_i)
+        return GaussianState._make(g, self.config, rows[:, 0:3], rows[:, 3:6], rows[:, 6], rows_i[:, 0], rows[:, 7],
+                                   rows_i[:, 1], rows_i[:, 2], self.next_id + m)
+
+    @classmethod
+    def _make(cls, grid, config, ref_positions, means, opacities, classes, rho, age, slot_id, next_id, fov=None):
+        """A state from tensors the engine made itself (the constructor's checks skipped)."""
+        self = cls.__new__(cls)
+        self.grid, self.config = grid, config
+        self.ref_positions, self.means, self.opacities = ref_positions, means, opacities
+        self.classes, self.rho, self.age, self.slot_id = classes, rho, age, slot_id
+        self.next_id, self.fov = int(next_id), fov
+        return self
+
+    def _emc(self, ego_motion, box, backend="taichi"):
+        """EMC and eligibility: (p = T mu (K, 3), displacement p - mu (K, 3), eligible bool (K,))."""
+        cfg, k = self.config, len(self)
+        if backend == "torch":
+            pos, disp = propagate(self.means, ego_motion)
+            return pos, disp, eligible(self.rho, self.opacities, pos, box, cfg.tau_rho, cfg.tau_alpha)
+        t = _check_motion(ego_motion)[:3].reshape(12).to(self.device).contiguous()
+        lo, hi = region_bounds(box, self.dtype, self.device)
+        pos, disp = torch.empty_like(self.means), torch.empty_like(self.means)
+        elig = torch.empty(k, dtype=torch.uint8, device=self.device)
+        _emc_kernel(ti_real(self.dtype))(self.means.contiguous(), self.rho.contiguous(), self.opacities.contiguous(),
+                                         t, torch.cat([lo, hi]), cfg.tau_rho, cfg.tau_alpha, pos, disp, elig)
+        return pos, disp, elig.view(torch.bool)
 
     @classmethod
     def _assemble(cls, grid, config, keep, voxels, pos, opac, classes, rho, age, ids, next_id, dtype, device,
@@ -334,7 +402,7 @@ class GaussianState:
             srcs = [t.contiguous() for t in (pos, pos, opac, classes.to(torch.int64), rho, age, ids)]
             _assemble_kernel(ti_real(dtype), device.type == "cpu")(keep, voxels, *srcs, g, grid.shape[1],
                                                                    grid.shape[2], next_id, *out)
-        return cls(grid, config, *out, next_id + m)
+        return cls._make(grid, config, *out, next_id + m)
 
 
 def _region(region, grid, config):

@@ -24,7 +24,7 @@ import torch
 
 from ._common import (camera_arrays, check_backend, check_int_tensor, check_real, dynamic_class_tensor,
                       region_bounds, ti_real, validate_tensor)
-from .motion import _fov_kernel, in_fov as _in_fov
+from .motion import in_fov as _in_fov
 
 
 def _check_unit(t, name):
@@ -88,28 +88,46 @@ def eligible(rho: torch.Tensor, opacities: torch.Tensor, positions: torch.Tensor
 
 
 @functools.cache
-def _step_kernel(real):
-    seen, _ = _fov_kernel(real)
-    arr1, arr2, arr3 = (ti.types.ndarray(dtype=real, ndim=n) for n in (1, 2, 3))
+def _step_kernel(real, serial: bool):
+    arr2 = ti.types.ndarray(dtype=real, ndim=2)
 
     @ti.kernel
-    def step(means: arr2, opac: arr1, rho: arr1, classes: ti.types.ndarray(dtype=ti.i64, ndim=1),
-             dyn: ti.types.ndarray(dtype=ti.i64, ndim=1), num_dyn: ti.i32, intr: arr3, w2c: arr3,
-             ncam: ti.i32, width: real, height: real, lam: real, lam_dist: real, lam_dyn: real,
-             rho_out: arr1, obs_out: arr1, fov_out: ti.types.ndarray(dtype=ti.u8, ndim=1)):
-        for i in range(means.shape[0]):
-            px, py, pz = means[i, 0], means[i, 1], means[i, 2]
-            f = seen(px, py, pz, intr, w2c, ncam, width, height)
-            o = opac[i] / (1 + ti.sqrt(px * px + py * py + pz * pz) / lam_dist) * ti.cast(f, real)
-            r = rho[i] + lam * o * (1 - rho[i])
-            c = classes[i]
+    def step(src: arr2, classes: ti.types.ndarray(dtype=ti.i64, ndim=1), par: ti.types.ndarray(dtype=ti.f64, ndim=1),
+             out: arr2):
+        # src (K, 5): c xyz, alpha, rho; out (K, 3): rho_new, obs, fov (0 / 1)
+        # par: lam, lam_dist, lam_dyn, width, height, N cameras, D dynamic ids, the D ids, then per
+        # camera intrinsics (9) and world_to_cam's top rows (12); packed because every ndarray
+        # argument of a launch costs tens of microseconds on the CPU
+        ti.loop_config(serialize=serial)
+        for i in range(src.shape[0]):
+            lam, lam_dist, lam_dyn = ti.cast(par[0], real), ti.cast(par[1], real), ti.cast(par[2], real)
+            width, height = ti.cast(par[3], real), ti.cast(par[4], real)
+            ncam, ndyn = ti.cast(par[5], ti.i32), ti.cast(par[6], ti.i32)
+            px, py, pz = src[i, 0], src[i, 1], src[i, 2]
+            f = 0
+            for c in range(ncam):  # the same arithmetic, in the same dtype, as Cameras.project
+                o = 7 + ndyn + 21 * c
+                x = ti.cast(par[o + 9], real) * px + ti.cast(par[o + 10], real) * py \
+                    + ti.cast(par[o + 11], real) * pz + ti.cast(par[o + 12], real)
+                y = ti.cast(par[o + 13], real) * px + ti.cast(par[o + 14], real) * py \
+                    + ti.cast(par[o + 15], real) * pz + ti.cast(par[o + 16], real)
+                z = ti.cast(par[o + 17], real) * px + ti.cast(par[o + 18], real) * py \
+                    + ti.cast(par[o + 19], real) * pz + ti.cast(par[o + 20], real)
+                if z > 0:
+                    u = ti.cast(par[o], real) * x / z + ti.cast(par[o + 2], real)
+                    v = ti.cast(par[o + 4], real) * y / z + ti.cast(par[o + 5], real)
+                    if u >= 0 and u < width and v >= 0 and v < height:
+                        f = 1
+            a, r = src[i, 3], src[i, 4]
+            obs = a / (1 + ti.sqrt(px * px + py * py + pz * pz) / lam_dist) * ti.cast(f, real)
+            r = r + lam * obs * (1 - r)
             is_dyn = 0
-            for d in range(num_dyn):
-                if dyn[d] == c:
+            for d in range(ndyn):
+                if ti.cast(par[7 + d], ti.i64) == classes[i]:
                     is_dyn = 1
             if is_dyn:
                 r = r * lam_dyn
-            rho_out[i], obs_out[i], fov_out[i] = r, o, ti.cast(f, ti.u8)
+            out[i, 0], out[i, 1], out[i, 2] = r, obs, ti.cast(f, real)
 
     return step
 
@@ -144,13 +162,15 @@ def confidence_step(rho: torch.Tensor, opacities: torch.Tensor, means: torch.Ten
         obs = observation(opacities, means, fov, lam_dist)
         return dynamic_decay(update_confidence(rho, obs, lam), classes, dynamic_classes, lam_dyn), obs, fov
 
-    intr, w2c = camera_arrays(cameras, dtype, device)
+    intr, w2c = camera_arrays(cameras, torch.float64, device)
     dyn = dynamic_class_tensor(dynamic_classes, device)
-    rho_new, obs = torch.empty_like(rho), torch.empty_like(rho)
-    fov = torch.empty(k, dtype=torch.uint8, device=device)
+    ncam = intr.shape[0]
+    par = torch.cat([torch.tensor([lam, lam_dist, lam_dyn, float(cameras.width), float(cameras.height), ncam,
+                                   dyn.numel()], dtype=torch.float64, device=device), dyn.double(),
+                     torch.cat([intr.reshape(ncam, 9), w2c[:, :3].reshape(ncam, 12)], 1).reshape(-1)])
+    out = torch.empty(k, 3, dtype=dtype, device=device)
     if k:
-        _step_kernel(ti_real(dtype))(means.contiguous(), opacities.contiguous(), rho.contiguous(),
-                                     classes.to(torch.int64).contiguous(), dyn, dyn.numel(), intr, w2c, len(cameras),
-                                     float(cameras.width), float(cameras.height), lam, lam_dist, lam_dyn,
-                                     rho_new, obs, fov)
-    return rho_new, obs, fov.view(torch.bool)
+        src = torch.cat([means, opacities[:, None], rho[:, None]], 1)
+        _step_kernel(ti_real(dtype), device.type == "cpu" and k * max(ncam, 1) <= 65536)(
+            src, classes.to(torch.int64).contiguous(), par, out)
+    return out[:, 0], out[:, 1], out[:, 2] > 0

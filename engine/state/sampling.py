@@ -2,97 +2,160 @@
 
 Weights are w = priority (or priority * exp(-beta * density)). The draw is exact
 sequential sampling without replacement, done by rejection: i.i.d. draws from the
-categorical distribution of w (inverse CDF on a float64 prefix sum), keeping each
-voxel the first time it comes up. Given the voxels taken so far, the next new voxel
-is distributed as w restricted to the others, which is the sequential scheme's law,
-so the result is exact. Draws come in runs of about 1.06 * (n still needed) + 16;
-when a run ends short with more than half of it repeats, the prefix sum is rebuilt
-without the voxels taken, so heavy voxels cannot stall the draw (a rule on integer
-counts, the same for both backends). This needs O(n) random numbers
-instead of one per voxel (640 000 on the Occ3D grid, where torch's CPU generator
-alone would take about 5 ms). Once every voxel of positive weight is taken, the rest
-are drawn uniformly among the others the same way.
+categorical distribution of w (inverse CDF, float64), keeping each voxel the first
+time it comes up. Given the voxels taken so far, the next new voxel is distributed
+as w restricted to the others, which is the sequential scheme's law, so the result
+is exact. Draws come in runs of about 1.06 * (n still needed) + 16; when a run ends
+short with more than half of it repeats, the distribution is rebuilt without the
+voxels taken, so heavy voxels cannot stall the draw (a rule on integer counts, the
+same for both backends). This needs O(n) random numbers instead of one per voxel
+(640 000 on the Occ3D grid, where torch's CPU generator alone would take about 5 ms).
+Once every voxel of positive weight is taken, the rest are drawn uniformly among the
+others the same way.
 
-Taichi: one serial kernel fuses the weights, the input checks and the prefix sum (on
-CUDA, where one thread would crawl, the prefix sum is torch.cumsum instead); one kernel
-binary-searches the draws in parallel and then keeps the first occurrences serially.
-The torch reference uses cumsum / searchsorted / unique and consumes the same random
-numbers, so the two backends agree draw for draw.
+Taichi: no prefix sum over the whole volume is written. One parallel pass sums the
+weights of blocks of 64 voxels (and checks the priority); on the CPU the same kernel
+then takes the serial prefix over the 10 000 block sums (torch.cumsum on CUDA). A
+draw binary-searches the block prefix and walks the one block, recomputing its 64
+weights; a second mask row holds the voxels excluded when the blocks were summed, so
+the walk sees exactly the distribution the sums describe. Keeping first occurrences
+is one serial loop (fused with the search on the CPU). That reads the priority once
+(2.5 MB) instead of writing a 5 MB float64 CDF, and packs the kernels' arguments
+into few tensors (each ndarray argument costs tens of microseconds of launch).
+The torch reference keeps the plain global cumsum / searchsorted / unique and consumes
+the same random numbers; both compute the same inverse CDF, so they agree draw for
+draw except where a uniform falls within float64 rounding of a CDF step (a chance
+of order 1e-10 per draw).
 """
 import functools
-import math
 
 import taichi as ti
 import torch
 
 from ._common import check_backend, check_count, check_generator, check_real, ti_real, validate_tensor
 
+BLOCK = 64  # voxels per block: the block prefix fits in cache, a walk reads one or two cache lines
+
 
 @functools.cache
-def _kernels(real, serial_search: bool):
+def _kernels(real, cpu: bool, use_dens: bool, uniform: bool, first: bool):
+    """(scan, draw) specialised at compile time: ``first`` = the first scan (nothing excluded yet,
+    and the priority is checked), ``uniform`` = weight 1 for every voxel not excluded."""
     arr = ti.types.ndarray(dtype=real, ndim=1)
     f64 = ti.types.ndarray(dtype=ti.f64, ndim=1)
     i64 = ti.types.ndarray(dtype=ti.i64, ndim=1)
-    u8 = ti.types.ndarray(dtype=ti.u8, ndim=1)
+    u8_2 = ti.types.ndarray(dtype=ti.u8, ndim=2)
+    # a float is finite and >= 0 (or -0.0) exactly when its bits, unsigned, are at most the
+    # largest finite positive one, or are those of -0.0; tested on the bits since fast-math folds isnan
+    ubits, top, negzero = (ti.u64, 0x7FEFFFFFFFFFFFFF, 0x8000000000000000) if real == ti.f64 else \
+        (ti.u32, 0x7F7FFFFF, 0x80000000)
 
-    ibits, expo = (ti.i64, 0x7FF0000000000000) if real == ti.f64 else (ti.i32, 0x7F800000)
-
-    @ti.kernel
-    def scan(prio: arr, dens: arr, beta: ti.f64, use_dens: ti.i32, uniform: ti.i32, first: ti.i32,
-             taken: u8, cdf: f64, stats: f64):
-        # stats: total weight, last index of positive weight, number positive, number of bad priorities.
-        # first: also clear ``taken`` (saves a pass over the volume).
-        for _ in range(1):  # one thread: a prefix sum
-            acc, last = ti.cast(0.0, ti.f64), ti.cast(-1.0, ti.f64)
-            count, bad = ti.cast(0.0, ti.f64), ti.cast(0.0, ti.f64)
-            for i in range(prio.shape[0]):
-                if first:
-                    taken[i] = ti.u8(0)
-                # exponent bits all set = inf or NaN; tested on the bits since fast-math folds isnan
-                if (ti.bit_cast(prio[i], ibits) & ibits(expo)) == ibits(expo) or prio[i] < 0:
-                    bad += 1
-                p = ti.cast(prio[i], ti.f64)
-                w = p
-                if uniform:
-                    w = 1.0
-                elif use_dens:
-                    w = p * ti.exp(-beta * ti.cast(dens[i], ti.f64))
-                if taken[i] or not (w > 0):
-                    w = 0.0
-                else:
-                    last = ti.cast(i, ti.f64)
-                    count += 1
-                acc += w
-                cdf[i] = acc
-            stats[0], stats[1], stats[2], stats[3] = acc, last, count, bad
+    @ti.func
+    def weight(prio: ti.template(), dens: ti.template(), beta, masks: ti.template(), i):
+        w = ti.cast(1.0, ti.f64)
+        if ti.static(not uniform):
+            w = ti.cast(prio[i], ti.f64)
+            if ti.static(use_dens):
+                w = w * ti.exp(-beta * ti.cast(dens[i], ti.f64))
+        if ti.static(not first):  # row 1: the voxels excluded when the blocks were summed
+            w = ti.select(masks[1, i] == 0, w, 0.0)
+        return ti.select(w > 0, w, 0.0)
 
     @ti.kernel
-    def draw(cdf: f64, total: ti.f64, last: ti.i64, u: f64, hit: i64, taken: u8, out: i64,
-             filled: ti.i64, state: i64):
-        # a few thousand searches: on the CPU one thread beats waking the thread pool
-        ti.loop_config(serialize=serial_search)
-        for j in range(u.shape[0]):  # inverse CDF: first i with cdf[i] > u * total
-            n = cdf.shape[0]
-            x = u[j] * total
-            lo, hi = 0, n
-            while lo < hi:
-                mid = (lo + hi) // 2
-                if cdf[mid] > x:
-                    hi = mid
-                else:
-                    lo = mid + 1
-            hit[j] = ti.select(lo < n, ti.cast(lo, ti.i64), last)
-        for _ in range(1):  # one thread, in draw order: keep first occurrences
+    def scan(prio: arr, dens: arr, beta: ti.f64, masks: u8_2, blk: f64):
+        # blk: [0, nb) block sums, then (serially) their inclusive prefix; [nb, 2 nb) bad values
+        # per block; [2 nb] the total weight; [2 nb + 1] the number of blocks with a bad value
+        n = prio.shape[0]
+        nb = (blk.shape[0] - 2) // 2
+        for b in range(nb):
+            acc = ti.cast(0.0, ti.f64)
+            bad = 0
+            lo = b * BLOCK
+            if lo + BLOCK <= n:  # a constant trip count: the common, full block
+                for k in range(BLOCK):
+                    if ti.static(first):
+                        bits = ti.bit_cast(prio[lo + k], ubits)
+                        bad |= ti.cast(bits > ubits(top) and bits != ubits(negzero), ti.i32)
+                    acc += weight(prio, dens, beta, masks, lo + k)
+            else:
+                for i in range(lo, n):
+                    if ti.static(first):
+                        bits = ti.bit_cast(prio[i], ubits)
+                        bad |= ti.cast(bits > ubits(top) and bits != ubits(negzero), ti.i32)
+                    acc += weight(prio, dens, beta, masks, i)
+            blk[b] = acc
+            blk[nb + b] = ti.cast(bad, ti.f64)
+        if ti.static(cpu):  # the serial prefix in the same launch; on CUDA torch does it
+            for _ in range(1):
+                run, bad = ti.cast(0.0, ti.f64), ti.cast(0.0, ti.f64)
+                for b in range(nb):
+                    run += blk[b]
+                    blk[b] = run
+                    bad += blk[nb + b]
+                blk[2 * nb], blk[2 * nb + 1] = run, bad
+
+    @ti.func
+    def last_positive(prio: ti.template(), dens: ti.template(), beta, masks: ti.template(), blk: ti.template(),
+                      b):
+        """The last voxel of positive weight in block b or before (-1 if none)."""
+        hit = ti.cast(-1, ti.i64)
+        while b >= 0 and hit < 0:
+            if blk[b] > ti.select(b > 0, blk[b - 1], 0.0):
+                i = ti.min(b * BLOCK + BLOCK, prio.shape[0]) - 1
+                while i >= b * BLOCK and hit < 0:
+                    if weight(prio, dens, beta, masks, i) > 0:
+                        hit = ti.cast(i, ti.i64)
+                    i -= 1
+            b -= 1
+        return hit
+
+    @ti.func
+    def search(prio: ti.template(), dens: ti.template(), beta, masks: ti.template(), blk: ti.template(), x):
+        """First voxel whose inclusive prefix of weights exceeds x (x in [0, total))."""
+        nb = (blk.shape[0] - 2) // 2
+        lo, hi = 0, nb
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if blk[mid] > x:
+                hi = mid
+            else:
+                lo = mid + 1
+        hit = ti.cast(-1, ti.i64)
+        if lo < nb:
+            run = ti.select(lo > 0, blk[lo - 1], 0.0)
+            for i in range(lo * BLOCK, ti.min(lo * BLOCK + BLOCK, prio.shape[0])):
+                run += weight(prio, dens, beta, masks, i)
+                if run > x:
+                    hit = ti.cast(i, ti.i64)
+                    break
+        if hit < 0:  # x rounded up to the block's (or the total's) sum: the last positive voxel
+            hit = last_positive(prio, dens, beta, masks, blk, ti.min(lo, nb - 1))
+        return hit
+
+    @ti.kernel
+    def draw(prio: arr, dens: arr, beta: ti.f64, masks: u8_2, blk: f64, u: f64, hit: i64, res: i64,
+             filled: ti.i64):
+        # res[:n] the voxels drawn, res[n] how many filled, res[n + 1] how many new in this run
+        total = blk[blk.shape[0] - 2]
+        n = res.shape[0] - 2
+        if ti.static(not cpu):  # parallel searches, then the serial first-occurrence pass
+            for j in range(u.shape[0]):
+                hit[j] = search(prio, dens, beta, masks, blk, u[j] * total)
+        for _ in range(1):
             c = filled
             new = ti.cast(0, ti.i64)
             for j in range(u.shape[0]):
-                i = hit[j]
-                if c < out.shape[0] and taken[i] == 0:
-                    taken[i] = ti.u8(1)
-                    out[c] = i
+                i = ti.cast(0, ti.i64)
+                if ti.static(cpu):  # a few thousand searches: one thread beats waking the pool
+                    i = search(prio, dens, beta, masks, blk, u[j] * total)
+                else:
+                    i = hit[j]
+                if c < n and masks[0, i] == 0:
+                    masks[0, i] = ti.u8(1)
+                    res[c] = i
                     c += 1
                     new += 1
-            state[0], state[1] = c, new
+            res[n], res[n + 1] = c, new
 
     return scan, draw
 
@@ -101,16 +164,16 @@ _SCRATCH = {}
 
 
 def _scratch(size: int, device: torch.device):
-    """Reused (taken (size,) bool, cdf (size,) float64) buffers: fresh 5 MB per call costs page faults.
-
-    Safe because Taichi calls stay on one thread; only the result tensor leaves sample_new.
+    """Reused (masks (2, size) uint8, block table (2 blocks + 2,) float64): fresh buffers per call
+    cost page faults. Safe because Taichi calls stay on one thread; only the result leaves sample_new.
     """
     key = (size, str(device))
     if key not in _SCRATCH:
         if len(_SCRATCH) > 4:
             _SCRATCH.clear()
-        _SCRATCH[key] = (torch.empty(size, dtype=torch.bool, device=device),
-                         torch.empty(size, dtype=torch.float64, device=device))
+        nb = -(-size // BLOCK)
+        _SCRATCH[key] = (torch.empty(2, size, dtype=torch.uint8, device=device),
+                         torch.empty(2 * nb + 2, dtype=torch.float64, device=device))
     return _SCRATCH[key]
 
 
@@ -172,54 +235,76 @@ def sample_new(priority: torch.Tensor, n: int, generator: torch.Generator, densi
     check_backend(backend, (priority, "priority"))
     prio = priority.reshape(-1).contiguous()
     dens = density.reshape(-1).contiguous() if density is not None else prio
-    fused_scan = backend == "taichi" and device.type != "cuda"
-    if fused_scan:
-        taken, cdf = _scratch(size, device)  # the first scan clears ``taken``
-    else:
-        taken = torch.zeros(size, dtype=torch.bool, device=device)
+    if backend == "taichi":
+        return _sample_taichi(prio, dens, density is not None and beta != 0.0, beta, n, generator)
+    taken = torch.zeros(size, dtype=torch.bool, device=device)
     out = torch.empty(n, dtype=torch.int64, device=device)
-    scan_k, draw_k = _kernels(ti_real(priority.dtype), device.type == "cpu") if backend == "taichi" else (None, None)
-    taken_u8 = taken.view(torch.uint8)
-    state = torch.empty(2, dtype=torch.int64, device=device)
-    if fused_scan:
-        stats = torch.empty(4, dtype=torch.float64, device=device)
-
-        calls = [0]
-
-        def rescan(uniform):
-            scan_k(prio, dens, beta, int(density is not None), int(uniform), int(calls[0] == 0), taken_u8, cdf, stats)
-            calls[0] += 1
-            total, last, count, bad = stats.tolist()
-            return total, int(last), int(count), int(bad)
-    else:
-        w = prio.double()
-        if density is not None:
-            w = w * torch.exp(-beta * dens.double())
-        bad = int((~(torch.isfinite(prio) & (prio >= 0))).sum())
-
-        def rescan(uniform):
-            nonlocal cdf
-            cdf, total, last, count = _scan_torch(w, taken, uniform)
-            return total, last, count, bad
-
-    uniform = False
-    total, last, count, bad = rescan(uniform)
+    w = prio.double()
+    if density is not None:
+        w = w * torch.exp(-beta * dens.double())
+    bad = int((~(torch.isfinite(prio) & (prio >= 0))).sum())
     if bad:
         raise ValueError(f"priority must be finite and non-negative; {bad} voxels are not")
+    uniform = False
+    cdf, total, last, count = _scan_torch(w, taken, uniform)
     filled = 0
     while filled < n:
         if count == 0:  # every voxel of positive weight is taken: uniform among the rest
             uniform = True
-            total, last, count, _ = rescan(uniform)
+            cdf, total, last, count = _scan_torch(w, taken, uniform)
         need = n - filled
         length = need + need // 16 + 16  # a few repeats are expected; more runs are cheap
         u = torch.rand(length, generator=generator, dtype=torch.float64, device=device)
-        if backend == "taichi":
-            hit = torch.empty(length, dtype=torch.int64, device=device)
-            draw_k(cdf, total, last, u, hit, taken_u8, out, filled, state)
-            filled, new = state.tolist()
-        else:
-            filled, new = _draw_torch(cdf, total, last, u, taken, out, filled)
+        filled, new = _draw_torch(cdf, total, last, u, taken, out, filled)
         if filled < n and 2 * new < length:  # mostly repeats: rebuild the CDF without the taken voxels
-            total, last, count, _ = rescan(uniform)
+            cdf, total, last, count = _scan_torch(w, taken, uniform)
     return out
+
+
+def _sample_taichi(prio, dens, use_dens, beta, n, generator, cpu=None):
+    """The Taichi twin of the loop above (same runs, same random numbers); see the module docstring.
+
+    ``cpu``: the CPU's kernels (serial prefix and searches) or CUDA's (parallel searches, prefix
+    by torch); by default the device's. Tests run CUDA's shape on the CPU too.
+    """
+    size, device = prio.shape[0], prio.device
+    cpu = device.type == "cpu" if cpu is None else cpu
+    real = ti_real(prio.dtype)
+    masks, blk = _scratch(size, device)  # masks[0]: taken so far; masks[1]: taken at the last scan
+    masks.zero_()
+    res = torch.empty(n + 2, dtype=torch.int64, device=device)
+    hit = res if cpu else None  # the CPU fuses the searches into the serial pass: no hit buffer
+    nb = (blk.shape[0] - 2) // 2
+    excluded = False  # whether masks[1] holds anything (else the kernels skip reading it)
+
+    def rescan(uniform):
+        nonlocal excluded
+        if filled:
+            masks[1].copy_(masks[0])
+            excluded = True
+        _kernels(real, cpu, use_dens, uniform, not excluded)[0](prio, dens, beta, masks, blk)
+        if not cpu:
+            blk[:nb] = torch.cumsum(blk[:nb], 0)
+            blk[2 * nb], blk[2 * nb + 1] = blk[nb - 1], blk[nb:2 * nb].sum()
+        total, bad = blk[2 * nb:].tolist()
+        return total, int(bad)
+
+    filled, uniform = 0, False
+    total, bad = rescan(uniform)
+    if bad:
+        raise ValueError("priority must be finite and non-negative; "
+                         f"{int((~(torch.isfinite(prio) & (prio >= 0))).sum())} voxels are not")
+    while filled < n:
+        if not total > 0:  # every voxel of positive weight is taken: uniform among the rest
+            uniform = True
+            total, _ = rescan(uniform)
+        need = n - filled
+        length = need + need // 16 + 16
+        u = torch.rand(length, generator=generator, dtype=torch.float64, device=device)
+        draw_k = _kernels(real, cpu, use_dens, uniform, not excluded)[1]
+        draw_k(prio, dens, beta, masks, blk, u,
+               hit if hit is not None else torch.empty(length, dtype=torch.int64, device=device), res, filled)
+        filled, new = res[n:].tolist()
+        if filled < n and 2 * new < length:  # mostly repeats: rebuild without the taken voxels
+            total, _ = rescan(uniform)
+    return res[:n]

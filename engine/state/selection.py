@@ -83,18 +83,21 @@ def select_from_eligible(eligible: torch.Tensor, rho: torch.Tensor, opacities: t
                          policy: str, generator: torch.Generator, score=None, backend: str = "taichi"):
     """:func:`select_survivors` given the eligibility mask (K,) bool already computed (checks skipped).
 
-    Random numbers: none when at most ``budget`` slots are eligible (all are kept), else one
-    float64 uniform per slot (K of them) for the sampled policies, whatever the backend.
+    Random numbers: one float64 uniform per slot (K of them) for the sampled policies (also
+    when at most ``budget`` slots are eligible and all are kept), none for "topk", whatever
+    the backend.
     """
     k, device = eligible.shape[0], eligible.device
+    sampled = policy != "topk"
+    # drawn whether or not they are needed, so every path (and the fused CPU refresh, which
+    # knows the number eligible only inside its kernel) consumes the same random numbers
+    u = torch.rand(k, generator=generator, dtype=torch.float64, device=device) if sampled else None
     n = int(eligible.sum())
     if n <= budget:
         return torch.nonzero(eligible).flatten()
     if score is not None:  # ranked in the state's dtype by both backends
         score = score.to(rho.dtype)
     a, b = _policy_values(policy, rho, opacities, score)
-    sampled = policy != "topk"
-    u = torch.rand(k, generator=generator, dtype=torch.float64, device=device) if sampled else None
     if backend == "torch":
         idx = torch.nonzero(eligible).flatten()
         hybrid = torch.maximum(ranks(a[idx]), ranks(b[idx]))

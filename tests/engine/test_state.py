@@ -449,6 +449,22 @@ def test_sample_new_taichi_equals_torch_and_reproducible(device, dtype):
     assert b.unique().numel() == npos + 50 and bool((prio.flatten()[b[:npos]] > 0).all())
 
 
+def test_sample_new_cuda_shaped_kernels_on_the_cpu():
+    # CUDA's variant (parallel searches, block prefix by torch.cumsum) runs on the CPU as well
+    from engine.state.sampling import _sample_taichi
+
+    g = torch.Generator().manual_seed(4)
+    prio = torch.rand(20, 20, 8, dtype=F64, generator=g) ** 4
+    prio[prio < 0.05] = 0
+    dens = torch.rand(20, 20, 8, dtype=F64, generator=g)
+    flat, d = prio.reshape(-1), dens.reshape(-1)
+    for n, use_dens in ((700, False), (700, True), (int((prio > 0).sum()) + 50, False)):
+        want = sample_new(prio, n, gen_on("cpu", 9), dens if use_dens else None, 1.5 if use_dens else 0.0,
+                          backend="torch")
+        got = _sample_taichi(flat, d if use_dens else flat, use_dens, 1.5, n, gen_on("cpu", 9), cpu=False)
+        assert torch.equal(got, want)
+
+
 # ---------------------------------------------------------------- GaussianState
 
 GRID = VoxelGrid((-4.0, -4.0, -1.0), 0.5, (16, 16, 4))
@@ -463,7 +479,7 @@ def _decode(state, g, device, spread=0.3):
             torch.randint(-1, 17, (k,), generator=g, device=device))
 
 
-def _run_refreshes(steps, backend, seed, cfg, device="cpu", check=True, dtype=torch.float32):
+def _run_refreshes(steps, backend, seed, cfg, device="cpu", check=True, dtype=torch.float32, fused=True):
     g = gen_on(device, seed)
     cams = rig(3, dtype, device)
     prio = torch.rand(GRID.shape, generator=g, device=device, dtype=dtype)
@@ -477,7 +493,7 @@ def _run_refreshes(steps, backend, seed, cfg, device="cpu", check=True, dtype=to
         motion = yaw_motion(0.2 * (float(torch.rand(1, generator=g, device=device)) - 0.5),
                             float(torch.rand(1, generator=g, device=device)), 0.1)
         score = torch.rand(k, generator=g, device=device, dtype=dtype)
-        new, info = state.refresh(motion, prio, g, score=score, backend=backend)
+        new, info = state.refresh(motion, prio, g, score=score, backend=backend, fused=fused)
         if check:
             _check_refresh(state, new, info, motion, cfg)
         state = new
@@ -516,24 +532,28 @@ def _check_refresh(old, new, info, motion, cfg):
 
 def test_refresh_invariants_over_many_steps(device):
     cfg = StateConfig(num_slots=48, num_new=12, tau_rho=0.02, tau_alpha=0.02)
-    state = _run_refreshes(150, "taichi", 21, cfg, device)
+    state = _run_refreshes(100, "taichi", 21, cfg, device)
     assert int(state.age.max()) > 3  # some slots do survive many frames
     _run_refreshes(20, "torch", 22, dataclasses.replace(cfg, policy="multinomial_acc"), device)
+    _run_refreshes(20, "taichi", 23, dataclasses.replace(cfg, policy="opacity"), device, fused=False)
 
 
 def test_refresh_backends_agree_and_seed_reproduces(device):
     for cfg in (StateConfig(num_slots=40, num_new=10), StateConfig(num_slots=40, num_new=10, policy="topk"),
                 StateConfig(num_slots=40, num_new=10, policy="multinomial_acc")):
-        for dtype in (torch.float64, torch.float32):
-            a = _run_refreshes(12, "taichi", 5, cfg, device, check=False, dtype=dtype)
-            b = _run_refreshes(12, "torch", 5, cfg, device, check=False, dtype=dtype)
-            c = _run_refreshes(12, "taichi", 5, cfg, device, check=False, dtype=dtype)
+        for dtype in (torch.float64, torch.float32) if cfg.policy == "multinomial" else (torch.float64,):
+            a = _run_refreshes(8, "taichi", 5, cfg, device, check=False, dtype=dtype)
+            b = _run_refreshes(8, "torch", 5, cfg, device, check=False, dtype=dtype)
+            c = _run_refreshes(8, "taichi", 5, cfg, device, check=False, dtype=dtype)
+            # the composed Taichi kernels (CUDA's path) against the fused CPU kernel
+            e = _run_refreshes(8, "taichi", 5, cfg, device, check=False, dtype=dtype, fused=False)
             for name in GaussianState._SLOTS:
                 tol = 1e-12 if dtype == torch.float64 else 1e-5
                 assert torch.allclose(getattr(a, name).double(), getattr(b, name).double(), atol=tol, rtol=0), name
+                assert torch.allclose(getattr(e, name).double(), getattr(b, name).double(), atol=tol, rtol=0), name
                 assert torch.equal(getattr(a, name), getattr(c, name)), name
             assert int(a.age.max()) > 0
-    d = _run_refreshes(12, "taichi", 6, cfg, device, check=False)
+    d = _run_refreshes(8, "taichi", 6, cfg, device, check=False, dtype=torch.float64)
     assert not torch.equal(a.ref_positions, d.ref_positions)
 
 

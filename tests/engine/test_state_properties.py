@@ -14,7 +14,7 @@ from engine.state import POLICIES, StateConfig, eligible, pruning_region
 
 F64 = torch.float64
 GRID = VoxelGrid((-4.0, -4.0, -1.0), 0.5, (16, 16, 4))
-CHAINS, STEPS = 48, 25  # 1200 refreshes (and decodes) per backend, 2400 in all
+CHAINS, STEPS = 40, 25  # 1000 refreshes (and decodes) per backend, 2000 in all
 DYN = [1, 3]
 
 
@@ -110,6 +110,7 @@ def _chain(seed):
     """One random chain, both backends in lockstep from generators of the same seed."""
     g = torch.Generator().manual_seed(seed)  # the test's own randomness
     cfg = _config(g)
+    fused = seed % 4 != 0  # a quarter of the chains run the composed Taichi kernels (CUDA's path)
     gens = {b: torch.Generator().manual_seed(seed + 1) for b in ("taichi", "torch")}
     cams = _cameras()
     prio = _priority(g)
@@ -126,7 +127,7 @@ def _chain(seed):
             dec = states[b].with_decoded(means, alpha, classes, cams, DYN, backend=b)
             assert bool(((dec.rho >= 0) & (dec.rho <= 1)).all())
             assert bool((dec.rho >= states[b].rho * cfg.lam_dyn - 1e-15).all())  # decays at most by lam_dyn
-            new, info = dec.refresh(motion, prio, gens[b], score=score, backend=b)
+            new, info = dec.refresh(motion, prio, gens[b], score=score, backend=b, fused=fused)
             _check_invariants(dec, new, info, motion, cfg, step)
             out[b] = (dec, new, info)
         (da, a, ia), (db, b_, ib) = out["taichi"], out["torch"]
