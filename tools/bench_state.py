@@ -161,12 +161,17 @@ def main():
     refresh = next(r for r in rows if r["step"].startswith("refresh"))
     glue = {b: refresh[b]["median_ms"] - sum(r[b]["median_ms"] for r in rows if r["kind"] == "stage")
             for b in ("taichi", "torch")}
+    # on a shared host wall medians of the parts need not add up; process CPU time does, nearly
+    glue_cpu = {b: refresh[b]["cpu_median_ms"] - sum(r[b]["cpu_median_ms"] for r in rows if r["kind"] == "stage")
+                for b in ("taichi", "torch")}
     stage_rows = [r for r in rows if r["kind"] == "stage"]
-    bound = max(stage_rows, key=lambda r: r["taichi"]["median_ms"])
+    bound = max(stage_rows, key=lambda r: r["taichi"]["cpu_median_ms"])
     target = {"refresh_median_ms_max": 10.0, "ratio_min": 3.0,
               "refresh_median_ms": refresh["taichi"]["median_ms"], "ratio_median": refresh["ratio_median"],
               "met": refresh["taichi"]["median_ms"] <= 10.0 and refresh["ratio_median"] >= 3.0,
-              "largest_stage": bound["step"], "largest_stage_share": bound["taichi"]["median_ms"] / refresh["taichi"]["median_ms"]}
+              "cpu_ratio_median": refresh["torch"]["cpu_median_ms"] / refresh["taichi"]["cpu_median_ms"],
+              "largest_stage": bound["step"],
+              "largest_stage_cpu_share": bound["taichi"]["cpu_median_ms"] / refresh["taichi"]["cpu_median_ms"]}
 
     info = {"K": cfg.num_slots, "M": cfg.num_new, "grid": list(grid.shape), "cameras": 6, "arch": arch,
             "eligible": n_elig, "new_slots": n_new, "repeat": args.repeat, "torch_threads": torch.get_num_threads(),
@@ -182,13 +187,16 @@ def main():
         print(f"{r['step']:56s} {ti_['median_ms']:8.2f} / {ti_['best_ms']:7.2f} {to['median_ms']:8.2f} / {to['best_ms']:7.2f}"
               f"  {r['ratio_median']:5.2f}x {r['ratio_best']:5.2f}x {ti_['cpu_median_ms']:9.2f} / {to['cpu_median_ms']:8.2f}")
         if r["kind"] == "stage" and r is stage_rows[-1]:
-            print(f"{'5 glue (refresh - stages 1-3, medians)':56s} {glue['taichi']:8.2f}{'':10s} {glue['torch']:8.2f}")
+            print(f"{'4 glue (refresh - stages 1-3; wall, then cpu medians)':56s} {glue['taichi']:8.2f}{'':10s} "
+                  f"{glue['torch']:8.2f}{'':23s}{glue_cpu['taichi']:9.2f} / {glue_cpu['torch']:8.2f}")
     print(f"target: refresh <= 10 ms median and >= 3x the reference: {'met' if target['met'] else 'NOT met'} "
-          f"({target['refresh_median_ms']:.2f} ms, {target['ratio_median']:.2f}x); largest stage: "
-          f"{target['largest_stage']} ({100 * target['largest_stage_share']:.0f} % of the refresh)")
+          f"({target['refresh_median_ms']:.2f} ms, {target['ratio_median']:.2f}x wall, "
+          f"{target['cpu_ratio_median']:.2f}x cpu); largest stage: {target['largest_stage']} "
+          f"({100 * target['largest_stage_cpu_share']:.0f} % of the refresh's cpu time)")
     if args.out:
         with open(args.out, "w") as f:
-            json.dump({"config": info, "results": rows, "glue_ms": glue, "target": target}, f, indent=2)
+            json.dump({"config": info, "results": rows, "glue_ms": glue, "glue_cpu_ms": glue_cpu, "target": target},
+                      f, indent=2)
         print(f"wrote {args.out}")
 
 

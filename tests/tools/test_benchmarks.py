@@ -59,3 +59,21 @@ def test_benchmark_runs_and_writes_json(tool, tmp_path):
         table = [line.split() for line in r.stdout.splitlines()]
         assert ["small", "taichi"] in [t[:2] for t in table] and ["small", "torch"] in [t[:2] for t in table]
         assert any(t[:3] == ["small", "ratios", ":"] for t in table), r.stdout[-2000:]
+    if tool == "bench_state":
+        # Both backends timed in the one run; the breakdown and the target are derived from the rows.
+        rows = {r["step"].split(" (")[0]: r for r in data["results"]}
+        stages = [r for r in data["results"] if r["kind"] == "stage"]
+        assert len(stages) == 3 and any(s.startswith("refresh") for s in rows) and any(s.startswith("with_decoded")
+                                                                                    for s in rows)
+        refresh = next(r for r in data["results"] if r["step"].startswith("refresh"))
+        for b in ("taichi", "torch"):
+            assert data["glue_ms"][b] == pytest.approx(refresh[b]["median_ms"] - sum(s[b]["median_ms"] for s in stages))
+            assert data["glue_cpu_ms"][b] == pytest.approx(
+                refresh[b]["cpu_median_ms"] - sum(s[b]["cpu_median_ms"] for s in stages))
+        for row in data["results"]:
+            assert row["ratio_median"] == pytest.approx(row["torch"]["median_ms"] / row["taichi"]["median_ms"])
+        t = data["target"]
+        assert t["refresh_median_ms"] == refresh["taichi"]["median_ms"] and t["ratio_median"] == refresh["ratio_median"]
+        assert t["met"] == (t["refresh_median_ms"] <= 10.0 and t["ratio_median"] >= 3.0)
+        assert data["config"]["K"] == 512 and data["config"]["M"] == 128 and data["config"]["new_slots"] >= 128
+        assert "target: refresh" in r.stdout
