@@ -47,33 +47,39 @@ def prune_kernel(real, sampled: bool, col_a: int, col_b: int):
         return u
 
     @ti.func
-    def radix(work: ti.template(), n, src: ti.template(), par: ti.template(), kind: ti.template(),
-              passes: ti.template()):
-        """Stable LSD sort of work[6, :n] (slot or position indices) by their keys; result in row 6."""
+    def radix(work: ti.template(), n, src: ti.template(), col: ti.template(), passes: ti.template()):
+        """Stable LSD sort of the eligible slots work[0, :n] by the value in column ``col``; the
+        slots end in row 6. Each pass moves (key, slot) pairs (keys in rows 1 / 4, slots in 6 / 7),
+        so only the first pass reads the values."""
+        for j in range(n):
+            e = work[0, j]
+            work[6, j] = e
+            work[1, j] = ti.bit_cast(ti.cast(ordered(src[e, col], rbits, sign), ti.u64), ti.i64)
         for p in ti.static(range(passes)):
-            a, b = ti.static(6 + p % 2, 7 - p % 2)
+            ka, kb, ia, ib = ti.static((1, 4, 6, 7) if p % 2 == 0 else (4, 1, 7, 6))
             for d in range(257):
                 work[5, 1 + d] = 0
             for j in range(n):
-                work[5, 2 + key_digit(work[a, j], src, par, kind, p)] += 1
+                work[5, 2 + digit(work[ka, j], p)] += 1
             for d in range(256):
                 work[5, 2 + d] += work[5, 1 + d]
             for j in range(n):
-                e = work[a, j]
-                d = key_digit(e, src, par, kind, p)
-                work[b, work[5, 1 + d]] = e
-                work[5, 1 + d] += 1
+                key = work[ka, j]
+                d = digit(key, p)
+                dst = work[5, 1 + d]
+                work[kb, dst], work[ib, dst] = key, work[ia, j]
+                work[5, 1 + d] = dst + 1
 
     @ti.func
-    def key_digit(e, src: ti.template(), par: ti.template(), kind: ti.template(), p: ti.template()):
-        return ti.cast((ordered(src[e, kind], rbits, sign) >> (8 * p)) & 255, ti.i32)
+    def digit(key, p: ti.template()):
+        return ti.cast((ti.bit_cast(key, ti.u64) >> ti.u64(8 * p)) & ti.u64(255), ti.i32)
 
     @ti.kernel
     def prune(src: rf, par: ti.types.ndarray(dtype=ti.f64, ndim=1), work: i2, out: rf, budget: ti.i32):
         # src (K, 6): mu xyz, rho, alpha, score
         # par: T (12, row-major top rows), box lo/hi (6), tau_rho, tau_alpha, u (K), then keys (K, written
         #      per slot when more than ``budget`` are eligible; -inf for the ineligible)
-        # work rows: 0 the eligible slots ascending, 2/3 ranks, 5 [n eligible, histogram], 6/7 radix buffers
+        # work rows: 0 the eligible slots ascending, 2/3 ranks, 5 [n eligible, histogram], 1/4 and 6/7 radix buffers
         # out (K, 11) per OLD slot: p xyz, p xyz, alpha, rho, displacement xyz (rows the caller gathers)
         for _ in range(1):
             k = src.shape[0]
@@ -94,15 +100,11 @@ def prune_kernel(real, sampled: bool, col_a: int, col_b: int):
                     work[0, n] = s
                     n += 1
             if n > budget:
-                for j in range(n):
-                    work[6, j] = work[0, j]
-                radix(work, n, src, par, col_a, ti.static(8 if real == ti.f64 else 4))
+                radix(work, n, src, col_a, ti.static(8 if real == ti.f64 else 4))
                 for j in range(n):
                     work[2, work[6, j]] = j + 1
                 if ti.static(col_b != col_a):
-                    for j in range(n):
-                        work[6, j] = work[0, j]
-                    radix(work, n, src, par, col_b, ti.static(8 if real == ti.f64 else 4))
+                    radix(work, n, src, col_b, ti.static(8 if real == ti.f64 else 4))
                     for j in range(n):
                         work[3, work[6, j]] = j + 1
                 for s in range(k):
