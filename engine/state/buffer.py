@@ -22,13 +22,13 @@ import taichi as ti
 import torch
 
 from ..grid import VoxelGrid
-from ._common import (NO_CLASS, check_backend, check_generator, check_int_tensor, pruning_region, region_bounds, ti_real,
-                      validate_tensor)
+from ._common import (NO_CLASS, check_backend, check_generator, check_int_tensor, pruning_region, region_bounds,
+                      ti_real, validate_tensor)
 from .confidence import confidence_step, eligible
 from .fused import place_kernel, prune_kernel
 from .motion import _check_motion, propagate
 from .sampling import sample_new
-from .selection import POLICIES, SCORED, check_score, select_from_eligible
+from .selection import POLICIES, check_score, select_from_eligible
 
 
 
@@ -389,7 +389,8 @@ class GaussianState:
             ref = torch.cat([pos[keep], centres])
             out = (ref, ref.clone(),
                    torch.cat([opac[keep], torch.zeros(m, **fill)]),
-                   torch.cat([classes[keep].to(torch.int64), torch.full((m,), NO_CLASS, dtype=torch.int64, device=device)]),
+                   torch.cat([classes[keep].to(torch.int64),
+                              torch.full((m,), NO_CLASS, dtype=torch.int64, device=device)]),
                    torch.cat([rho[keep], torch.zeros(m, **fill)]),
                    torch.cat([age[keep] + 1, torch.zeros(m, dtype=torch.int64, device=device)]),
                    torch.cat([ids[keep], torch.arange(next_id, next_id + m, device=device)]))

@@ -20,7 +20,6 @@ keeps the composed path (a serial kernel would crawl on one GPU thread).
 import functools
 
 import taichi as ti
-import torch
 
 from ._common import NO_CLASS
 
@@ -88,7 +87,8 @@ def prune_kernel(real, sampled: bool, col_a: int, col_b: int):
             for s in range(k):
                 inside = 1
                 for c in ti.static(range(3)):
-                    x = par[_T + 4 * c] * ti.cast(src[s, 0], ti.f64) + par[_T + 4 * c + 1] * ti.cast(src[s, 1], ti.f64) \
+                    x = par[_T + 4 * c] * ti.cast(src[s, 0], ti.f64) \
+                        + par[_T + 4 * c + 1] * ti.cast(src[s, 1], ti.f64) \
                         + par[_T + 4 * c + 2] * ti.cast(src[s, 2], ti.f64) + par[_T + 4 * c + 3]
                     xr = ti.cast(x, real)
                     out[s, c], out[s, 3 + c] = xr, xr
