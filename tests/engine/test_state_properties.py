@@ -128,7 +128,8 @@ def _chain(seed):
             assert bool(((dec.rho >= 0) & (dec.rho <= 1)).all())
             assert bool((dec.rho >= states[b].rho * cfg.lam_dyn - 1e-15).all())  # decays at most by lam_dyn
             new, info = dec.refresh(motion, prio, gens[b], score=score, backend=b, fused=fused)
-            _check_invariants(dec, new, info, motion, cfg, step)
+            if b == "taichi":  # the torch state is then held equal to it below
+                _check_invariants(dec, new, info, motion, cfg, step)
             out[b] = (dec, new, info)
         (da, a, ia), (db, b_, ib) = out["taichi"], out["torch"]
         where = f"seed {seed}, step {step}, {cfg}"
