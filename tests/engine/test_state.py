@@ -769,3 +769,15 @@ def test_cuda_sampling_reproducible_on_device():
                          gen_on("cuda", 2), backend="torch")
     assert torch.equal(s, select_survivors(r, r.flip(0), torch.zeros(300, 3, device="cuda", dtype=F64), None, 100,
                                            "multinomial", gen_on("cuda", 2), backend="torch"))
+
+
+# ---------------------------------------------------------------- the dynamic classes the model passes in
+
+def test_dynamic_class_tables():
+    # what the streaming encoder hands to with_decoded(dynamic_classes=...): every road user that moves
+    from sgetaichi.classes import OCC3D_NUSCENES, OCC3D_WAYMO
+
+    nusc = {OCC3D_NUSCENES.names[i] for i in OCC3D_NUSCENES.dynamic_classes}
+    assert nusc == {"car", "truck", "bus", "trailer", "construction_vehicle", "motorcycle", "bicycle", "pedestrian"}
+    waymo = {OCC3D_WAYMO.names[i] for i in OCC3D_WAYMO.dynamic_classes}
+    assert waymo == {"vehicle", "pedestrian", "cyclist", "bicycle", "motorcycle"}
