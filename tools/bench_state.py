@@ -17,15 +17,12 @@ import math
 import os
 import platform
 import statistics
-import sys
 import time
 
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+import engine  # noqa: E402  (before torch: it sets torch's OpenMP wait policy)
 import torch  # noqa: E402
-
-import engine  # noqa: E402
 from engine.state import (GaussianState, StateConfig, eligible, propagate, pruning_region,  # noqa: E402
                           sample_new)
 from engine.state.selection import select_from_eligible  # noqa: E402

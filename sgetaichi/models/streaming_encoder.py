@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from engine.state import GaussianState, StateConfig, in_fov, propagate_rotations
+from engine.state import GaussianState, StateConfig, propagate_rotations
 
 from .encoder_losses import accuracy_target, consistency_loss, depth_splatting_loss, fov_loss
 from .gaussian_encoder import EncoderOutput, FrameInputs, PerFrameGaussianEncoder
@@ -193,7 +193,7 @@ class StreamingGaussianEncoder(PerFrameGaussianEncoder):
         new_state = StreamState(tuple(decoded_slots), f_feat, decoded, None if state is None else state.density,
                                 tuple(stats))
         aux = {"fine": fine, "fresh": torch.stack(fresh_masks), "cameras": frame.cameras, "prev": prevs,
-               "acc_logits": acc_logits}
+               "acc_logits": acc_logits, "fov": torch.stack([st.fov for st in decoded_slots])}
         return EncoderOutput(gaussians, torch.cat([c_feat, f_feat], dim=1), new_state, aux)
 
     @property
@@ -221,8 +221,8 @@ class StreamingGaussianEncoder(PerFrameGaussianEncoder):
                                      aux["cameras"][b], batch["lidar_depth"][b], backend=self.backend)
                 for b in range(b_n)) / b_n
         if weights.get("fov", 0):
-            out["fov"] = sum(fov_loss(f32["opacities"][b], in_fov(f32["means"][b].detach(), aux["cameras"][b]),
-                                      aux["fresh"][b]) for b in range(b_n)) / b_n
+            # with_decoded saw this frame's decoded centres with this frame's cameras
+            out["fov"] = sum(fov_loss(f32["opacities"][b], aux["fov"][b], aux["fresh"][b]) for b in range(b_n)) / b_n
         if weights.get("consistency", 0):
             terms = []
             for b, prev in enumerate(aux["prev"]):
