@@ -1,4 +1,5 @@
-"""Each paper-scale config (configs/lags_*.yaml) builds its model and runs one training step on the CPU.
+"""Each paper-scale config (configs/lags_*.yaml, configs/sge_*.yaml) builds its model and runs one training
+step on the CPU (SGE: after a warm-up frame, so the step carries a state).
 
 Kept fast by shrinking only what sets the cost, not the architecture: images at 1/5 of
 the configured size, a 12.8 m x 12.8 m patch of the grid (same 0.4 m voxels and height),
@@ -18,11 +19,13 @@ from synthetic import TABLE, cam_to_ego
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 PAPER = sorted(p.stem for p in CONFIGS.glob("lags_*.yaml"))
+SGE = sorted(p.stem for p in CONFIGS.glob("sge_*.yaml"))
 
 
 def test_paper_configs_carry_the_lags_settings():
     assert PAPER == ["lags_nusc_r50", "lags_nusc_vov99", "lags_waymo_r50"]
-    for name in PAPER:
+    assert SGE == ["sge_nusc_r50", "sge_nusc_vov99", "sge_waymo_r50"]
+    for name in PAPER + SGE:
         m = load_config(CONFIGS / f"{name}.yaml")["model"]
         assert m["tracker"] == {"max_missed": 7, "new_score": 0.4, "record_score": 0.4, "output_score": 0.2}
         p = m["panoptic"]
@@ -58,13 +61,30 @@ def _batch(shape, h, w, n):
             "lidar_depth": torch.rand(1, n, h, w, generator=g) * 40}
 
 
-@pytest.mark.parametrize("name", PAPER)
+def test_sge_configs_are_the_lags_configs_with_the_papers_budget_and_warm_up():
+    for name in SGE:
+        cfg = load_config(CONFIGS / f"{name}.yaml")
+        base = load_config(CONFIGS / f"{name.replace('sge_', 'lags_')}.yaml")
+        enc = cfg["model"]["encoder"]
+        assert (enc["type"], enc["fine"]["num_queries"], enc["streaming"]["num_new"]) == ("streaming", 8192, 2048)
+        assert enc["streaming"]["emc"] == "feature_aware" and enc["streaming"]["policy"] == "multinomial"
+        assert cfg["model"]["loss"]["depth_splat_weight"] == 1.0 and cfg["model"]["loss"]["fov_weight"] == 0.1
+        assert cfg["train"]["single"]["warmup_frames"] == 7                       # f1p7
+        assert (cfg["train"]["multi"]["warmup_frames"], cfg["train"]["multi"]["clip_len"]) == (5, 3)   # f3p5
+        # everything else is the per-frame baseline's
+        for key in ("backbone", "decoder", "panoptic", "tracker", "grid", "splat", "fusion"):
+            assert cfg["model"][key] == base["model"][key], key
+        assert cfg["data"] == base["data"]
+
+
+@pytest.mark.parametrize("name", PAPER + SGE)
 def test_paper_config_trains_one_step_on_the_cpu(name):
     cfg = load_config(CONFIGS / f"{name}.yaml")
     mc = cfg["model"]
     lo, hi = mc["grid"]["pc_range"][2], mc["grid"]["pc_range"][5]
     mc["grid"]["pc_range"] = [-6.4, -6.4, lo, 6.4, 6.4, hi]
     mc["encoder"]["fine"]["num_queries"] = 1024
+    mc["encoder"]["streaming"]["num_new"] = 256   # K / 4, as 2048 / 8192
     mc["loss"]["num_points"] = 2048
     torch.manual_seed(0)
     model = build_model(mc, TABLE)
@@ -72,9 +92,17 @@ def test_paper_config_trains_one_step_on_the_cpu(name):
     h, w = (s // 5 // 32 * 32 for s in cfg["data"]["image_size"])
     n = 5 if cfg["data"]["format"] == "waymo" else 6
     batch = _batch(model.grid.shape, h, w, n)
-    out, state = model(batch)
+    state = None
+    if mc["encoder"]["type"] == "streaming":
+        state = model.warmup(batch)
+        batch["is_first"] = torch.zeros(1, dtype=torch.bool)
+    out, state = model(batch, state)
+    sge = state.encoder is not None
+    if sge:
+        assert state.encoder.stats[0]["kept"] > 0
     losses, state = model.losses(out, batch, state)
     assert {"loss_cls", "loss_mask", "loss_dice", "loss_box", "loss_gauss_sem", "loss_depth"} <= set(losses)
+    assert sge == ("loss_depth_splat" in losses and "loss_fov" in losses)
     assert all(bool(torch.isfinite(v)) for v in losses.values())
     losses["loss"].backward()
     unused = [k for k, p in model.named_parameters() if p.requires_grad and p.grad is None]
