@@ -220,13 +220,14 @@ def bench_sge(args) -> dict:
     per_frame = build_model(base, OCC3D_NUSCENES).eval()
     missing, _ = per_frame.load_state_dict(sge.state_dict(), strict=False)
     assert not missing, missing
-    frames = moving_frames(base, args.sge_frames + 2, args.cpu_cams, OCC3D_NUSCENES)
+    frames = moving_frames(base, max(args.sge_frames + 2, 1 + args.clip_warmup + args.clip_len), args.cpu_cams,
+                           OCC3D_NUSCENES)
     clock = StageClock()
     times = {"per_frame": [], "streaming": []}
     states = {"per_frame": None, "streaming": None}
     models = {"per_frame": per_frame, "streaming": sge}
     with torch.no_grad():
-        for i, batch in enumerate(frames):
+        for i, batch in enumerate(frames[:args.sge_frames + 2]):
             if i == 2:  # frames 0-1 warm up (Taichi compiles); time from here, SGE's stages too
                 clock.wrap(GaussianState, "fresh", "state step")
                 clock.wrap(GaussianState, "refresh", "state step")
@@ -253,6 +254,7 @@ def bench_sge(args) -> dict:
     sum(ds.values()).backward(inputs=[g.means, g.opacities] if g.means.requires_grad else None)
     t2 = time.perf_counter()
     stages = {k: v / n for k, v in clock.seconds.items()}
+    train = train_steps(models, frames, args)
     return {"config": f"CPU_TINY, K = {k}, M = {k // 4}, {args.cpu_cams} x 256x112, eval forward",
             "frames": n, "median_seconds": med, "mean_seconds": {k: v / n for k, v in tot.items()},
             "samples_per_s": {k: n / v for k, v in tot.items()},
@@ -260,7 +262,48 @@ def bench_sge(args) -> dict:
             "overhead_pct_median": 100.0 * (med["streaming"] - med["per_frame"]) / med["per_frame"],
             "sge_stage_seconds_per_frame": stages,
             "sge_stage_pct_of_per_frame_forward": {k: 100.0 * v / med["per_frame"] for k, v in stages.items()},
-            "training_depth_render_loss_seconds": {"forward": t1 - t0, "backward": t2 - t1}}
+            "training_depth_render_loss_seconds": {"forward": t1 - t0, "backward": t2 - t1},
+            "train_step_seconds": train}
+
+
+def train_steps(models: dict, frames: list, args) -> dict:
+    """Median seconds of one training iteration of each recipe stage, per encoder (alternated).
+
+    single: one frame, forward + losses + backward (SGE: from a fresh state, as in the
+    single-frame stage); clip: ``--clip-warmup`` warm-up frames (SGE only: encoder under
+    no_grad) then ``--clip-len`` supervised frames with the state carried.
+    """
+    out = {name: {"single": [], "clip": []} for name in models}
+    for m in models.values():
+        m.train()
+    for rep in range(args.repeats + 1):   # the first round warms up
+        for name in (("per_frame", "streaming") if rep % 2 else ("streaming", "per_frame")):
+            m = models[name]
+            m.zero_grad(set_to_none=True)
+            t0 = time.perf_counter()
+            o, st = m(frames[0])
+            m.losses(o, frames[0], st)[0]["loss"].backward()
+            t1 = time.perf_counter()
+            st = None
+            warm = args.clip_warmup if name == "streaming" else 0
+            for f in frames[1:1 + warm]:
+                st = m.warmup(f, st)
+            for f in frames[1 + warm:1 + warm + args.clip_len]:
+                o, st = m(f, st)
+                loss, st = m.losses(o, f, st)
+                (loss["loss"] / args.clip_len).backward()
+                st = st.detach()
+            t2 = time.perf_counter()
+            if rep:
+                out[name]["single"].append(t1 - t0)
+                out[name]["clip"].append(t2 - t1)
+    med = {n: {k: sorted(v)[len(v) // 2] for k, v in d.items()} for n, d in out.items()}
+    for n in med:
+        med[n]["recipe_seconds"] = args.single_iters * med[n]["single"] + args.multi_iters * med[n]["clip"]
+    med["recipe_ratio"] = med["streaming"]["recipe_seconds"] / med["per_frame"]["recipe_seconds"]
+    med["recipe"] = {"single_iters": args.single_iters, "multi_iters": args.multi_iters,
+                     "clip_len": args.clip_len, "sge_warmup_frames": args.clip_warmup}
+    return med
 
 
 def sge_table(res: dict) -> str:
@@ -275,6 +318,11 @@ def sge_table(res: dict) -> str:
         lines.append(f"  {k:<26}{v:>10.4f}{res['sge_stage_pct_of_per_frame_forward'][k]:>10.1f}%")
     tr = res["training_depth_render_loss_seconds"]
     lines.append(f"  {'depth render+loss (train)':<26}{tr['forward']:>10.4f} fwd {tr['backward']:.4f} bwd")
+    ts = res["train_step_seconds"]
+    lines.append(f"{'train step, single (s)':<28}{ts['per_frame']['single']:>12.3f}{ts['streaming']['single']:>12.3f}")
+    lines.append(f"{'train step, clip (s)':<28}{ts['per_frame']['clip']:>12.3f}{ts['streaming']['clip']:>12.3f}")
+    lines.append(f"{'recipe (s, from the steps)':<28}{ts['per_frame']['recipe_seconds']:>12.0f}"
+                 f"{ts['streaming']['recipe_seconds']:>12.0f}   SGE / per-frame {ts['recipe_ratio']:.3f}")
     return "\n".join(lines)
 
 
@@ -301,6 +349,10 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--skip-sge", action="store_true", help="skip SGE beside the per-frame model")
     p.add_argument("--sge-frames", type=int, default=20, help="timed frames of the SGE comparison")
+    p.add_argument("--single-iters", type=int, default=1100, help="recipe: single-frame iterations (cpu_tiny)")
+    p.add_argument("--multi-iters", type=int, default=80, help="recipe: clip iterations (cpu_tiny)")
+    p.add_argument("--clip-len", type=int, default=2, help="recipe: supervised frames per clip")
+    p.add_argument("--clip-warmup", type=int, default=2, help="recipe: SGE's warm-up frames per clip")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch's default)")
     args = p.parse_args(argv)
     if args.threads:

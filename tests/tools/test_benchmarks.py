@@ -15,7 +15,8 @@ CASES = {
     "bench_raster": ["--k", "64", "--repeat", "1", "--ref-repeat", "1", "--out"],
     "bench_state": ["--slots", "512", "--new", "128", "--repeat", "2", "--out"],
     "bench_metrics": ["--frames", "2", "--repeats", "1", "--out"],
-    "bench_model": ["--skip-paper", "--repeats", "1", "--threads", "1", "--json"],
+    "bench_model": ["--skip-paper", "--repeats", "1", "--threads", "1", "--sge-frames", "2", "--cpu-cams", "2",
+                    "--json"],
     "bench_synthetic": ["--presets", "test", "--full-frames", "0", "--json"],
 }
 
@@ -77,3 +78,13 @@ def test_benchmark_runs_and_writes_json(tool, tmp_path):
         assert t["met"] == (t["refresh_median_ms"] <= 10.0 and t["ratio_median"] >= 3.0)
         assert data["config"]["K"] == 512 and data["config"]["M"] == 128 and data["config"]["new_slots"] >= 128
         assert "target: refresh" in r.stdout
+    if tool == "bench_model":
+        # SGE beside the per-frame model in the one run: ratios derived from what it timed.
+        sge = data["sge_vs_per_frame"]
+        med = sge["median_seconds"]
+        assert sge["overhead_pct_median"] == pytest.approx(100 * (med["streaming"] - med["per_frame"]) / med["per_frame"])
+        assert set(sge["sge_stage_seconds_per_frame"]) == {"state step", "feature-aware EMC"}
+        ts = sge["train_step_seconds"]
+        for name in ("per_frame", "streaming"):
+            assert ts[name]["recipe_seconds"] == pytest.approx(1100 * ts[name]["single"] + 80 * ts[name]["clip"])
+        assert ts["recipe_ratio"] == pytest.approx(ts["streaming"]["recipe_seconds"] / ts["per_frame"]["recipe_seconds"])
