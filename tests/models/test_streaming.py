@@ -145,6 +145,16 @@ def test_switches_change_what_they_should():
     out, st = m(frame(1), st.detach())
     l1, _ = m.losses(out, frame(1), st)
     assert "loss_consistency" in l1 and bool(torch.isfinite(l1["loss_consistency"]))
+    # the pruning policy, the budget and the confidence constants reach the engine's StateConfig, nothing else
+    for streaming, field, value in [({"policy": "topk"}, "policy", "topk"), ({"policy": "opacity"}, "policy", "opacity"),
+                                    ({"num_new": 8}, "num_new", 8), ({"lam_dyn": 0.5}, "lam_dyn", 0.5),
+                                    ({"beta": 5.0}, "beta", 5.0)]:
+        m = build(streaming=streaming)
+        assert getattr(m.encoder.state_cfg, field) == value
+        assert {n for n, _ in m.named_parameters()} == names
+        others = {f: getattr(m.encoder.state_cfg, f) for f in ("num_slots", "num_new", "policy", "lam", "lam_dyn",
+                                                                 "beta") if f != field}
+        assert others == {f: getattr(base.encoder.state_cfg, f) for f in others}
     # density-aware sampling keeps the splatted occupancy in the state
     d = build(streaming={"beta": 2.0}).eval()
     with torch.no_grad():
