@@ -1,9 +1,11 @@
 """The shipped checkpoints load and score exactly as when they were shipped.
 
 A small slice of the tiny world (one val scene of 3 frames, generated from its seed)
-is scored with ``checkpoints/cpu_tiny.pth``; the figures were measured with the code
-that trained it (commit 0cd80e4) and must not move: a change that breaks inference,
-the checkpoint's layout or the per-frame encoder's behaviour fails here.
+is scored with ``checkpoints/cpu_tiny.pth`` and ``checkpoints/cpu_tiny_sge.pth``. The
+per-frame figures were measured with the code that trained it (commit 0cd80e4), the
+SGE ones when it was shipped; they must not move: a change that breaks inference, a
+checkpoint's layout, the per-frame encoder's behaviour or SGE's streaming state step
+(the slice streams 3 frames with the state carried) fails here.
 """
 from pathlib import Path
 
@@ -14,7 +16,10 @@ REPO = Path(__file__).resolve().parents[2]
 
 # measured at commit 0cd80e4: tools/test.py configs/cpu_tiny.yaml checkpoints/cpu_tiny.pth data.root=SLICE
 PINNED = {"cpu_tiny": {"mIoU": 0.219343977854986, "IoU": 0.7958568738229755, "STQ": 0.018687702054566005,
-                       "AQ": 0.0015921577218368662, "mIoU_things": 0.005664488017429194}}
+                       "AQ": 0.0015921577218368662, "mIoU_things": 0.005664488017429194},
+          # measured when shipped: tools/test.py configs/cpu_tiny_sge.yaml checkpoints/cpu_tiny_sge.pth data.root=SLICE
+          "cpu_tiny_sge": {"mIoU": 0.15662512646272228, "IoU": 0.8826555313483418, "STQ": 0.02522715739025548,
+                           "AQ": 0.004063265482145938, "mIoU_things": 0.0}}
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +53,8 @@ def _score(config: str, checkpoint: str, root) -> dict:
     return evaluate_config(cfg, model, comp, dist_mod.DistContext(), table)
 
 
-def test_shipped_per_frame_checkpoint_scores_as_shipped(slice_root):
-    got = _score("cpu_tiny.yaml", "cpu_tiny.pth", slice_root)
-    for k, v in PINNED["cpu_tiny"].items():
+@pytest.mark.parametrize("name", sorted(PINNED))
+def test_shipped_checkpoint_scores_as_shipped(slice_root, name):
+    got = _score(f"{name}.yaml", f"{name}.pth", slice_root)
+    for k, v in PINNED[name].items():
         assert got[k] == pytest.approx(v, abs=1e-9), k
