@@ -62,15 +62,17 @@ def fov_loss(opacities: torch.Tensor, in_fov: torch.Tensor, fresh: torch.Tensor)
 def consistency_loss(cur: dict, prev: dict) -> torch.Tensor:
     """CL over surviving slots: current decoding ``cur`` against last frame's ``prev`` (moved by ego motion).
 
-    Each dict holds ``opacities`` (S,), ``means`` (S, 3) m, ``scales`` (S, 3) m and
-    ``class_logits`` (S, C); ``prev`` is detached. Returns mean squared opacity, centre and
-    scale differences plus KL(prev || cur) of the class distributions.
+    Each dict holds ``opacities`` (S,), ``means`` (S, 3) m, ``scales`` (S, 3) m, unit
+    ``rotations`` (S, 4) wxyz and ``class_logits`` (S, C); ``prev`` is detached. Returns mean
+    squared opacity, centre and scale differences, the rotation difference 1 - |<q, q'>|
+    (q and -q are the same rotation), plus KL(prev || cur) of the class distributions.
     """
     if cur["opacities"].numel() == 0:
         return cur["opacities"].sum() * 0.0
     l2 = ((cur["opacities"] - prev["opacities"]) ** 2).mean() \
         + ((cur["means"] - prev["means"]) ** 2).sum(-1).mean() \
-        + ((cur["scales"] - prev["scales"]) ** 2).sum(-1).mean()
+        + ((cur["scales"] - prev["scales"]) ** 2).sum(-1).mean() \
+        + (1.0 - (cur["rotations"] * prev["rotations"]).sum(-1).abs()).mean()
     kl = F.kl_div(F.log_softmax(cur["class_logits"], -1), F.log_softmax(prev["class_logits"], -1),
                   log_target=True, reduction="batchmean")
     return l2 + kl

@@ -155,7 +155,7 @@ class StreamingGaussianEncoder(PerFrameGaussianEncoder):
         gen = self._generator(dev)
         c_feat, c01 = self.coarse(frame.levels[-1], gen)
         prio = thin_priority(feature_priority(vol))
-        slots, feats, coords, fresh_masks, prevs = [], [], [], [], []
+        slots, feats, coords, fresh_masks, prevs, kept = [], [], [], [], [], []
         for b in range(b_n):
             prev = None
             if state is not None and not bool(frame.is_first[b]):
@@ -171,6 +171,7 @@ class StreamingGaussianEncoder(PerFrameGaussianEncoder):
             mask = torch.zeros(st.config.num_slots, dtype=torch.bool, device=dev)
             mask[carried.shape[0]:] = True
             fresh_masks.append(mask)
+            kept.append(carried.shape[0])
             slots.append(st)
             prevs.append(prev_dec)
         f_feat, f01 = torch.stack(feats), torch.stack(coords)
@@ -185,8 +186,7 @@ class StreamingGaussianEncoder(PerFrameGaussianEncoder):
             st = st.with_decoded(fine.means[b].detach().to(st.dtype), fine.opacities[b].detach().to(st.dtype),
                                  classes[b], frame.cameras[b], dynamic_classes=self.dynamic, backend=self.backend)
             decoded_slots.append(st)
-            kept = int((~fresh_masks[b]).sum())
-            stats.append({"kept": kept, "fresh": len(st) - kept, "mean_confidence": float(st.rho.mean())})
+            stats.append({"kept": kept[b], "fresh": len(st) - kept[b], "mean_confidence": float(st.rho.mean())})
         decoded = {"scales": fine.scales.detach(), "rotations": fine.rotations.detach(),
                    "class_logits": fine.class_logits.detach(),
                    "acc": torch.sigmoid(acc_logits).detach() if acc_logits is not None else None}
@@ -229,7 +229,8 @@ class StreamingGaussianEncoder(PerFrameGaussianEncoder):
                 if prev is not None:
                     s = prev["opacities"].shape[0]
                     cur = {"opacities": f32["opacities"][b][:s], "means": f32["means"][b][:s],
-                           "scales": f32["scales"][b][:s], "class_logits": fine.class_logits[b][:s].float()}
+                           "scales": f32["scales"][b][:s], "rotations": f32["rotations"][b][:s],
+                           "class_logits": fine.class_logits[b][:s].float()}
                     terms.append(consistency_loss(cur, {k: v.float() for k, v in prev.items()}))
             out["consistency"] = sum(terms) / len(terms) if terms else f32["opacities"].sum() * 0.0
         if weights.get("accuracy", 0) and aux.get("acc_logits") is not None:

@@ -84,9 +84,16 @@ def test_fov_loss_counts_only_fresh_gaussians_outside_the_cameras():
 
 def test_consistency_loss_is_zero_for_identical_decodings_and_grows_with_change():
     g = torch.Generator().manual_seed(0)
+    q = torch.randn(6, 4, generator=g)
     cur = {"opacities": torch.rand(6, generator=g), "means": torch.randn(6, 3, generator=g),
-           "scales": torch.rand(6, 3, generator=g), "class_logits": torch.randn(6, 5, generator=g)}
+           "scales": torch.rand(6, 3, generator=g), "rotations": q / q.norm(dim=-1, keepdim=True),
+           "class_logits": torch.randn(6, 5, generator=g)}
     assert float(consistency_loss(cur, {k: v.clone() for k, v in cur.items()})) < 1e-6
+    flipped = dict(cur, rotations=-cur["rotations"])   # the same rotations
+    assert float(consistency_loss(flipped, cur)) < 1e-6
+    turned = dict(cur, rotations=torch.tensor([[0.0, 0.0, 0.0, 1.0]]).expand(6, 4))
+    assert float(consistency_loss(turned, dict(cur, rotations=torch.tensor([[1.0, 0.0, 0.0, 0.0]]).expand(6, 4)))) \
+        == pytest.approx(1.0, abs=1e-5)   # 180 degrees apart: 1 - |<q, q'>| = 1
     moved = dict(cur, means=cur["means"] + torch.tensor([1.0, 0.0, 0.0]))
     assert abs(float(consistency_loss(moved, cur)) - 1.0) < 1e-5   # mean squared centre shift of 1 m
 
