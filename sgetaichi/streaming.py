@@ -160,13 +160,24 @@ def read_log(path) -> list[dict]:
 
 
 def memory_summary(records: list[dict], early: int = 100) -> dict:
-    """RSS after frame ``early`` against the last frame, slot counts and finiteness over a log."""
+    """RSS ``early`` frames into each process's run against its last frame, slot counts, finiteness.
+
+    A resumed log holds several processes' runs (the ``run`` field, 0 for logs without
+    one); resident memory is only comparable within one process, so growth is per run.
+    """
     if not records:
         raise ValueError("memory_summary: no records")
-    first = records[min(early, len(records) - 1)]
-    last = records[-1]
-    return {"frames": len(records), "rss_mb_at": {str(first["frame"]): first["rss_mb"], str(last["frame"]): last["rss_mb"]},
-            "rss_growth_pct": 100.0 * (last["rss_mb"] - first["rss_mb"]) / first["rss_mb"],
+    runs: dict = {}
+    for r in records:
+        runs.setdefault(int(r.get("run", 0)), []).append(r)
+    per_run = []
+    for k, rs in sorted(runs.items()):
+        first, last = rs[min(early, len(rs) - 1)], rs[-1]
+        per_run.append({"run": k, "frames": [rs[0]["frame"], last["frame"]],
+                        "rss_mb_at": {str(first["frame"]): first["rss_mb"], str(last["frame"]): last["rss_mb"]},
+                        "rss_growth_pct": 100.0 * (last["rss_mb"] - first["rss_mb"]) / first["rss_mb"]})
+    return {"frames": len(records), "runs": per_run,
+            "rss_growth_pct": max(r["rss_growth_pct"] for r in per_run),
             "slots_constant": len({r["n_slots"] for r in records}) == 1,
             "all_finite": all(r["finite"] for r in records),
             "median_ms": sorted(r["ms"] for r in records)[len(records) // 2]}

@@ -9,7 +9,8 @@
 
 Writes ``DIR/stream.jsonl`` (scene, scene_frame, frame, n_slots, n_kept, n_fresh,
 mean_confidence, rss_mb, ms, finite per frame; see ``sgetaichi.streaming``) and
-``DIR/summary.json`` (memory growth after frame 100, constant slot count, all finite).
+``DIR/summary.json`` (memory growth from 100 frames into each process's run to its last
+frame, constant slot count, all finite; ``run`` counts the resumes).
 ``--save-preds`` also writes ``DIR/preds/<scene>/<sample_token>.npz``. CHECKPOINT
 ``none`` streams a randomly initialised model (``--seed``).
 """
@@ -87,6 +88,7 @@ def main(argv=None) -> int:
                                    f"(model.encoder.type {cfg['model']['encoder']['type']!r}): missing "
                                    f"{list(missing)[:4]}, unexpected {list(unexpected)[:4]}")
     start = log.count
+    run = 1 + max((int(r.get("run", 0)) for r in streaming.read_log(log.path)), default=-1) if start else 0
     cli.on_failure(lambda: f"stream.py: {log.count} frames in {log.path} (continue with --resume)")
     save = None
     if args.save_preds:
@@ -100,7 +102,7 @@ def main(argv=None) -> int:
     with log:
         for rec in streaming.stream(model, dataset, comp.collate, ctx.device, frames=total, loop=args.loop,
                                     start=start, on_prediction=save):
-            log.write(rec)
+            log.write({**rec, "run": run})
             if rec["frame"] % 100 == 0 or (total is not None and rec["frame"] == total - 1):
                 print(f"frame {rec['frame']}{'/' + str(total) if total else ''}  {rec['scene']}  "
                       f"kept {rec['n_kept']} fresh {rec['n_fresh']}  rss {rec['rss_mb']:.0f} MiB  "

@@ -18,7 +18,7 @@ SGE_TEST_MODEL = {  # cpu_tiny_sge on the "test" preset's grid, shrunk to take s
     "encoder": {"coarse": {"num_queries": 16}, "fine": {"num_queries": K}, "streaming": {"num_new": M}},
     "decoder": {"instance_queries": 8, "semantic_queries": 8},
 }
-VOLATILE = ("rss_mb", "ms")   # measured, not computed
+VOLATILE = ("rss_mb", "ms", "run")   # measured, or which process wrote the line
 
 
 def run(*args, check=True, timeout=600):
@@ -94,5 +94,8 @@ def test_killed_stream_resumes_from_its_last_line(setup):
     assert f"resuming after frame {done - 1}" in r.stdout
     recs = records(out)
     assert [x["frame"] for x in recs] == list(range(7))
+    assert [x["run"] for x in recs] == [0] * done + [1] * (7 - done)
+    summary = json.loads((out / "summary.json").read_text())
+    assert [r["run"] for r in summary["runs"]] == [0, 1] and summary["runs"][1]["frames"] == [done, 6]
     strip = lambda rs: [{k: v for k, v in x.items() if k not in VOLATILE} for x in rs]  # noqa: E731
     assert strip(recs) == strip(clean)
