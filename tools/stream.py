@@ -61,6 +61,8 @@ def main(argv=None) -> int:
     from sgetaichi.training import Components
     from sgetaichi.training.checkpoint import check_encoder_type, load_checkpoint
     from sgetaichi.training.components import class_table_for
+    from sgetaichi.training.eval_data import build_eval_dataset
+    from sgetaichi.training.weights import load_weights
 
     comp = Components.default()
     out = Path(args.out)
@@ -72,21 +74,14 @@ def main(argv=None) -> int:
     cfg = config_mod.load_config(args.config, overrides, comp.model_defaults, comp.build_dataset)
     cfg["data"].setdefault("val", {})["split"] = args.split
     launch.set_threads(cfg["train"]["num_threads"])
-    kwargs = config_mod.data_kwargs(cfg, "val")
-    if "clip_len" in config_mod.data_schema(comp.build_dataset):
-        kwargs["clip_len"] = None
-    dataset = comp.build_dataset(**kwargs)
+    dataset = build_eval_dataset(cfg, comp)      # checks model.grid against the data's grid
     table = class_table_for(dataset, cfg["data"])
     torch.manual_seed(args.seed)
     model = comp.build_model(cfg["model"], table).to(ctx.device)
     if args.checkpoint != "none":
         ckpt = load_checkpoint(args.checkpoint)
         check_encoder_type(ckpt, cfg["model"], args.checkpoint)
-        missing, unexpected = model.load_state_dict(ckpt["model"], strict=False)
-        if missing or unexpected:
-            raise cli.CommandError(f"checkpoint {args.checkpoint} does not fit the model of {args.config} "
-                                   f"(model.encoder.type {cfg['model']['encoder']['type']!r}): missing "
-                                   f"{list(missing)[:4]}, unexpected {list(unexpected)[:4]}")
+        load_weights(model, ckpt, args.checkpoint, cfg["eval"]["use_ema"])
     start = log.count
     run = 1 + max((int(r.get("run", 0)) for r in streaming.read_log(log.path)), default=-1) if start else 0
     cli.on_failure(lambda: f"stream.py: {log.count} frames in {log.path} (continue with --resume)")
