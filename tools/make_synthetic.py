@@ -25,6 +25,9 @@ def parse_args(argv=None):
     ap.add_argument("--num-train", type=int, help="override the number of train scenes")
     ap.add_argument("--num-val", type=int, help="override the number of val scenes")
     ap.add_argument("--voxel-size", type=float, help="override the voxel size (metres)")
+    ap.add_argument("--traffic", type=float, help="override the moving-object density (1 = the preset's town traffic)")
+    ap.add_argument("--block-size", type=float, help="override the metres between parallel roads (smaller: more "
+                                                      "streets, so more objects, in view)")
     ap.add_argument("--version", default="v1.0-trainval", help="nuScenes version folder name")
     ap.add_argument("--jpeg-quality", type=int, default=92)
     ap.add_argument("--arch", default="cpu", choices=["cpu", "cuda", "auto"], help="Taichi arch for ray casting")
@@ -45,7 +48,8 @@ def main(argv=None) -> int:
     engine.init(args.arch)
     overrides = {k: v for k, v in (("image_size", args.image_size), ("frames", args.frames),
                                    ("num_train", args.num_train), ("num_val", args.num_val),
-                                   ("voxel_size", args.voxel_size)) if v is not None}
+                                   ("voxel_size", args.voxel_size), ("traffic", args.traffic),
+                                   ("block_size", args.block_size)) if v is not None}
     meta = write_synthetic_dataset(args.preset, args.format, args.out, args.seed, overrides, args.version,
                                    args.jpeg_quality, args.write_info, args.quiet)
     print(f"wrote {sum(meta['scenes'].values())} scenes {meta['scenes']} to {args.out} in {meta['seconds']} s, "
