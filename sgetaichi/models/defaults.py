@@ -87,6 +87,11 @@ DEFAULTS = {
         # over-sampled positives make every mask too wide)
         "balanced_point_fraction": 0.0,
         "gaussian_semantic_weight": 10.0, "free_weight": 0.25,
+        # weight of thing-class voxels in the dense losses (gauss_sem, voxel_sem); 1 = unweighted, as LaGS
+        "thing_weight": 1.0,
+        # an auxiliary 2D class loss on the neck features, targets = LiDAR returns looked up in the
+        # voxel labels (image_semantics.py); 0 = off, as LaGS
+        "image_semantic_weight": 0.0,
         "depth_weight": 1.0,
         # an auxiliary per-voxel cross-entropy on the fused volume (a 1x1x1 head; free
         # weighted by free_weight): 0 = off, as LaGS

@@ -81,41 +81,49 @@ def box_l1_loss(pred: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) 
 
 
 def gaussian_semantic_loss(class_probs: torch.Tensor, occupancy: torch.Tensor, target_index: torch.Tensor,
-                           valid: torch.Tensor | None, free_weight: float) -> torch.Tensor:
+                           valid: torch.Tensor | None, free_weight: float,
+                           class_weight: torch.Tensor | None = None) -> torch.Tensor:
     """NLL of the splatted distribution [alpha * p(c), 1 - alpha] over voxels.
 
     Args:
         class_probs: (B, C-1, X, Y, Z) alpha * p(c) (probabilistic splat output);
         occupancy: (B, X, Y, Z) alpha; target_index: (B, X, Y, Z) model class index,
         C-1 = free; valid: optional (B, X, Y, Z) bool voxels to count.
-        free_weight: the weight of free voxels (the others weigh 1).
+        free_weight: the weight of free voxels (the others weigh 1);
+        class_weight: optional (C,) weight per class index, multiplying the above (e.g. things
+        weighted up: they are a few hundred of the tens of thousands of visible voxels).
     Returns:
         the weighted mean NLL (scalar).
     """
     probs = torch.cat([class_probs.float(), (1 - occupancy.float())[:, None]], dim=1).clamp(1e-6, 1.0)
     nll = -probs.log().gather(1, target_index[:, None]).squeeze(1)
-    return _free_weighted_mean(nll, target_index, class_probs.shape[1], valid, free_weight)
+    return _free_weighted_mean(nll, target_index, class_probs.shape[1], valid, free_weight, class_weight)
 
 
-def _free_weighted_mean(loss, target_index, free: int, valid, free_weight: float) -> torch.Tensor:
+def _free_weighted_mean(loss, target_index, free: int, valid, free_weight: float,
+                        class_weight: torch.Tensor | None = None) -> torch.Tensor:
     """Mean of per-voxel ``loss`` with free voxels (index ``free``) weighted ``free_weight``,
-    the others 1, and voxels where ``valid`` is False left out."""
+    the others 1 (times ``class_weight[target]`` if given), and voxels where ``valid`` is False
+    left out."""
     w = torch.where(target_index == free, free_weight, 1.0).to(loss.dtype)
+    if class_weight is not None:
+        w = w * class_weight.to(device=loss.device, dtype=loss.dtype)[target_index]
     if valid is not None:
         w = w * valid.to(loss.dtype)
     return (loss * w).sum() / w.sum().clamp_min(1e-6)
 
 
 def voxel_semantic_loss(logits: torch.Tensor, target_index: torch.Tensor, valid: torch.Tensor | None,
-                        free_weight: float) -> torch.Tensor:
+                        free_weight: float, class_weight: torch.Tensor | None = None) -> torch.Tensor:
     """Weighted mean cross-entropy of per-voxel class logits.
 
     Args:
         logits: (B, C, X, Y, Z) over the model's class indices, C-1 = free;
         target_index: (B, X, Y, Z) model class index; valid: optional (B, X, Y, Z) bool.
-        free_weight: the weight of free voxels (the others weigh 1).
+        free_weight: the weight of free voxels (the others weigh 1);
+        class_weight: optional (C,) weight per class index, multiplying the above.
     Returns:
         the weighted mean (scalar, float32).
     """
     ce = F.cross_entropy(logits.float(), target_index, reduction="none")
-    return _free_weighted_mean(ce, target_index, logits.shape[1] - 1, valid, free_weight)
+    return _free_weighted_mean(ce, target_index, logits.shape[1] - 1, valid, free_weight, class_weight)

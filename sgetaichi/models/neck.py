@@ -1,4 +1,4 @@
-"""FPN neck: fuse the stride-16 and stride-32 backbone maps into one stride-16 map."""
+"""FPN neck: fuse the backbone maps from the neck's stride down (8 or 16, to 32) into one map at that stride."""
 from __future__ import annotations
 
 import torch.nn.functional as F
@@ -6,7 +6,8 @@ from torch import nn
 
 
 class FPNNeck(nn.Module):
-    """``forward([C4 (M, c4, h, w), C5 (M, c5, h/2, w/2)]) -> (M, channels, h, w)`` at stride 16."""
+    """``forward([C_s (M, c_s, h, w), ..., C5 (M, c5, h·s/32, w·s/32)]) -> (M, channels, h, w)`` at the
+    first map's stride s (16: C4 + C5, as LaGS; 8: C3 + C4 + C5, finer features for small images)."""
 
     def __init__(self, in_channels, channels: int = 256):
         super().__init__()

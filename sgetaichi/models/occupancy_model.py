@@ -18,6 +18,7 @@ import engine
 from .backbones import build_backbone
 from .gaussian_encoder import FrameInputs, build_encoder
 from .labels import LabelSpace
+from .image_semantics import image_semantic_loss, pixel_class_targets
 from .lifting import Lifting, depth_loss
 from .criterion import assigned_slots, decoder_losses
 from .losses import gaussian_semantic_loss, voxel_semantic_loss
@@ -65,16 +66,19 @@ class OccupancyModel(nn.Module):
         self.cfg = cfg
         self.labels = LabelSpace(class_table)
         self.grid = engine.VoxelGrid.from_range(cfg["grid"]["pc_range"], cfg["grid"]["voxel_size"])
-        if cfg["neck"]["stride"] != 16:
-            raise ValueError("model.neck.stride must be 16 (the neck fuses the stride-16 and stride-32 maps)")
+        if cfg["neck"]["stride"] not in (8, 16):
+            raise ValueError(f"model.neck.stride must be 8 or 16 (the neck fuses the backbone maps from that "
+                             f"stride to 32), got {cfg['neck']['stride']!r}")
         if cfg["encoder"]["point_transformer"]["dim"] != cfg["encoder"]["dim"]:
             raise ValueError("model.encoder.point_transformer.dim must equal model.encoder.dim")
-        self.stride = 16
+        self.stride = int(cfg["neck"]["stride"])
         self.register_buffer("pixel_mean", torch.tensor(cfg["image"]["mean"]).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pixel_std", torch.tensor(cfg["image"]["std"]).view(1, 3, 1, 1), persistent=False)
         self.backbone = build_backbone(cfg["backbone"])
         nc = cfg["neck"]["channels"]
-        self.neck = FPNNeck(self.backbone.out_channels, nc)
+        # the backbone's maps from the neck's stride down (stride 16 keeps C4 + C5, as before)
+        self._first_level = self.backbone.strides.index(self.stride)
+        self.neck = FPNNeck(self.backbone.out_channels[self._first_level:], nc)
         self.lifting = Lifting(cfg["lifting"], nc, self.grid, self.stride)
         self.pyramid = Pyramid3D(cfg["lifting"]["context_channels"], cfg["pyramid"])
         ed = cfg["encoder"]["dim"]
@@ -92,6 +96,9 @@ class OccupancyModel(nn.Module):
         # Optional dense supervision of the volume the masks are read from (classes + free).
         self.voxel_sem_head = (nn.Conv3d(cfg["fusion"]["channels"], self.labels.num_nonfree + 1, 1)
                                if cfg["loss"]["voxel_semantic_weight"] > 0 else None)
+        # Optional 2D class head on the neck features, trained on LiDAR-projected voxel labels
+        self.image_sem_head = (nn.Conv2d(nc, self.labels.num_nonfree, 1)
+                               if cfg["loss"]["image_semantic_weight"] > 0 else None)
         # point-sampling draws repeat from the seed and a call count that is saved with the
         # weights, so a resumed run continues the same sequence
         self.register_buffer("loss_calls", torch.zeros((), dtype=torch.long))
@@ -122,10 +129,10 @@ class OccupancyModel(nn.Module):
             raise ValueError("batch['cam_to_ego'] contains NaN or infinite values")
 
     def image_features(self, images):
-        """(B, N, 3, H, W) in [0, 1] -> neck features (B, N, C, H/16, W/16)."""
+        """(B, N, 3, H, W) in [0, 1] -> neck features (B, N, C, H/s, W/s), s = model.neck.stride."""
         b, n = images.shape[:2]
         x = (images.flatten(0, 1) - self.pixel_mean) / self.pixel_std
-        f = self.neck(self.backbone(x))
+        f = self.neck(self.backbone(x)[self._first_level:])
         return f.reshape(b, n, *f.shape[1:])
 
     def _frame_inputs(self, batch: dict, state: ModelState | None):
@@ -189,6 +196,9 @@ class OccupancyModel(nn.Module):
                         "encoder_aux": enc.aux})
         if self.voxel_sem_head is not None:
             outputs["voxel_sem_logits"] = self.voxel_sem_head(vox)
+        if self.image_sem_head is not None and self.training:
+            outputs["image_sem_logits"] = self.image_sem_head(feats.flatten(0, 1)).reshape(
+                b, feats.shape[1], -1, *feats.shape[-2:])
         enc_state = self.encoder.observe(enc.state, occupancy) if enc.state is not None else None
         boxes = dec["boxes"][-1].detach() if "boxes" in dec else state.boxes
         return outputs, state.replace(encoder=enc_state, boxes=boxes)
@@ -223,11 +233,22 @@ class OccupancyModel(nn.Module):
         new_slot_gt, new_centres = assigned_slots(assign, segments, state.slot_gt,
                                                   None if box_t is None else [t[:, :3] for t in box_t])
         sem_index = self.labels.to_index(sem)
+        cw = None
+        if lc["thing_weight"] != 1.0:  # thing voxels weighted up in the dense losses
+            cw = torch.where(self.labels.index_is_thing, float(lc["thing_weight"]), 1.0)
         out["loss_gauss_sem"] = lc["gaussian_semantic_weight"] * gaussian_semantic_loss(
-            outputs["gauss_class_probs"], outputs["gauss_occupancy"], sem_index, valid, lc["free_weight"])
+            outputs["gauss_class_probs"], outputs["gauss_occupancy"], sem_index, valid, lc["free_weight"], cw)
         if "voxel_sem_logits" in outputs:
             out["loss_voxel_sem"] = lc["voxel_semantic_weight"] * voxel_semantic_loss(
-                outputs["voxel_sem_logits"], sem_index, valid, lc["free_weight"])
+                outputs["voxel_sem_logits"], sem_index, valid, lc["free_weight"], cw)
+        if "image_sem_logits" in outputs:
+            if "lidar_depth" not in batch:
+                raise KeyError("model.loss.image_semantic_weight > 0 needs batch['lidar_depth'] (the 2D targets "
+                               "are LiDAR returns looked up in the voxel labels)")
+            targets = pixel_class_targets(batch["lidar_depth"], sem_index, batch["intrinsics"], batch["cam_to_ego"],
+                                          self.grid, self.labels.num_nonfree, self.stride)
+            out["loss_image_sem"] = lc["image_semantic_weight"] * image_semantic_loss(
+                outputs["image_sem_logits"], targets, cw)
         if "lidar_depth" in batch and lc["depth_weight"] > 0:
             out["loss_depth"] = lc["depth_weight"] * depth_loss(outputs["depth_logits"], batch["lidar_depth"],
                                                                 self.cfg["lifting"], self.stride)

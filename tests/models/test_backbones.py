@@ -52,7 +52,7 @@ def test_vovnet99_names_match_the_public_checkpoints():
               "stage4.OSA4_9.ese.fc.weight", "stage5.OSA5_3.concat.OSA5_3_concat/norm.running_mean"):
         assert k in sd, k
     assert tuple(sd["stage5.OSA5_1.concat.OSA5_1_concat/conv.weight"].shape) == (1024, 768 + 5 * 224, 1, 1)
-    assert net.out_channels == [768, 1024]
+    assert net.out_channels == [512, 768, 1024] and net.strides == [8, 16, 32]
 
 
 def test_vovnet_load_strips_detectron2_prefix(tmp_path):

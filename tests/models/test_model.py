@@ -242,3 +242,44 @@ def test_voxel_semantic_loss_is_a_config_switch(model):
     wrong[0, 1, 0, 0, 1], wrong[0, 2, 0, 0, 1] = -10.0, 10.0  # the free voxel now right, weighing 0.5 against 1
     both = float(voxel_semantic_loss(wrong, target, None, 0.5))
     assert abs(both - (ce * 1.0 + 0.0 * 0.5) / 1.5) < 1e-3
+
+
+def test_image_semantic_loss_and_thing_weight_are_config_switches(model):
+    """Off by default (no head, no key); on, the 2D head gets gradient; thing_weight changes the dense losses."""
+    assert model.image_sem_head is None
+    batch = make_batch(1)
+    m = build_model(tiny_cfg(loss={"image_semantic_weight": 1.0}), TABLE).train()
+    out, state = m(batch)
+    assert out["image_sem_logits"].shape[:3] == (1, 2, m.labels.num_nonfree)
+    losses, _ = m.losses(out, batch, state)
+    assert bool(torch.isfinite(losses["loss_image_sem"])) and float(losses["loss_image_sem"]) > 0
+    losses["loss"].backward()
+    assert float(m.image_sem_head.weight.grad.abs().sum()) > 0
+    without = {k: v for k, v in batch.items() if k != "lidar_depth"}
+    with pytest.raises(KeyError, match="lidar_depth"):
+        m.losses(out, without, state)
+    # thing_weight: the same forward, the dense losses move, the decoder's do not
+    torch.manual_seed(0)
+    a = build_model(tiny_cfg(), TABLE)
+    torch.manual_seed(0)
+    b = build_model(tiny_cfg(loss={"thing_weight": 5.0}), TABLE)
+    out_a, st_a = a(batch)
+    out_b, st_b = b(batch)
+    la, _ = a.losses(out_a, batch, st_a)
+    lb, _ = b.losses(out_b, batch, st_b)
+    assert not torch.allclose(la["loss_gauss_sem"], lb["loss_gauss_sem"])
+    assert torch.allclose(la["loss_mask"], lb["loss_mask"])
+
+
+def test_stride_8_features(model):
+    """model.neck.stride 8: a finer map (C3 + C4 + C5), the lifting and tokens follow it."""
+    batch = make_batch(1)
+    m = build_model(tiny_cfg(neck={"stride": 8}), TABLE)
+    feats = m.image_features(batch["images"])
+    assert feats.shape[-2:] == (64 // 8, 128 // 8)
+    out, state = m(batch)
+    losses, _ = m.losses(out, batch, state)
+    losses["loss"].backward()
+    assert float(m.neck.lateral[0].weight.grad.abs().sum()) > 0
+    with pytest.raises(ValueError, match="model.neck.stride"):
+        build_model(tiny_cfg(neck={"stride": 4}), TABLE)

@@ -243,3 +243,14 @@ def test_sample_across_cameras_matches_the_dense_per_camera_mean():
     assert torch.allclose(got, want, atol=1e-5)
     got.sum().backward()
     assert bool(torch.isfinite(feats.grad).all()) and float(feats.grad.abs().sum()) > 0
+
+
+def test_neck_fuses_to_stride_8():
+    neck = FPNNeck([8, 16, 32], 24)
+    c3 = torch.rand(2, 8, 8, 12, requires_grad=True)
+    c4 = torch.rand(2, 16, 4, 6, requires_grad=True)
+    c5 = torch.rand(2, 32, 2, 3, requires_grad=True)
+    out = neck([c3, c4, c5])
+    assert out.shape == (2, 24, 8, 12)
+    out.sum().backward()
+    assert _grads_ok(c3, c4, c5)

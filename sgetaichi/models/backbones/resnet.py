@@ -66,7 +66,8 @@ class ResNet(nn.Module):
         widths: base width per stage, e.g. (64, 128, 256, 512).
         stem_width: channels of the stem conv.
 
-    ``forward(images (M, 3, H, W)) -> [C4 (M, c4, H/16, W/16), C5 (M, c5, H/32, W/32)]``.
+    ``forward(images (M, 3, H, W)) -> [C3 (M, c3, H/8, W/8), C4 (M, c4, H/16, W/16), C5 (M, c5, H/32, W/32)]``
+    (``strides`` = [8, 16, 32]; the neck takes the maps from its own stride down).
     """
 
     def __init__(self, block, layers, widths=(64, 128, 256, 512), stem_width: int = 64):
@@ -82,14 +83,15 @@ class ResNet(nn.Module):
                 blocks.append(block(in_ch, w, (1 if i == 0 else 2) if j == 0 else 1))
                 in_ch = w * block.expansion
             setattr(self, f"layer{i + 1}", nn.Sequential(*blocks))
-        self.out_channels = [widths[2] * block.expansion, widths[3] * block.expansion]
+        self.out_channels = [widths[1] * block.expansion, widths[2] * block.expansion, widths[3] * block.expansion]
+        self.strides = [8, 16, 32]
 
     def forward(self, x):
         x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
         c3 = self.layer2(self.layer1(x))
         c4 = self.layer3(c3)
         c5 = self.layer4(c4)
-        return [c4, c5]
+        return [c3, c4, c5]
 
     def load_pretrained(self, path) -> list[str]:
         """Load a torchvision-named checkpoint from ``path`` (plain, or under a detector's

@@ -90,12 +90,14 @@ class VoVNet(nn.Module):
                                                  identity=b > 0))
             setattr(self, f"stage{s}", stage)
             in_ch = out_ch[i]
-        self.out_channels = [out_ch[2], out_ch[3]]
+        self.out_channels = [out_ch[1], out_ch[2], out_ch[3]]
+        self.strides = [8, 16, 32]
 
     def forward(self, x):
-        x = self.stage3(self.stage2(self.stem(x)))
-        c4 = self.stage4(x)
-        return [c4, self.stage5(c4)]
+        """(M, 3, H, W) -> [C3 (stride 8), C4 (stride 16), C5 (stride 32)]."""
+        c3 = self.stage3(self.stage2(self.stem(x)))
+        c4 = self.stage4(c3)
+        return [c3, c4, self.stage5(c4)]
 
     def load_pretrained(self, path) -> list[str]:
         """Load VoVNet weights: the DD3D / detectron2 layout (``{"model": {"backbone.bottom_up.stem...``,
