@@ -77,7 +77,9 @@ TRAIN_DEFAULTS: dict = {
     },
     "grad_clip": 35.0,          # max global L2 norm; null disables
     "amp": "auto",              # "auto" (bf16 autocast on CUDA, none on CPU), "bf16", "none"
-    "ema": {"enabled": False, "decay": 0.9998, "warmup": True},
+    # start_iter: for the first start_iter optimiser steps the EMA copies the weights, then averages
+    # (0: from the first step, the earlier behaviour; LaGS: 3000)
+    "ema": {"enabled": False, "decay": 0.9998, "warmup": True, "start_iter": 0},
     "find_unused_parameters": True,   # DDP: some queries/heads go unused on some frames
     # A step whose loss or gradients are non-finite: "stop" the run with an error naming the
     # step and the first bad parameter, or "skip" it (no update); too many skips in a row stop.
@@ -89,7 +91,9 @@ TRAIN_DEFAULTS: dict = {
         "max_iters": None,      # if set, replaces epochs * iterations per epoch
         # W frames before the supervised one, run through model.warmup under no_grad (state only)
         "warmup_frames": 0,
-        "augment": {"flip_prob": 0.5, "max_rotation_deg": 5.0},
+        # image_rescale: [lo, hi] or null (off): every camera's image resized by one factor per sample,
+        # uniform in [lo, hi], of its stored size, then cropped to data.image_size (image_rescale.py)
+        "augment": {"flip_prob": 0.5, "max_rotation_deg": 5.0, "image_rescale": None},
     },
     # Stage "multi": clips of consecutive frames; state carried, gradients detached between frames.
     "multi": {
@@ -100,7 +104,7 @@ TRAIN_DEFAULTS: dict = {
         "warmup_frames": 0,     # W frames before them (model.warmup, no_grad); a clip loads W + S frames
         "lr_scale": 1.0,        # multiplies optimizer.lr and backbone_lr for this stage
         # one draw per clip, the same on all its frames; off by default (as LaGS' tracking stage)
-        "augment": {"flip_prob": 0.0, "max_rotation_deg": 0.0},
+        "augment": {"flip_prob": 0.0, "max_rotation_deg": 0.0, "image_rescale": None},
     },
     "log_interval": 10,
     "checkpoint_interval": 500,   # iterations; each stage's end is always saved
@@ -171,6 +175,7 @@ RULES: dict = {
     "train.grad_clip": Rule(kind="float", above=0, nullable=True),
     "train.amp": Rule(kind="str", choices=("auto", "bf16", "none")),
     "train.ema.decay": FRACTION,
+    "train.ema.start_iter": COUNT0,
     "train.nonfinite.action": Rule(kind="str", choices=("stop", "skip")),
     "train.nonfinite.max_consecutive_skips": COUNT0,
     "train.*.epochs": COUNT,
@@ -180,6 +185,7 @@ RULES: dict = {
     "train.*.lr_scale": RATE,
     "train.*.augment.flip_prob": FRACTION,
     "train.*.augment.max_rotation_deg": Rule(kind="float", min=0, max=180),
+    "train.*.augment.image_rescale": Rule(kind="list", item="float", above=0, length=2, nullable=True),
     "train.log_interval": COUNT,
     "train.checkpoint_interval": COUNT,
     "train.keep_checkpoints": COUNT0,          # 0 keeps all
@@ -208,6 +214,8 @@ RULES: dict = {
     "model.*.scale_range": Rule(kind="list", item="float", above=0, length=2),
     "model.encoder.dim": COUNT,
     "model.*.point_transformer.layers": COUNT,
+    "model.*.point_transformer.decode_layer": Rule(kind="int"),
+    "model.encoder.fine.source_level": Rule(kind="int", min=0, nullable=True),
     "model.*.heads": COUNT,
     "model.decoder.layers": COUNT,
     "model.decoder.instance_queries": COUNT,

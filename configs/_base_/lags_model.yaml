@@ -4,8 +4,13 @@
 # this file. Where a value is our choice, the comment says why.
 model:
   encoder:
-    # sliding-window attention over the Hilbert order: every Gaussian sees |i - j| <= 512
-    point_transformer: {attention: sliding, window: 1024, curve: hilbert}
+    # fine queries sampled from pyramid level L0 (stride 1, 32 channels), not from the UNet output
+    fine: {source_level: 0}
+    # sliding-window attention over the Hilbert order: every Gaussian sees |i - j| <= 512; the
+    # Gaussian heads decode the second-to-last layer's output (decode_layer -2). The last of the
+    # 4 layers is still built (same parameters as with -1) but not run and frozen (ours: its output
+    # would feed nothing, so skipping it gives the same numbers without its cost)
+    point_transformer: {attention: sliding, window: 1024, curve: hilbert, decode_layer: -2}
   # 500 instance + 100 semantic queries; each layer: self-attention per stream -> image
   # cross-attention -> 3D deformable cross-attention into the fused volume -> cross-attention to
   # the coarse Gaussians ("keypoints") -> cross-attention to the other stream -> FFN; a 10-d box

@@ -44,7 +44,7 @@ from .occ3d_nuscenes import Occ3DNuScenes
 from .occ3d_waymo import Occ3DWaymo
 from .poses import relative_motion
 from .sensor_io import read_image
-from .transforms import apply_image, apply_intrinsics, plan_resize_crop
+from .transforms import apply_image, apply_intrinsics, content_window, plan_resize_crop
 
 FRAME_KEYS = ("images", "intrinsics", "cam_to_ego", "ego_to_global", "ego_motion", "is_first", "lidar_depth",
               "semantics", "instances", "mask_camera", "mask_lidar", "scene", "scene_index", "frame_index",
@@ -84,19 +84,31 @@ class FrameDataset(Dataset):
         return out
 
     def __getitem__(self, i: int) -> dict:
+        return self.load(i)
+
+    def load(self, i: int, image_scale: float | None = None) -> dict:
+        """Frame ``i``; ``image_scale`` s (train-time rescale): every camera's stored image scaled by s,
+        then cropped / zero-padded to ``image_size`` (:func:`~.transforms.plan_resize_crop`), with the
+        intrinsics and the LiDAR depth maps to match (no depth in the padding, which shows nothing)."""
         if not 0 <= i < len(self.frames):
             raise IndexError(f"frame index {i} out of range 0..{len(self.frames) - 1}")
         f = self.frames[i]
-        imgs, ks = [], []
+        imgs, ks, plans = [], [], []
         for path, k, size in zip(f.image_paths, f.intrinsics, f.image_sizes):
-            plan = plan_resize_crop(size[0], size[1], self.image_size)
+            plan = plan_resize_crop(size[0], size[1], self.image_size, image_scale)
             imgs.append(apply_image(read_image(path, size), plan))
             ks.append(apply_intrinsics(k, plan))
+            plans.append(plan)
         images = np.stack(imgs)
         h, w = images.shape[1:3]
         if self.lidar_depth:
             pts = self.reader.load_points(f)
             depth = np.stack([depth_map(pts, t, k, h, w, self.min_depth, self.max_depth) for t, k in zip(f.cam_to_ego, ks)])
+            for d, plan in zip(depth, plans):
+                x_a, x_b, y_a, y_b = content_window(plan)
+                keep = np.zeros_like(d, dtype=bool)
+                keep[y_a:y_b, x_a:x_b] = True
+                d[~keep] = 0.0
         else:
             depth = np.zeros((len(imgs), h, w), np.float32)
         is_first = f.prev == ""
@@ -153,7 +165,11 @@ class ClipDataset(Dataset):
         return len(self.starts)
 
     def __getitem__(self, i: int) -> dict:
-        items = [self.frames[self.starts[i] + t] for t in range(self.clip_len)]
+        return self.load(i)
+
+    def load(self, i: int, image_scale: float | None = None) -> dict:
+        """Clip ``i``, every frame loaded with the same ``image_scale`` (see :meth:`FrameDataset.load`)."""
+        items = [self.frames.load(self.starts[i] + t, image_scale) for t in range(self.clip_len)]
         return stack_items(items, per_item_scene=False)
 
 

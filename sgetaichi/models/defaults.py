@@ -4,9 +4,9 @@ Configs are data: a config file overrides some of these keys; the config loader
 rejects keys that are not here. ``presets.CPU_TINY`` holds the overrides for the
 CPU scale. The LaGS decoder / fusion / tracker / loss options (sigmoid classes and
 focal losses, box head, per-layer matching, sliding-window attention, track score
-thresholds) default to the earlier behaviour that ``checkpoints/cpu_tiny.pth`` was
-trained and scored with; ``configs/_base_/lags_model.yaml`` sets the LaGS values for
-the paper-scale configs.
+thresholds, the fine queries' source level, the decoded point-transformer layer) default to
+the earlier behaviour that ``checkpoints/cpu_tiny.pth`` was trained and scored with;
+``configs/_base_/lags_model.yaml`` sets the LaGS values for the paper-scale configs.
 """
 from __future__ import annotations
 
@@ -30,12 +30,15 @@ DEFAULTS = {
         "eval_seed": 12345,   # evaluation draws: fixed
         "sampling_backend": "taichi",  # engine.state.sample_new backend: "taichi" | "torch"
         "coarse": {"num_queries": 512, "scale_range": [1.0, 3.0]},
-        "fine": {"num_queries": 8192, "scale_range": [0.1, 1.5]},
+        # source_level: the volume the fine queries are sampled from: null = the UNet's full-resolution
+        # output (the earlier behaviour), i = pyramid stage i's output (0 = L0, the finest; LaGS: 0)
+        "fine": {"num_queries": 8192, "scale_range": [0.1, 1.5], "source_level": None},
         # attention: "blocks" (consecutive windows of `window` serialised tokens) | "sliding"
-        # (each token sees |i - j| <= window / 2, LaGS)
+        # (each token sees |i - j| <= window / 2, LaGS); decode_layer: the layer whose output the
+        # Gaussian heads read (-1 = the last, the earlier behaviour; LaGS: -2; later layers are not run)
         "point_transformer": {"layers": 4, "dim": 256, "heads": 8, "window": 1024, "curve": "hilbert",
                               "curve_depth": 8, "deform_points": 8, "deform_radius_m": 2.0, "ffn_ratio": 4.0,
-                              "attention": "blocks"},
+                              "attention": "blocks", "decode_layer": -1},
         # SGE (type "streaming"): the fine stream persists in K = fine.num_queries slots
         "streaming": {
             "num_new": 2048,          # M: at least this many fresh queries per frame (<= K - M carried)

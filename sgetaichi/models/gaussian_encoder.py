@@ -98,12 +98,30 @@ class QueryStream(nn.Module):
         return self.mlp(torch.stack(feats)), torch.stack(coords)
 
 
+def fine_source_channels(encoder_cfg: dict, pyramid_cfg: dict) -> int:
+    """Channels of the volume the fine queries are sampled from (``model.encoder.fine.source_level``):
+    the UNet output's ``out_channels`` (null) or pyramid stage i's ``channels[i]``."""
+    level = encoder_cfg["fine"].get("source_level")
+    chans = list(pyramid_cfg["channels"])
+    if level is None:
+        return int(pyramid_cfg["out_channels"])
+    if isinstance(level, bool) or not isinstance(level, int) or not 0 <= level < len(chans):
+        raise ValueError(f"model.encoder.fine.source_level must be null (the UNet's full-resolution volume) or "
+                         f"a pyramid level 0..{len(chans) - 1} (0 = L0, the finest), got {level!r}")
+    return int(chans[level])
+
+
 class PerFrameGaussianEncoder(GaussianEncoder):
-    """LaGS-style encoder: fresh coarse and fine queries every frame, refined by the point transformer."""
+    """LaGS-style encoder: fresh coarse and fine queries every frame, refined by the point transformer.
+
+    The coarse queries come from the coarsest pyramid level; the fine ones from the volume
+    ``model.encoder.fine.source_level`` names (:meth:`fine_volume`).
+    """
 
     def __init__(self, cfg: dict, coarse_ch: int, fine_ch: int, num_classes: int, embed_dim: int, grid):
         super().__init__()
         d = cfg["dim"]
+        self.fine_level = cfg["fine"].get("source_level")
         self.seed, self.eval_seed = int(cfg["seed"]), int(cfg["eval_seed"])
         # saved with the model so that a resumed run continues the same sequence of draws
         self.register_buffer("calls", torch.zeros((), dtype=torch.long))
@@ -120,10 +138,20 @@ class PerFrameGaussianEncoder(GaussianEncoder):
             self.calls += 1
         return torch.Generator(device=device).manual_seed(seed)
 
+    def fine_volume(self, frame_inputs: FrameInputs) -> torch.Tensor:
+        """(B, C, X_l, Y_l, Z_l): the UNet volume (``source_level`` null) or pyramid level ``source_level``."""
+        if self.fine_level is None:
+            return frame_inputs.volume
+        levels = frame_inputs.levels
+        if not 0 <= self.fine_level < len(levels):
+            raise ValueError(f"model.encoder.fine.source_level = {self.fine_level}, but the pyramid has "
+                             f"{len(levels)} levels (0..{len(levels) - 1})")
+        return levels[self.fine_level]
+
     def forward(self, frame_inputs: FrameInputs, state=None) -> EncoderOutput:
         gen = self._generator(frame_inputs.volume.device)
         c_feat, c01 = self.coarse(frame_inputs.levels[-1], gen)
-        f_feat, f01 = self.fine(frame_inputs.volume, gen)
+        f_feat, f01 = self.fine(self.fine_volume(frame_inputs), gen)
         c_feat, f_feat = self.transformer(c_feat, f_feat, c01, f01, frame_inputs.image)
         gaussians = Gaussians.cat([self.coarse_head(c_feat, c01), self.fine_head(f_feat, f01)])
         return EncoderOutput(gaussians, torch.cat([c_feat, f_feat], dim=1), None, {})

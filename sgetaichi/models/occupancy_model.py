@@ -10,13 +10,15 @@ The Gaussian encoder is swappable (``gaussian_encoder.build_encoder``): ``per_fr
 """
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 
 import engine
 
 from .backbones import build_backbone
-from .gaussian_encoder import FrameInputs, build_encoder
+from .gaussian_encoder import FrameInputs, build_encoder, fine_source_channels
 from .labels import LabelSpace
 from .lifting import Lifting, depth_loss
 from .criterion import assigned_slots, decoder_losses
@@ -80,7 +82,14 @@ class OccupancyModel(nn.Module):
         ed = cfg["encoder"]["dim"]
         self.encoder_tokens = ImageTokens(nc, ed)
         dynamic = [int(self.labels.class_to_index[c]) for c in class_table.dynamic_classes]
-        self.encoder = build_encoder(cfg["encoder"], cfg["pyramid"]["channels"][-1], cfg["pyramid"]["out_channels"],
+        fine_ch = fine_source_channels(cfg["encoder"], cfg["pyramid"])
+        level = cfg["encoder"]["fine"]["source_level"]
+        if (cfg["encoder"]["type"] == "streaming" and level is not None
+                and math.prod(cfg["pyramid"]["strides"][:level + 1]) != 1):
+            raise ValueError(f"model.encoder.fine.source_level = {level} is a pyramid level at stride "
+                             f"{math.prod(cfg['pyramid']['strides'][:level + 1])}; the streaming encoder samples its "
+                             "slots on the grid's voxels and needs a stride-1 source (null, or a level at stride 1)")
+        self.encoder = build_encoder(cfg["encoder"], cfg["pyramid"]["channels"][-1], fine_ch,
                                      self.labels.num_nonfree, cfg["splat"]["embed_dim"], self.grid, dynamic)
         self.fusion = SplatFusion(cfg["pyramid"]["out_channels"], cfg["splat"]["embed_dim"], cfg["fusion"]["channels"],
                                   cfg["fusion"]["mid_channels"])

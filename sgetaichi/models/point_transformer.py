@@ -81,10 +81,24 @@ class PointTransformerLayer(nn.Module):
         return coarse, fine
 
 
+def decode_index(layers: int, decode_layer: int) -> int:
+    """The 0-based index of ``decode_layer`` (a Python index, -1 = the last) among ``layers`` layers."""
+    n, d = int(layers), decode_layer
+    if isinstance(d, bool) or not isinstance(d, int) or not -n <= d < n:
+        raise ValueError(f"model.encoder.point_transformer.decode_layer must index one of the {n} layers "
+                         f"(an integer in {-n}..{n - 1}; -1 = the last), got {d!r}")
+    return d % n
+
+
 class PointTransformer(nn.Module):
     """``forward(coarse (B, Kc, D), fine (B, Kf, D), c01 (B, Kc, 3), f01 (B, Kf, 3), img) -> (coarse, fine)``.
 
-    ``c01``/``f01`` are query coordinates normalised to [0, 1] over the grid.
+    ``c01``/``f01`` are query coordinates normalised to [0, 1] over the grid. The output is
+    that of layer ``decode_layer`` (default -1, the last; LaGS decodes -2, the second to
+    last). The layers after it are built, so that the parameters follow ``layers`` whatever
+    is decoded, but they are not run (their output would feed nothing) and are frozen
+    (``requires_grad`` False), so that the optimiser, DDP and the finite-gradient checks
+    skip them.
     """
 
     def __init__(self, cfg: dict, grid):
@@ -92,6 +106,9 @@ class PointTransformer(nn.Module):
         self.cfg, self.grid = cfg, grid
         self.pos = PositionEncoder3D(cfg["dim"])
         self.layers = nn.ModuleList([PointTransformerLayer(cfg, grid) for _ in range(cfg["layers"])])
+        self.decode_index = decode_index(cfg["layers"], cfg.get("decode_layer", -1))
+        for layer in self.layers[self.decode_index + 1:]:
+            layer.requires_grad_(False)
 
     def forward(self, coarse, fine, c01, f01, img: ImageContext):
         curve, depth = self.cfg["curve"], self.cfg["curve_depth"]
@@ -99,6 +116,6 @@ class PointTransformer(nn.Module):
         joint_order = serialize(torch.cat([c01, f01], dim=1), curve, depth)
         c_pos, f_pos = self.pos(c01), self.pos(f01)
         c_xyz, f_xyz = denormalise_points(c01, self.grid), denormalise_points(f01, self.grid)
-        for layer in self.layers:
+        for layer in self.layers[: self.decode_index + 1]:
             coarse, fine = layer(coarse, fine, c_pos, f_pos, c_xyz, f_xyz, f_order, joint_order, img)
         return coarse, fine

@@ -150,7 +150,11 @@ class StreamingGaussianEncoder(PerFrameGaussianEncoder):
         return st, info, carried, prev_dec
 
     def forward(self, frame: FrameInputs, state: StreamState | None = None) -> EncoderOutput:
-        vol = frame.volume
+        vol = self.fine_volume(frame)   # fresh queries' features and priority (the state's voxels: the grid's)
+        if tuple(vol.shape[-3:]) != tuple(self.grid.shape):
+            raise ValueError(f"model.encoder.fine.source_level = {self.fine_level} gives a {tuple(vol.shape[-3:])} "
+                             f"volume; SGE samples its slots on the grid's voxels {tuple(self.grid.shape)}, so its "
+                             "fine queries need a full-resolution source (null, or a level at stride 1)")
         b_n, dev = vol.shape[0], vol.device
         gen = self._generator(dev)
         c_feat, c01 = self.coarse(frame.levels[-1], gen)

@@ -154,6 +154,8 @@ class SceneAugment(Dataset):
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
+        if callable(getattr(self.dataset, "set_epoch", None)):   # e.g. the image rescale underneath
+            self.dataset.set_epoch(epoch)
 
     def __len__(self) -> int:
         return len(self.dataset)

@@ -13,7 +13,8 @@ of W + S consecutive frames (S = 1 supervised frame in stage single,
 warm-up frames only build the state, ``state = model.warmup(frame, state)``
 under ``torch.no_grad()`` (encoder only: no decoder, no loss, no gradient), then
 the S supervised frames run as above. A clip's augmentation is one draw for all
-its frames (``train.<stage>.augment``; off in stage multi by default).
+its frames (``train.<stage>.augment``; off in stage multi by default), and so is
+the train-time image rescale (``augment.image_rescale``, :mod:`.image_rescale`).
 
 Each stage has its own AdamW and one-cycle cosine schedule (warm-up then decay
 to ``min_lr_ratio``), like LaGS' separate pre-training and tracking runs. The
@@ -51,6 +52,7 @@ from .batch import batch_size, clip_length, frame_of, to_device
 from .components import Components, class_table_for
 from .ema import ModelEMA
 from .evaluate import evaluate_config
+from .image_rescale import ImageRescale
 from .launch import autocast_context, seed_everything, set_threads
 from .logging import TrainLogger
 from .sampler import ResumableSampler
@@ -165,8 +167,9 @@ class Trainer:
             if self.warmup_frames(stage) and not callable(getattr(self.model, "warmup", None)):
                 raise ValueError(f"train.{stage}.warmup_frames={self.warmup_frames(stage)} needs a model with a "
                                  f"warmup(frame, state) method; {type(self.model).__name__} has none")
-        self.ema = (ModelEMA(self.model, self.tcfg["ema"]["decay"], self.tcfg["ema"]["warmup"])
-                    if self.tcfg["ema"]["enabled"] else None)
+        ecfg = self.tcfg["ema"]
+        self.ema = (ModelEMA(self.model, ecfg["decay"], ecfg["warmup"], ecfg["start_iter"])
+                    if ecfg["enabled"] else None)
         self.ddp = dist_mod.wrap_ddp(self.model, self.ctx, self.tcfg["find_unused_parameters"])
 
         self.position = {"stage_index": 0, "iteration": 0, "global_step": 0, "done": False}
@@ -243,6 +246,8 @@ class Trainer:
         else:
             ds = self._build_dataset(stage)
         aug = self.tcfg[stage]["augment"]
+        if aug["image_rescale"] is not None:   # under the 3D augmentation: it reloads the images
+            ds = ImageRescale(ds, *aug["image_rescale"], seed=self.seed, key=f"train.{stage}.augment.image_rescale")
         if aug["flip_prob"] > 0 or aug["max_rotation_deg"] > 0:
             origin, vs = grid_geometry(ds)
             ds = SceneAugment(ds, aug["flip_prob"], aug["max_rotation_deg"], origin, vs,

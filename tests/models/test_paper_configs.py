@@ -43,6 +43,8 @@ def test_paper_configs_carry_the_lags_settings():
                                  "per_layer": True}
         pt = m["encoder"]["point_transformer"]
         assert (pt["attention"], pt["window"], pt["curve"]) == ("sliding", 1024, "hilbert")
+        # fine queries from pyramid level L0, Gaussians decoded from the second-to-last layer
+        assert (m["encoder"]["fine"]["source_level"], pt["decode_layer"], pt["layers"]) == (0, -2, 4)
 
 
 def _batch(shape, h, w, n):

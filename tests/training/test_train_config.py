@@ -50,7 +50,7 @@ def test_inheritance_merges_dicts_and_replaces_values(base_dir):
     assert cfg["train"]["optimizer"]["lr"] == 1e-3             # base value
     assert cfg["train"]["optimizer"]["backbone_lr"] == 2e-5    # default filled in
     assert cfg["train"]["single"]["epochs"] == 5               # child overrides base
-    assert cfg["train"]["single"]["augment"] == {"flip_prob": 0.0, "max_rotation_deg": 5.0}
+    assert cfg["train"]["single"]["augment"] == {"flip_prob": 0.0, "max_rotation_deg": 5.0, "image_rescale": None}
     assert cfg["train"]["multi"]["clip_len"] == 4 and cfg["train"]["multi"]["enabled"] is False
     assert cfg["model"] == {"hidden": 3, "dropout": 0.1, "memory": {"decay": 0.9}}
     assert cfg["eval"]["mask"] == "camera"
