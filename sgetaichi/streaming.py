@@ -36,6 +36,31 @@ def rss_mb() -> float:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+def release_free_memory() -> bool:
+    """Hand the C heap's free pages back to the OS (glibc ``malloc_trim``); False where unavailable.
+
+    Tensors of a frame are freed when the next frame starts, but glibc keeps freed heap pages,
+    and its adaptive mmap threshold moves large buffers from mmap (returned at free) onto the
+    heap after the first ones are freed; over thousands of frames the kept pages add up as a
+    slow climb of resident memory with no live object behind it. Trimming at each scene start
+    returns them.
+    """
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    if not name:
+        return False
+    try:
+        libc = ctypes.CDLL(name)
+        trim = libc.malloc_trim
+    except (OSError, AttributeError):
+        return False
+    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
+    trim(0)
+    return True
+
+
 def state_stats(state, num_slots: int) -> dict:
     """n_slots, n_kept, n_fresh, mean_confidence of sample 0 of a ModelState (per-frame: all fresh)."""
     enc = getattr(state, "encoder", None)
@@ -55,7 +80,7 @@ def _finite(outputs: dict, pred: dict) -> bool:
 
 
 def stream(model, dataset, collate, device, frames: int | None = None, loop: bool = False, start: int = 0,
-           amp=None, on_prediction=None):
+           amp=None, on_prediction=None, trim_memory: bool = True):
     """Yield one record (dict) per frame from frame ``start`` on; see the module docstring.
 
     Args:
@@ -65,6 +90,8 @@ def stream(model, dataset, collate, device, frames: int | None = None, loop: boo
             (with ``loop``, forever).
         start: the first frame to yield; frames of its scene before it are replayed unlogged.
         on_prediction: optional ``f(item, pred)`` per yielded frame (e.g. save the prediction).
+        trim_memory: return the C heap's free pages to the OS at each scene start
+            (:func:`release_free_memory`).
     """
     from contextlib import nullcontext
 
@@ -82,6 +109,8 @@ def stream(model, dataset, collate, device, frames: int | None = None, loop: boo
                 frame += len(indices)
                 continue
             state = None
+            if trim_memory:
+                release_free_memory()
             for k, i in enumerate(indices):
                 if frames is not None and frame >= frames:
                     return

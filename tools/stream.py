@@ -38,6 +38,8 @@ def parse_args(argv=None):
     p.add_argument("--resume", action="store_true", help="continue DIR/stream.jsonl from its last complete line")
     p.add_argument("--save-preds", action="store_true", help="write DIR/preds/<scene>/<token>.npz")
     p.add_argument("--seed", type=int, default=0, help="initialisation seed for CHECKPOINT none")
+    p.add_argument("--no-trim", action="store_true",
+                   help="do not return the C heap's free pages to the OS at scene starts (to measure what it saves)")
     p.add_argument("--ti-arch", choices=("cpu", "cuda", "auto"), default="auto", help="Taichi / torch device")
     cli.add_debug_flag(p)
     args = p.parse_intermixed_args(argv)
@@ -96,7 +98,7 @@ def main(argv=None) -> int:
     total = args.frames
     with log:
         for rec in streaming.stream(model, dataset, comp.collate, ctx.device, frames=total, loop=args.loop,
-                                    start=start, on_prediction=save):
+                                    start=start, on_prediction=save, trim_memory=not args.no_trim):
             log.write({**rec, "run": run})
             if rec["frame"] % 100 == 0 or (total is not None and rec["frame"] == total - 1):
                 print(f"frame {rec['frame']}{'/' + str(total) if total else ''}  {rec['scene']}  "

@@ -1,4 +1,5 @@
 """tools/stream.py: one JSON line per frame, flat slots, scene resets, and an exact resume after a kill."""
+import ctypes.util
 import json
 import os
 import signal
@@ -99,3 +100,24 @@ def test_killed_stream_resumes_from_its_last_line(setup):
     assert [r["run"] for r in summary["runs"]] == [0, 1] and summary["runs"][1]["frames"] == [done, 6]
     strip = lambda rs: [{k: v for k, v in x.items() if k not in VOLATILE} for x in rs]  # noqa: E731
     assert strip(recs) == strip(clean)
+
+
+def test_release_free_memory_returns_freed_heap_pages():
+    """malloc_trim is found and called (glibc); freed small-block heap pages go back to the OS."""
+    import ctypes
+
+    from sgetaichi.streaming import release_free_memory, rss_mb
+
+    if not ctypes.util.find_library("c"):
+        pytest.skip("no C library to trim (not glibc)")
+    # many small blocks on the heap (below the mmap threshold), the last one kept: the heap's
+    # top is in use, so free() alone cannot shrink it and the freed pages stay resident
+    blocks = [ctypes.create_string_buffer(4096) for _ in range(40000)]   # ~160 MiB
+    for b in blocks:
+        ctypes.memset(b, 1, 4096)
+    keep = blocks[-1]
+    del blocks, b
+    held = rss_mb()
+    assert release_free_memory() is True
+    assert rss_mb() < held - 100
+    del keep
