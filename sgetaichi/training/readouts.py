@@ -1,0 +1,93 @@
+"""Which part of the model sees what: per-class IoU of each read-out of one forward.
+
+The panoptic output is what the metrics score; when a class scores zero there, the dense
+read-outs say where it was lost: the fused volume's voxel head (``voxel_sem_logits``), the
+splatted Gaussians' argmax ([alpha * p(c), 1 - alpha]), and the 2D head on the image features
+(against LiDAR-projected voxel labels). A class that the 2D head finds and every 3D read-out
+calls free is a localisation failure (lifting / occupancy), not a recognition failure.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from sgetaichi.models.image_semantics import pixel_class_targets
+
+from .batch import to_device
+from .evaluate import scene_sequences
+
+
+def _confusion(gt: torch.Tensor, pred: torch.Tensor, n: int) -> np.ndarray:
+    """(n, n) counts, rows = ground truth, columns = prediction, of two equal-shape index tensors."""
+    flat = (gt.reshape(-1).long() * n + pred.reshape(-1).long()).cpu().numpy()
+    return np.bincount(flat, minlength=n * n).reshape(n, n)
+
+
+@torch.no_grad()
+def readout_confusions(model, dataset, collate, device, every: int = 1, mask_key: str | None = "mask_camera") -> dict:
+    """Confusion matrices (model class indices, free last) of every read-out over the dataset.
+
+    Streams each scene in order (state carried, as evaluation does), scoring every
+    ``every``-th frame. Returns ``{readout: (C, C) int64}`` with C = model classes + free
+    ("image" is (C-1, C-1): the 2D head has no free class).
+    """
+    labels = model.labels
+    c = labels.num_nonfree + 1
+    out = {}
+    was_training = model.training
+    model.eval()
+    try:
+        for _, indices in scene_sequences(dataset):
+            state = None
+            for k, i in enumerate(indices):
+                item = dataset[i]
+                batch = to_device(collate([item]), device)
+                outputs, state = model(batch, state)
+                pred, state = model.predict(outputs, state)
+                if k % every:
+                    continue
+                gt = labels.to_index(batch["semantics"][0])
+                keep = batch[mask_key][0].bool() if mask_key and mask_key in batch else torch.ones_like(gt, dtype=torch.bool)
+                reads = {"panoptic": labels.to_index(pred["semantics"][0])}
+                if "voxel_sem_logits" in outputs:
+                    reads["voxel_head"] = outputs["voxel_sem_logits"][0].argmax(0)
+                probs, occ = outputs["gauss_class_probs"][0], outputs["gauss_occupancy"][0]
+                reads["gaussians"] = torch.cat([probs, (1 - occ)[None]], 0).argmax(0)
+                for name, r in reads.items():
+                    out[name] = out.get(name, 0) + _confusion(gt[keep], r[keep], c)
+                if model.image_sem_head is not None and "lidar_depth" in batch:
+                    feats = model.image_features(batch["images"])
+                    lg = model.image_sem_head(feats.flatten(0, 1))
+                    t = pixel_class_targets(batch["lidar_depth"], gt[None], batch["intrinsics"], batch["cam_to_ego"],
+                                            model.grid, labels.num_nonfree, model.stride)[0]
+                    p = lg.argmax(1)
+                    ok = t >= 0
+                    out["image"] = out.get("image", 0) + _confusion(t[ok], p[ok], c - 1)
+    finally:
+        model.train(was_training)
+    return out
+
+
+def summarise(confusions: dict, labels, class_names) -> dict:
+    """Per read-out: per-class IoU (None where the class is absent from the ground truth), the
+    things / stuff means, and, per thing class, the share of its voxels each read-out calls free."""
+    index_names = [class_names[int(k)] for k in labels.index_to_class]
+    is_thing = labels.index_is_thing.numpy()
+    res = {}
+    for name, cm in confusions.items():
+        n = cm.shape[0]
+        tp = np.diag(cm).astype(np.float64)
+        denom = cm.sum(0) + cm.sum(1) - tp
+        present = cm.sum(1) > 0
+        iou = np.where(present, tp / np.maximum(denom, 1), np.nan)
+        classes = range(n if n < len(index_names) else n - 1)   # free is not a class of the mean
+        things = [iou[i] for i in classes if present[i] and is_thing[i]]
+        stuff = [iou[i] for i in classes if present[i] and not is_thing[i]]
+        entry = {"per_class_IoU": {index_names[i]: float(iou[i]) for i in classes if present[i]},
+                 "things_mIoU": float(np.mean(things)) if things else None,
+                 "stuff_mIoU": float(np.mean(stuff)) if stuff else None}
+        if n == len(index_names):
+            entry["thing_voxels_called_free"] = {index_names[i]: float(cm[i, n - 1] / cm[i].sum())
+                                                 for i in classes if present[i] and is_thing[i]}
+        res[name] = entry
+    return res
