@@ -68,9 +68,10 @@ def test_vovnet_load_strips_detectron2_prefix(tmp_path):
 def test_tiny_resnet_shapes_and_gradients():
     net = resnet_tiny((8, 8, 16, 16))
     x = torch.rand(2, 3, 64, 96, requires_grad=True)
-    c4, c5 = net(x)
-    assert c4.shape == (2, 16, 4, 6) and c5.shape == (2, 16, 2, 3)
-    (c4.sum() + c5.sum()).backward()
+    c3, c4, c5 = net(x)
+    assert c3.shape == (2, 8, 8, 12) and c4.shape == (2, 16, 4, 6) and c5.shape == (2, 16, 2, 3)
+    assert net.out_channels == [8, 16, 16] and net.strides == [8, 16, 32]
+    (c3.sum() + c4.sum() + c5.sum()).backward()
     assert x.grad is not None and bool(torch.isfinite(x.grad).all()) and float(x.grad.abs().sum()) > 0
 
 
