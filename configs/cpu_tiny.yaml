@@ -12,7 +12,8 @@ data:
 model:
   grid: {pc_range: [-40.0, -40.0, -1.0, 40.0, 40.0, 5.4], voxel_size: 0.8}
   backbone: {type: resnet_tiny, widths: [16, 32, 64, 128]}
-  neck: {channels: 64}
+  # stride 8 (C3 + C4 + C5): a 32x14 map per camera instead of 16x7 (val mIoU 11.4 -> 19.0 at 400 iterations)
+  neck: {channels: 64, stride: 8}
   lifting: {depth_bins: 32, depth_min: 1.0, depth_max: 45.0, context_channels: 32, mid_channels: 64}
   pyramid: {blocks: [1, 1, 1], channels: [16, 32, 48], strides: [1, 2, 2], out_channels: 48}
   encoder:
@@ -24,7 +25,10 @@ model:
   fusion: {channels: 64, mid_channels: 16}
   decoder: {layers: 2, dim: 64, heads: 4, instance_queries: 48, semantic_queries: 16, deform_points: 4,
             ffn_ratio: 2.0}
-  loss: {num_points: 4096, voxel_semantic_weight: 5.0}   # dense CE on the fused volume: mIoU 17.9 -> 20.1 (one run each)
+  # voxel_semantic_weight: dense CE on the fused volume (mIoU 17.9 -> 20.1, one run each);
+  # thing_weight: thing voxels x5 in the dense losses (mIoU 11.4 -> 15.8 at 400 iterations);
+  # image_semantic_weight: a 2D class loss on LiDAR-projected voxel labels (11.4 -> 14.3 at 400)
+  loss: {num_points: 4096, voxel_semantic_weight: 5.0, thing_weight: 5.0, image_semantic_weight: 1.0}
 train:
   batch_size: 1
   num_workers: 0              # loading a frame costs ~0.03 s CPU: no worker process

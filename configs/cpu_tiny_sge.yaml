@@ -7,6 +7,9 @@ model:
   encoder:
     type: streaming
     streaming: {num_new: 256}
+  # depth splatting at 0.2 (paper scale: 1): at weight 1 it slowed the Gaussians' semantic loss at
+  # this budget (mean over iterations 200-540: 9.95 against 7.50 per-frame, 7.43 with DS off)
+  loss: {depth_splat_weight: 0.2}
 train:
   # the clip stage builds the state on 2 warm-up frames (encoder only, no gradient) before
   # its 2 supervised frames; the single-frame stage is cpu_tiny's (a fresh state per frame)
