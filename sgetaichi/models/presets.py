@@ -1,6 +1,6 @@
 """Overrides of ``DEFAULTS`` for named scales (copy into configs/*.yaml as the model section).
 
-CPU_TINY trains on 2 CPU cores: images ~256x112, a 100x100x8 grid at 0.8 m,
+CPU_TINY trains on 2 CPU cores: images ~256x112 (features at stride 8), a 100x100x8 grid at 0.8 m,
 64-channel features, 128 coarse + 1024 fine Gaussians, 2 point-transformer
 layers, 2 decoder layers with 48 instance queries.
 """
@@ -9,7 +9,7 @@ from __future__ import annotations
 CPU_TINY = {
     "grid": {"pc_range": [-40.0, -40.0, -1.0, 40.0, 40.0, 5.4], "voxel_size": 0.8},
     "backbone": {"type": "resnet_tiny", "widths": [16, 32, 64, 128]},
-    "neck": {"channels": 64},
+    "neck": {"channels": 64, "stride": 8},
     "lifting": {"depth_bins": 32, "depth_min": 1.0, "depth_max": 45.0, "context_channels": 32, "mid_channels": 64},
     "pyramid": {"blocks": [1, 1, 1], "channels": [16, 32, 48], "strides": [1, 2, 2], "out_channels": 48},
     "encoder": {
@@ -22,7 +22,7 @@ CPU_TINY = {
     "fusion": {"channels": 64, "mid_channels": 16},
     "decoder": {"layers": 2, "dim": 64, "heads": 4, "instance_queries": 48, "semantic_queries": 16,
                 "deform_points": 4, "ffn_ratio": 2.0},
-    "loss": {"num_points": 4096, "voxel_semantic_weight": 5.0},
+    "loss": {"num_points": 4096, "voxel_semantic_weight": 5.0, "thing_weight": 5.0, "image_semantic_weight": 1.0},
 }
 
 PRESETS = {"cpu_tiny": CPU_TINY}

@@ -2,8 +2,7 @@
 
 A small slice of the tiny world (one val scene of 3 frames, generated from its seed)
 is scored with ``checkpoints/cpu_tiny.pth`` and ``checkpoints/cpu_tiny_sge.pth``. The
-per-frame figures were measured with the code that trained it (commit 0cd80e4), the
-SGE ones when it was shipped; they must not move: a change that breaks inference, a
+figures were measured when they were shipped; they must not move: a change that breaks inference, a
 checkpoint's layout, the per-frame encoder's behaviour or SGE's streaming state step
 (the slice streams 3 frames with the state carried) fails here.
 """
@@ -14,12 +13,12 @@ import torch
 
 REPO = Path(__file__).resolve().parents[2]
 
-# measured at commit 0cd80e4: tools/test.py configs/cpu_tiny.yaml checkpoints/cpu_tiny.pth data.root=SLICE
-PINNED = {"cpu_tiny": {"mIoU": 0.219343977854986, "IoU": 0.7958568738229755, "STQ": 0.018687702054566005,
-                       "AQ": 0.0015921577218368662, "mIoU_things": 0.005664488017429194},
-          # measured when shipped: tools/test.py configs/cpu_tiny_sge.yaml checkpoints/cpu_tiny_sge.pth data.root=SLICE
-          "cpu_tiny_sge": {"mIoU": 0.15662512646272228, "IoU": 0.8826555313483418, "STQ": 0.02522715739025548,
-                           "AQ": 0.004063265482145938, "mIoU_things": 0.0}}
+# measured when shipped (the stride-8 recipe, seed 0 of each):
+#   tools/test.py configs/<name>.yaml checkpoints/<name>.pth data.root=SLICE
+PINNED = {"cpu_tiny": {"mIoU": 0.21670385853028232, "IoU": 0.7122666284677458, "STQ": 0.03979252606979904,
+                       "AQ": 0.007306954023591438, "mIoU_things": 0.020448983619498717},
+          "cpu_tiny_sge": {"mIoU": 0.30075684272528186, "IoU": 0.8389091931402868, "STQ": 0.0441304983116397,
+                           "AQ": 0.006475333573748565, "mIoU_things": 0.04895947168337446}}
 
 
 @pytest.fixture(scope="module")
