@@ -80,9 +80,9 @@ import warnings  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 SHIPPED = Path(__file__).resolve().parents[2] / "checkpoints" / "cpu_tiny.pth"
-# content_hash(model state dict) of the hash-less checkpoints/cpu_tiny.pth as shipped before
-# hashes existed (commit 0cd80e4): the re-saved file must hold exactly those weights.
-SHIPPED_MODEL_SHA256 = "422851968b62a02e45dbf87a130b87edb0233625ed4876c2a44130b014d0a31b"
+# content_hash(model state dict) of checkpoints/cpu_tiny.pth as shipped (the stride-8 recipe,
+# seed 0): the file must hold exactly those weights.
+SHIPPED_MODEL_SHA256 = "c8243a8820bdadc06eb5e659b23800a58b4a08faabc2bebbc8f7a5fecfc82c12"
 
 
 def flip_tensor_byte(path, tensor: torch.Tensor, at: int) -> None:
@@ -142,7 +142,7 @@ def test_hashless_file_loads_with_a_warning(tmp_path):
         assert torch.equal(ck.load_checkpoint(path)["model"]["w"], torch.ones(2))
 
 
-def test_shipped_checkpoint_is_hashed_and_holds_the_old_weights():
+def test_shipped_checkpoint_is_hashed_and_holds_the_shipped_weights():
     with warnings.catch_warnings():
         warnings.simplefilter("error", ck.CheckpointWarning)   # verified, not loaded blind
         ckpt = ck.load_checkpoint(SHIPPED)
