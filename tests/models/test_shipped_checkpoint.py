@@ -13,10 +13,10 @@ import torch
 
 REPO = Path(__file__).resolve().parents[2]
 
-# measured when shipped (the stride-8 recipe, seed 0 of each):
+# measured when shipped (the stride-8 recipe; per-frame seed 2, SGE seed 0):
 #   tools/test.py configs/<name>.yaml checkpoints/<name>.pth data.root=SLICE
-PINNED = {"cpu_tiny": {"mIoU": 0.21670385853028232, "IoU": 0.7122666284677458, "STQ": 0.03979252606979904,
-                       "AQ": 0.007306954023591438, "mIoU_things": 0.020448983619498717},
+PINNED = {"cpu_tiny": {"mIoU": 0.16474307001489902, "IoU": 0.7452663337494798, "STQ": 0.027267375632456212,
+                       "AQ": 0.00451314749575946, "mIoU_things": 0.02079002079002079},
           "cpu_tiny_sge": {"mIoU": 0.30075684272528186, "IoU": 0.8389091931402868, "STQ": 0.0441304983116397,
                            "AQ": 0.006475333573748565, "mIoU_things": 0.04895947168337446}}
 

@@ -81,8 +81,8 @@ from pathlib import Path  # noqa: E402
 
 SHIPPED = Path(__file__).resolve().parents[2] / "checkpoints" / "cpu_tiny.pth"
 # content_hash(model state dict) of checkpoints/cpu_tiny.pth as shipped (the stride-8 recipe,
-# seed 0): the file must hold exactly those weights.
-SHIPPED_MODEL_SHA256 = "c8243a8820bdadc06eb5e659b23800a58b4a08faabc2bebbc8f7a5fecfc82c12"
+# seed 2): the file must hold exactly those weights.
+SHIPPED_MODEL_SHA256 = "fdc1bafffca6c43952093c5841f30f546d73f755cb511e8facd0c2758d40c3b7"
 
 
 def flip_tensor_byte(path, tensor: torch.Tensor, at: int) -> None:
