@@ -202,7 +202,7 @@ class OccupancyModel(nn.Module):
         outputs = dict(dec)
         outputs.update({"depth_logits": depth_logits, "gaussians": gaussians, "query_feats": enc.query_feats,
                         "gauss_class_probs": class_probs, "gauss_occupancy": occupancy,
-                        "encoder_aux": enc.aux})
+                        "encoder_aux": enc.aux, "image_feats": feats})
         if self.voxel_sem_head is not None:
             outputs["voxel_sem_logits"] = self.voxel_sem_head(vox)
         if self.image_sem_head is not None and self.training:

@@ -56,8 +56,7 @@ def readout_confusions(model, dataset, collate, device, every: int = 1, mask_key
                 for name, r in reads.items():
                     out[name] = out.get(name, 0) + _confusion(gt[keep], r[keep], c)
                 if model.image_sem_head is not None and "lidar_depth" in batch:
-                    feats = model.image_features(batch["images"])
-                    lg = model.image_sem_head(feats.flatten(0, 1))
+                    lg = model.image_sem_head(outputs["image_feats"].flatten(0, 1))  # the frame's own features
                     t = pixel_class_targets(batch["lidar_depth"], gt[None], batch["intrinsics"], batch["cam_to_ego"],
                                             model.grid, labels.num_nonfree, model.stride)[0]
                     p = lg.argmax(1)

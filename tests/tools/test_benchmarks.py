@@ -16,7 +16,7 @@ CASES = {
     "bench_state": ["--slots", "512", "--new", "128", "--repeat", "2", "--out"],
     "bench_metrics": ["--frames", "2", "--repeats", "1", "--out"],
     "bench_model": ["--skip-paper", "--repeats", "1", "--threads", "1", "--sge-frames", "2", "--cpu-cams", "2",
-                    "--json"],
+                    "--clip-len", "1", "--clip-warmup", "1", "--json"],
     "bench_synthetic": ["--presets", "test", "--full-frames", "0", "--json"],
 }
 
