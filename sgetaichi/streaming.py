@@ -188,25 +188,39 @@ def read_log(path) -> list[dict]:
         return [json.loads(line) for line in f if line.strip()]
 
 
-def memory_summary(records: list[dict], early: int = 100) -> dict:
+def memory_summary(records: list[dict], early: int = 100, window: int = 100) -> dict:
     """RSS ``early`` frames into each process's run against its last frame, slot counts, finiteness.
 
     A resumed log holds several processes' runs (the ``run`` field, 0 for logs without
     one); resident memory is only comparable within one process, so growth is per run.
+    ``rss_growth_pct`` compares two single frames, as the soak criterion is written; a
+    frame's RSS swings by a few percent with the allocator's timing, so each run also
+    gives ``rss_growth_pct_median``: the median of the ``window`` frames from ``early`` on
+    against the median of the last ``window`` frames.
     """
     if not records:
         raise ValueError("memory_summary: no records")
     runs: dict = {}
     for r in records:
         runs.setdefault(int(r.get("run", 0)), []).append(r)
+
+    def median(rs):
+        v = sorted(r["rss_mb"] for r in rs)
+        return v[len(v) // 2]
+
     per_run = []
     for k, rs in sorted(runs.items()):
-        first, last = rs[min(early, len(rs) - 1)], rs[-1]
+        i = min(early, len(rs) - 1)
+        first, last = rs[i], rs[-1]
+        m0, m1 = median(rs[i:i + window]), median(rs[-window:])
         per_run.append({"run": k, "frames": [rs[0]["frame"], last["frame"]],
                         "rss_mb_at": {str(first["frame"]): first["rss_mb"], str(last["frame"]): last["rss_mb"]},
-                        "rss_growth_pct": 100.0 * (last["rss_mb"] - first["rss_mb"]) / first["rss_mb"]})
+                        "rss_growth_pct": 100.0 * (last["rss_mb"] - first["rss_mb"]) / first["rss_mb"],
+                        "rss_mb_median": {"early": m0, "late": m1},
+                        "rss_growth_pct_median": 100.0 * (m1 - m0) / m0})
     return {"frames": len(records), "runs": per_run,
             "rss_growth_pct": max(r["rss_growth_pct"] for r in per_run),
+            "rss_growth_pct_median": max(r["rss_growth_pct_median"] for r in per_run),
             "slots_constant": len({r["n_slots"] for r in records}) == 1,
             "all_finite": all(r["finite"] for r in records),
             "median_ms": sorted(r["ms"] for r in records)[len(records) // 2]}

@@ -121,3 +121,25 @@ def test_release_free_memory_returns_freed_heap_pages():
     assert release_free_memory() is True
     assert rss_mb() < held - 100
     del keep
+
+
+def test_memory_summary_compares_single_frames_and_window_medians_per_run():
+    from sgetaichi.streaming import memory_summary
+
+    # run 0: 300 frames whose RSS alternates 100/110 and climbs 10% over the run; run 1 (a resume) is flat
+    recs = [{"frame": i, "run": 0, "rss_mb": (100.0 if i % 2 else 110.0) * (1 + 0.1 * i / 299), "n_slots": 8,
+             "finite": True, "ms": 1.0} for i in range(300)]
+    recs += [{"frame": 300 + i, "run": 1, "rss_mb": 50.0, "n_slots": 8, "finite": True, "ms": 2.0}
+             for i in range(150)]
+    s = memory_summary(recs, early=100, window=100)
+    r0, r1 = s["runs"]
+    assert r0["frames"] == [0, 299] and r1["frames"] == [300, 449]
+    # frame 100 is a high one (110), frame 299 a low one (100): the single-frame figure is noise-driven
+    assert r0["rss_growth_pct"] == pytest.approx(100 * (100 * 1.1 - 110 * (1 + 10 / 299)) / (110 * (1 + 10 / 299)))
+    assert r0["rss_growth_pct"] < 0
+    # the window medians see the climb: frames 100-199 against 200-299, 100 frames apart at 10% per 299
+    assert r0["rss_growth_pct_median"] == pytest.approx(100 * 0.1 * 100 / 299, abs=0.3)
+    assert r1["rss_growth_pct"] == r1["rss_growth_pct_median"] == 0.0
+    assert s["rss_growth_pct_median"] == r0["rss_growth_pct_median"] and s["median_ms"] == 1.0
+    with pytest.raises(ValueError, match="no records"):
+        memory_summary([])
