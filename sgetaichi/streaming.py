@@ -204,15 +204,16 @@ def memory_summary(records: list[dict], early: int = 100, window: int = 100) -> 
     for r in records:
         runs.setdefault(int(r.get("run", 0)), []).append(r)
 
-    def median(rs):
-        v = sorted(r["rss_mb"] for r in rs)
+    def median(values):
+        v = sorted(values)
         return v[len(v) // 2]
 
     per_run = []
     for k, rs in sorted(runs.items()):
         i = min(early, len(rs) - 1)
         first, last = rs[i], rs[-1]
-        m0, m1 = median(rs[i:i + window]), median(rs[-window:])
+        m0 = median(r["rss_mb"] for r in rs[i:i + window])
+        m1 = median(r["rss_mb"] for r in rs[-window:])
         per_run.append({"run": k, "frames": [rs[0]["frame"], last["frame"]],
                         "rss_mb_at": {str(first["frame"]): first["rss_mb"], str(last["frame"]): last["rss_mb"]},
                         "rss_growth_pct": 100.0 * (last["rss_mb"] - first["rss_mb"]) / first["rss_mb"],
@@ -223,4 +224,4 @@ def memory_summary(records: list[dict], early: int = 100, window: int = 100) -> 
             "rss_growth_pct_median": max(r["rss_growth_pct_median"] for r in per_run),
             "slots_constant": len({r["n_slots"] for r in records}) == 1,
             "all_finite": all(r["finite"] for r in records),
-            "median_ms": sorted(r["ms"] for r in records)[len(records) // 2]}
+            "median_ms": median(r["ms"] for r in records)}

@@ -149,11 +149,12 @@ def main(argv=None) -> int:
     pictures = out / "pictures"
     # with --eval-scenes only the first scenes have predictions, and the pictures walk the
     # scenes in the same order: one every 10 frames of what was predicted, at most 6
-    n_pictures = min(6, max(1, math.ceil(len(list(preds.glob("*/*.npz"))) / 10)))
+    pred_files = sorted(preds.glob("*/*.npz"))
+    n_pictures = min(6, max(1, math.ceil(len(pred_files) / 10)))
     run("pictures: predicted against GT bird's-eye views", [
         "tools/show_predictions.py", "--format", "nuscenes", "--root", str(data), "--split", "val",
         "--pred-dir", str(preds), "--out", str(pictures), "--every", "10", "--max-pictures", str(n_pictures)])
-    first = sorted(preds.glob("*/*.npz"))[0]
+    first = pred_files[0]
     try:
         ply = export_occupancy(first, data, out / "occupancy.ply")
         if ply:
