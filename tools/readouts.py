@@ -57,6 +57,11 @@ def main(argv=None) -> int:
     conf = readout_confusions(model, dataset, comp.collate, ctx.device, args.every)
     summary = summarise(conf, model.labels, table.names)
     for name, s in summary.items():
+        if name == "depth":
+            per = "  ".join(f"{k}={100 * v['within_one_bin']:.0f}%/{v['mean_abs_error_m']:.1f}m"
+                            for k, v in s.items())
+            print(f"{'depth':11s} argmax bin within one bin / mean |error|, by LiDAR class: {per}")
+            continue
         things = "-" if s["things_mIoU"] is None else f"{100 * s['things_mIoU']:.1f}"
         stuff = "-" if s["stuff_mIoU"] is None else f"{100 * s['stuff_mIoU']:.1f}"
         per = "  ".join(f"{k}={100 * v:.1f}" for k, v in s["per_class_IoU"].items())

@@ -21,7 +21,9 @@ DEFAULTS = {
     # widths: stage widths of resnet_tiny only
     "backbone": {"type": "vovnet99", "pretrained": None, "widths": [16, 32, 64, 128], "frozen_bn": False},
     "neck": {"channels": 256, "stride": 16},
-    "lifting": {"depth_bins": 92, "depth_min": 1.0, "depth_max": 45.0, "context_channels": 256, "mid_channels": 256},
+    # depth_layers: residual blocks in the depth branch (1 = one 3x3 layer shared with the context)
+    "lifting": {"depth_bins": 92, "depth_min": 1.0, "depth_max": 45.0, "context_channels": 256, "mid_channels": 256,
+                "depth_layers": 1},
     "pyramid": {"blocks": [1, 2, 4], "channels": [32, 64, 96], "strides": [1, 2, 2], "out_channels": 256},
     "encoder": {
         "type": "per_frame",
@@ -96,6 +98,8 @@ DEFAULTS = {
         # voxel labels (image_semantics.py); 0 = off, as LaGS
         "image_semantic_weight": 0.0,
         "depth_weight": 1.0,
+        # weight, in the depth loss, of the cells whose LiDAR return lies in a thing voxel (1 = unweighted)
+        "depth_thing_weight": 1.0,
         # an auxiliary per-voxel cross-entropy on the fused volume (a 1x1x1 head; free
         # weighted by free_weight): 0 = off, as LaGS
         "voxel_semantic_weight": 0.0,

@@ -15,19 +15,40 @@ def depth_bin_centres(cfg: dict, dtype=torch.float32, device=None) -> torch.Tens
     return d0 + (torch.arange(n, dtype=dtype, device=device) + 0.5) * step
 
 
-class DepthContextHead(nn.Module):
-    """Per-pixel depth logits (D bins) and context features from the neck map."""
+class _ResidualBlock(nn.Module):
+    """Two 3x3 convolutions with a skip; ``dilation`` widens what a cell sees (an object's bottom edge)."""
 
-    def __init__(self, in_ch: int, mid_ch: int, depth_bins: int, context_ch: int):
+    def __init__(self, ch: int, dilation: int):
         super().__init__()
+        self.body = nn.Sequential(
+            nn.Conv2d(ch, ch, 3, padding=dilation, dilation=dilation, bias=False), nn.BatchNorm2d(ch),
+            nn.ReLU(inplace=True), nn.Conv2d(ch, ch, 3, padding=1, bias=False), nn.BatchNorm2d(ch))
+
+    def forward(self, x):
+        return F.relu(x + self.body(x))
+
+
+class DepthContextHead(nn.Module):
+    """Per-pixel depth logits (D bins) and context features from the neck map.
+
+    ``depth_layers`` > 1 adds residual blocks (dilations 1, 2, 4, ...) to the depth branch only,
+    BEVDepth-style: the depth of an upright surface is read from its context (where it meets the
+    ground), which one 3x3 layer on a stride-8 map does not see.
+    """
+
+    def __init__(self, in_ch: int, mid_ch: int, depth_bins: int, context_ch: int, depth_layers: int = 1):
+        super().__init__()
+        if depth_layers < 1:
+            raise ValueError(f"model.lifting.depth_layers must be >= 1, got {depth_layers}")
         self.trunk = nn.Sequential(nn.Conv2d(in_ch, mid_ch, 3, padding=1, bias=False), nn.BatchNorm2d(mid_ch),
                                    nn.ReLU(inplace=True))
+        self.depth_blocks = nn.Sequential(*[_ResidualBlock(mid_ch, 2 ** i) for i in range(depth_layers - 1)])
         self.depth = nn.Conv2d(mid_ch, depth_bins, 1)
         self.context = nn.Conv2d(mid_ch, context_ch, 1)
 
     def forward(self, x):
         y = self.trunk(x)
-        return self.depth(y), self.context(y)
+        return self.depth(self.depth_blocks(y)), self.context(y)
 
 
 def pool_frustum(values: torch.Tensor, points: torch.Tensor, grid) -> torch.Tensor:
@@ -59,7 +80,8 @@ class Lifting(nn.Module):
     def __init__(self, cfg: dict, in_ch: int, grid, stride: int):
         super().__init__()
         self.cfg, self.grid, self.stride = cfg, grid, stride
-        self.head = DepthContextHead(in_ch, cfg["mid_channels"], cfg["depth_bins"], cfg["context_channels"])
+        self.head = DepthContextHead(in_ch, cfg["mid_channels"], cfg["depth_bins"], cfg["context_channels"],
+                                     cfg.get("depth_layers", 1))
         self.register_buffer("depths", depth_bin_centres(cfg), persistent=False)
 
     def forward(self, feats, intrinsics, cam_to_ego, image_hw):
@@ -86,11 +108,13 @@ def downsample_lidar_depth(depth: torch.Tensor, stride: int) -> torch.Tensor:
     return torch.where(torch.isfinite(d), d, torch.zeros_like(d))
 
 
-def depth_loss(logits: torch.Tensor, lidar_depth: torch.Tensor, cfg: dict, stride: int) -> torch.Tensor:
+def depth_loss(logits: torch.Tensor, lidar_depth: torch.Tensor, cfg: dict, stride: int,
+               cell_weight: torch.Tensor | None = None) -> torch.Tensor:
     """Cross-entropy of the depth bins against LiDAR depth, over cells with a return in range.
 
     Args:
         logits: (B, N, D, h, w); lidar_depth: (B, N, H, W) metres, 0 = none.
+        cell_weight: optional (B, N, h, w) weight per cell (a weighted mean over the valid cells).
     """
     target = downsample_lidar_depth(lidar_depth, stride)[..., :logits.shape[-2], :logits.shape[-1]]
     d0, d1, nb = cfg["depth_min"], cfg["depth_max"], cfg["depth_bins"]
@@ -100,4 +124,7 @@ def depth_loss(logits: torch.Tensor, lidar_depth: torch.Tensor, cfg: dict, strid
     bins = ((target - d0) / ((d1 - d0) / nb)).long().clamp(0, nb - 1)
     logp = F.log_softmax(logits.float(), dim=2)
     picked = logp.gather(2, bins[:, :, None]).squeeze(2)
-    return -(picked[valid]).mean()
+    if cell_weight is None:
+        return -(picked[valid]).mean()
+    w = cell_weight[..., :logits.shape[-2], :logits.shape[-1]].to(picked.dtype)[valid]
+    return -(picked[valid] * w).sum() / w.sum()

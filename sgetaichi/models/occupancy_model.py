@@ -250,17 +250,23 @@ class OccupancyModel(nn.Module):
         if "voxel_sem_logits" in outputs:
             out["loss_voxel_sem"] = lc["voxel_semantic_weight"] * voxel_semantic_loss(
                 outputs["voxel_sem_logits"], sem_index, valid, lc["free_weight"], cw)
-        if "image_sem_logits" in outputs:
+        targets = None
+        if "image_sem_logits" in outputs or lc["depth_thing_weight"] != 1.0:
             if "lidar_depth" not in batch:
-                raise KeyError("model.loss.image_semantic_weight > 0 needs batch['lidar_depth'] (the 2D targets "
-                               "are LiDAR returns looked up in the voxel labels)")
+                raise KeyError("model.loss.image_semantic_weight > 0 and depth_thing_weight != 1 need "
+                               "batch['lidar_depth'] (LiDAR returns looked up in the voxel labels)")
             targets = pixel_class_targets(batch["lidar_depth"], sem_index, batch["intrinsics"], batch["cam_to_ego"],
                                           self.grid, self.labels.num_nonfree, self.stride)
+        if "image_sem_logits" in outputs:
             out["loss_image_sem"] = lc["image_semantic_weight"] * image_semantic_loss(
                 outputs["image_sem_logits"], targets, cw)
         if "lidar_depth" in batch and lc["depth_weight"] > 0:
+            cell_w = None
+            if lc["depth_thing_weight"] != 1.0:  # cells whose return lies on an object weighted up
+                is_thing = self.labels.index_is_thing.to(targets.device)[targets.clamp_min(0)] & (targets >= 0)
+                cell_w = torch.where(is_thing, float(lc["depth_thing_weight"]), 1.0)
             out["loss_depth"] = lc["depth_weight"] * depth_loss(outputs["depth_logits"], batch["lidar_depth"],
-                                                                self.cfg["lifting"], self.stride)
+                                                                self.cfg["lifting"], self.stride, cell_w)
         out.update(self._encoder_losses(outputs, batch, sem_index, valid))
         out["loss"] = sum(out.values())
         # training carries the queries matched to objects (inference: those holding a track)

@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from sgetaichi.models.image_semantics import pixel_class_targets
+from sgetaichi.models.lifting import depth_bin_centres, downsample_lidar_depth
 
 from .batch import to_device
 from .evaluate import scene_sequences
@@ -29,7 +30,10 @@ def readout_confusions(model, dataset, collate, device, every: int = 1, mask_key
 
     Streams each scene in order (state carried, as evaluation does), scoring every
     ``every``-th frame. Returns ``{readout: (C, C) int64}`` with C = model classes + free
-    ("image" is (C-1, C-1): the 2D head has no free class).
+    ("image" is (C-1, C-1): the 2D head has no free class). With LiDAR in the batch, "depth" is a
+    (C-1, 3) float64 array per class of the feature cells' LiDAR-projected label: cells scored,
+    cells whose argmax depth bin is within one bin of the LiDAR depth, and the summed absolute
+    error of the argmax bin's centre in metres: whether the lifting puts each class at its depth.
     """
     labels = model.labels
     c = labels.num_nonfree + 1
@@ -55,15 +59,37 @@ def readout_confusions(model, dataset, collate, device, every: int = 1, mask_key
                 reads["gaussians"] = torch.cat([probs, (1 - occ)[None]], 0).argmax(0)
                 for name, r in reads.items():
                     out[name] = out.get(name, 0) + _confusion(gt[keep], r[keep], c)
-                if model.image_sem_head is not None and "lidar_depth" in batch:
+                if "lidar_depth" not in batch:
+                    continue
+                t = pixel_class_targets(batch["lidar_depth"], gt[None], batch["intrinsics"], batch["cam_to_ego"],
+                                        model.grid, labels.num_nonfree, model.stride)[0]
+                ok = t >= 0
+                if model.image_sem_head is not None:
                     lg = model.image_sem_head(outputs["image_feats"].flatten(0, 1))  # the frame's own features
-                    t = pixel_class_targets(batch["lidar_depth"], gt[None], batch["intrinsics"], batch["cam_to_ego"],
-                                            model.grid, labels.num_nonfree, model.stride)[0]
-                    p = lg.argmax(1)
-                    ok = t >= 0
-                    out["image"] = out.get("image", 0) + _confusion(t[ok], p[ok], c - 1)
+                    out["image"] = out.get("image", 0) + _confusion(t[ok], lg.argmax(1)[ok], c - 1)
+                out["depth"] = out.get("depth", 0) + _depth_by_class(outputs["depth_logits"][0], batch["lidar_depth"],
+                                                                     t, model.lifting.cfg, model.stride, c - 1)
     finally:
         model.train(was_training)
+    return out
+
+
+def _depth_by_class(logits: torch.Tensor, lidar_depth: torch.Tensor, targets: torch.Tensor, lift_cfg: dict,
+                    stride: int, n: int) -> np.ndarray:
+    """(n, 3) [cells, within one bin, sum |error| m] per class of one frame's depth argmax.
+
+    logits: (N, D, h, w); lidar_depth: (1, N, H, W) metres; targets: (N, h, w) class or -1.
+    """
+    depth = downsample_lidar_depth(lidar_depth, stride)[0][..., :logits.shape[-2], :logits.shape[-1]].double()
+    step = (lift_cfg["depth_max"] - lift_cfg["depth_min"]) / lift_cfg["depth_bins"]
+    centres = depth_bin_centres(lift_cfg, dtype=torch.float64, device=logits.device)
+    pred = centres[logits.argmax(1)]
+    ok = (targets >= 0) & (depth >= lift_cfg["depth_min"]) & (depth < lift_cfg["depth_max"])
+    cls, err = targets[ok].long(), (pred - depth)[ok].abs()
+    out = np.zeros((n, 3))
+    out[:, 0] = np.bincount(cls.cpu().numpy(), minlength=n)
+    out[:, 1] = np.bincount(cls.cpu().numpy(), weights=(err <= 1.5 * step).double().cpu().numpy(), minlength=n)
+    out[:, 2] = np.bincount(cls.cpu().numpy(), weights=err.cpu().numpy(), minlength=n)
     return out
 
 
@@ -74,6 +100,11 @@ def summarise(confusions: dict, labels, class_names) -> dict:
     is_thing = labels.index_is_thing.numpy()
     res = {}
     for name, cm in confusions.items():
+        if name == "depth":
+            res[name] = {index_names[i]: {"cells": int(cm[i, 0]), "within_one_bin": float(cm[i, 1] / cm[i, 0]),
+                                          "mean_abs_error_m": float(cm[i, 2] / cm[i, 0])}
+                         for i in range(cm.shape[0]) if cm[i, 0] > 0}
+            continue
         n = cm.shape[0]
         tp = np.diag(cm).astype(np.float64)
         denom = cm.sum(0) + cm.sum(1) - tp

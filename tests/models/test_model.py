@@ -271,6 +271,34 @@ def test_image_semantic_loss_and_thing_weight_are_config_switches(model):
     assert torch.allclose(la["loss_mask"], lb["loss_mask"])
 
 
+def test_depth_thing_weight_weights_the_object_cells_of_the_depth_loss():
+    """The same forward; loss_depth becomes the weighted mean with the cells on objects x5, nothing else moves."""
+    from sgetaichi.models.image_semantics import pixel_class_targets
+    from sgetaichi.models.lifting import depth_loss
+
+    batch = make_batch(1)
+    torch.manual_seed(0)
+    a = build_model(tiny_cfg(), TABLE)
+    torch.manual_seed(0)
+    b = build_model(tiny_cfg(loss={"depth_thing_weight": 5.0}), TABLE)
+    out_a, st_a = a(batch)
+    out_b, st_b = b(batch)
+    la, _ = a.losses(out_a, batch, st_a)
+    lb, _ = b.losses(out_b, batch, st_b)
+    t = pixel_class_targets(batch["lidar_depth"], b.labels.to_index(batch["semantics"]), batch["intrinsics"],
+                            batch["cam_to_ego"], b.grid, b.labels.num_nonfree, b.stride)
+    on_thing = (t >= 0) & b.labels.index_is_thing[t.clamp_min(0)]
+    assert int(on_thing.sum()) > 0   # the synthetic car is seen, so the weight has cells to act on
+    want = depth_loss(out_b["depth_logits"], batch["lidar_depth"], b.cfg["lifting"], b.stride,
+                      torch.where(on_thing, 5.0, 1.0))
+    assert torch.allclose(lb["loss_depth"], want) and not torch.allclose(la["loss_depth"], lb["loss_depth"])
+    for k in la:
+        if k not in ("loss_depth", "loss"):
+            assert torch.allclose(la[k], lb[k]), k
+    with pytest.raises(KeyError, match="lidar_depth"):
+        b.losses(out_b, {k: v for k, v in batch.items() if k != "lidar_depth"}, st_b)
+
+
 def test_stride_8_features(model):
     """model.neck.stride 8: a finer map (C3 + C4 + C5), the lifting and tokens follow it."""
     batch = make_batch(1)

@@ -93,6 +93,40 @@ def test_depth_loss_is_the_bin_cross_entropy():
     assert torch.allclose(got, want)
 
 
+def test_depth_loss_cell_weights_are_a_weighted_mean():
+    cfg = {"depth_bins": 4, "depth_min": 1.0, "depth_max": 5.0}
+    logits = torch.randn(1, 1, 4, 1, 2)
+    lidar = torch.zeros(1, 1, 2, 4)
+    lidar[..., :2], lidar[..., 2:] = 1.5, 4.5   # cell 0 -> bin 0, cell 1 -> bin 3
+    ce = -torch.log_softmax(logits[0, 0, :, 0], 0)
+    c0, c1 = ce[0, 0], ce[3, 1]
+    assert torch.allclose(depth_loss(logits, lidar, cfg, 2, torch.ones(1, 1, 1, 2)), depth_loss(logits, lidar, cfg, 2))
+    w = torch.tensor([[[[1.0, 5.0]]]])
+    assert torch.allclose(depth_loss(logits, lidar, cfg, 2, w), (c0 + 5 * c1) / 6)
+    lidar[..., 2:] = 0.0   # no return: the weighted cell drops out
+    assert torch.allclose(depth_loss(logits, lidar, cfg, 2, w), c0)
+
+
+def test_depth_layers_deepen_the_depth_branch_only():
+    cfg = {"depth_bins": 6, "depth_min": 1.0, "depth_max": 7.0, "context_channels": 5, "mid_channels": 8}
+    one, three = Lifting(cfg, 12, GRID, 16), Lifting({**cfg, "depth_layers": 3}, 12, GRID, 16)
+    assert not any("depth_blocks" in k for k in one.state_dict())  # the shipped layout is unchanged
+    assert len(three.head.depth_blocks) == 2
+    assert [b.body[0].dilation for b in three.head.depth_blocks] == [(1, 1), (2, 2)]
+    feats = torch.rand(1, 2, 12, 2, 4)
+    k = torch.tensor([[[32.0, 0, 32], [0, 32, 16], [0, 0, 1]]]).expand(1, 2, 3, 3)
+    c2e = torch.stack([cam_to_ego(0.0), cam_to_ego(math.pi)]).float()[None]
+    three.load_state_dict({**three.state_dict(), **one.state_dict()})
+    for b in three.head.depth_blocks:   # zero residuals: the blocks pass a ReLU'd input through
+        torch.nn.init.zeros_(b.body[4].weight)
+    one.eval(), three.eval()
+    v1, l1 = one(feats, k, c2e, (32, 64))
+    v3, l3 = three(feats, k, c2e, (32, 64))
+    assert torch.allclose(v1, v3) and torch.allclose(l1, l3, atol=1e-6)   # the context is the same path
+    with pytest.raises(ValueError, match="depth_layers"):
+        Lifting({**cfg, "depth_layers": 0}, 12, GRID, 16)
+
+
 def test_pyramid_levels_and_full_volume():
     cfg = {"blocks": [1, 2, 1], "channels": [4, 6, 8], "strides": [1, 2, 2], "out_channels": 10}
     pyr = Pyramid3D(3, cfg)
