@@ -210,6 +210,7 @@ RULES: dict = {
     "model.image.mean": Rule(kind="list", item="float", length=3),
     "model.image.std": Rule(kind="list", item="float", above=0, length=3),
     "model.backbone.pretrained": Rule(kind="str", nullable=True),
+    "model.image_pretrained": Rule(kind="str", nullable=True),
     "model.*.num_queries": COUNT,
     "model.*.scale_range": Rule(kind="list", item="float", above=0, length=2),
     "model.encoder.dim": COUNT,

@@ -20,6 +20,9 @@ DEFAULTS = {
     # "vovnet99" | "resnet50" | "resnet_tiny"; pretrained: a local checkpoint path or None;
     # widths: stage widths of resnet_tiny only
     "backbone": {"type": "vovnet99", "pretrained": None, "widths": [16, 32, 64, 128], "frozen_bn": False},
+    # a file of the image part (backbone, neck, lifting.head, image_sem_head) trained on the images
+    # alone by tools/pretrain_image.py; loaded after model.backbone.pretrained; None = off
+    "image_pretrained": None,
     "neck": {"channels": 256, "stride": 16},
     # depth_layers: residual blocks in the depth branch (1 = one 3x3 layer shared with the context)
     "lifting": {"depth_bins": 92, "depth_min": 1.0, "depth_max": 45.0, "context_channels": 256, "mid_channels": 256,

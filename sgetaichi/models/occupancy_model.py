@@ -21,6 +21,7 @@ from .backbones import build_backbone
 from .gaussian_encoder import FrameInputs, build_encoder, fine_source_channels
 from .labels import LabelSpace
 from .image_semantics import image_semantic_loss, pixel_class_targets
+from .image_pretrained import load_image_part
 from .lifting import Lifting, depth_loss
 from .criterion import assigned_slots, decoder_losses
 from .losses import gaussian_semantic_loss, voxel_semantic_loss
@@ -111,6 +112,8 @@ class OccupancyModel(nn.Module):
         # point-sampling draws repeat from the seed and a call count that is saved with the
         # weights, so a resumed run continues the same sequence
         self.register_buffer("loss_calls", torch.zeros((), dtype=torch.long))
+        if cfg["image_pretrained"]:   # the image part trained on images alone (tools/pretrain_image.py)
+            load_image_part(self, cfg["image_pretrained"])
 
     # ------------------------------------------------------------------ state
     def init_state(self, batch: int, device) -> ModelState:

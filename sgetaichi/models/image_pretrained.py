@@ -1,0 +1,55 @@
+"""Loading a pre-trained image part (backbone, neck, depth / context head, 2D class head) from a file.
+
+The image part is what ``tools/pretrain_image.py`` trains on the images alone (depth against
+LiDAR, 2D classes against LiDAR-projected voxel labels) before the 3D stages exist. The file
+is a flat state dict whose keys are the model's own (``backbone.*``, ``neck.*``,
+``lifting.head.*``, ``image_sem_head.*``), loaded by ``model.image_pretrained: PATH``.
+"""
+from __future__ import annotations
+
+import os
+
+import torch
+
+IMAGE_PARTS = ("backbone.", "neck.", "lifting.head.", "image_sem_head.")
+
+
+def image_part_state(model) -> dict:
+    """``{name: tensor}`` of ``model``'s image-part parameters and buffers (CPU copies)."""
+    return {k: v.detach().cpu().clone() for k, v in model.state_dict().items() if k.startswith(IMAGE_PARTS)}
+
+
+def load_image_part(model, path) -> list[str]:
+    """Load the image part saved at ``path`` into ``model``; returns the loaded names.
+
+    Every image-part key of the model must be in the file with its shape, and every key of
+    the file must be an image-part key of the model (BatchNorm batch counters excepted).
+
+    Raises:
+        FileNotFoundError / ValueError naming ``path`` and the keys at fault.
+    """
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"model.image_pretrained: file not found: {path}")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:   # pickle, zip and torch errors alike
+        raise ValueError(f"model.image_pretrained: {path} could not be read: {exc}") from exc
+    if isinstance(state, dict) and isinstance(state.get("state_dict"), dict):
+        state = state["state_dict"]
+    if not isinstance(state, dict) or not all(hasattr(v, "shape") for v in state.values()):
+        raise ValueError(f"model.image_pretrained: {path} is not a flat state dict of tensors")
+    own = {k: v for k, v in model.state_dict().items() if k.startswith(IMAGE_PARTS)}
+    counter = "num_batches_tracked"
+    missing = sorted(k for k in own if k not in state and not k.endswith(counter))
+    unexpected = sorted(k for k in state if k not in own)
+    wrong = sorted(f"{k}: file {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
+                   for k in own if k in state and tuple(state[k].shape) != tuple(own[k].shape))
+    if missing or unexpected or wrong:
+        parts = [f"{len(x)} {what} {x[:8]}{' ...' if len(x) > 8 else ''}"
+                 for what, x in (("missing keys", missing), ("unexpected keys", unexpected),
+                                 ("shape mismatches", wrong)) if x]
+        raise ValueError(f"model.image_pretrained: {path} does not fit this model's image part "
+                         f"(backbone / neck / lifting.head / image_sem_head): " + "; ".join(parts))
+    model.load_state_dict({k: state[k] for k in own if k in state}, strict=False)
+    return sorted(k for k in own if k in state)
