@@ -7,13 +7,15 @@ training split's images alone, against LiDAR depth and LiDAR-projected voxel cla
 
 The file holds the image part's weights under the model's own names; ``model.image_pretrained``
 loads it when the model is built. ``--resume`` continues from ``OUT.state.pth`` (written every
-``--save-every`` iterations). The work is done by ``sgetaichi.training.image_pretrain``.
+``--save-every`` iterations). Afterwards the depth (argmax bin within one bin of LiDAR) and
+2D class IoU on the val split, per class, go to ``OUT.readouts.json``. The work is done by ``sgetaichi.training.image_pretrain``.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from sgetaichi import cli
 
@@ -30,9 +32,13 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--save-every", type=int, default=100, help="resumable state every N iterations")
     p.add_argument("--resume", action="store_true", help="continue from OUT.state.pth if it exists")
+    p.add_argument("--val-every", type=int, default=4,
+                   help="then score depth and 2D classes on every N-th val frame into OUT.readouts.json (0 = skip)")
     p.add_argument("--ti-arch", choices=("cpu", "cuda", "auto"), default="auto", help="Taichi / torch device")
     cli.add_debug_flag(p)
     args = p.parse_intermixed_args(argv)
+    if args.val_every < 0:
+        raise cli.CommandError(f"--val-every must be >= 0, got {args.val_every}")
     for name in ("iters", "batch_size", "save_every"):
         if getattr(args, name) < 1:
             raise cli.CommandError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
@@ -61,6 +67,22 @@ def main(argv=None) -> int:
     summary = pretrain_image(cfg, comp, args.out, args.iters, args.batch_size, args.lr, args.seed, ctx.device,
                              args.resume, args.save_every, progress)
     print(json.dumps({"out": args.out, **summary}))
+    if args.val_every:
+        from sgetaichi.training.components import class_table_for
+        from sgetaichi.training.eval_data import build_eval_dataset
+        from sgetaichi.training.readouts import image_part_confusions, summarise
+
+        dataset = build_eval_dataset(cfg, comp)
+        table = class_table_for(dataset, cfg["data"])
+        model = comp.build_model({**cfg["model"], "image_pretrained": args.out}, table).to(ctx.device)
+        res = summarise(image_part_confusions(model, dataset, comp.collate, ctx.device, args.val_every),
+                        model.labels, table.names)
+        depth = "  ".join(f"{k}={100 * v['within_one_bin']:.0f}%" for k, v in res["depth"].items())
+        iou = "  ".join(f"{k}={100 * v:.1f}" for k, v in res["image"]["per_class_IoU"].items())
+        print(f"val depth within one bin: {depth}\nval 2D class IoU: {iou}")
+        path = Path(args.out).with_name(Path(args.out).name + ".readouts.json")
+        path.write_text(json.dumps({"config": args.config, "overrides": args.overrides, "iters": args.iters,
+                                    "seed": args.seed, "every": args.val_every, **summary, **res}, indent=1))
     return 0
 
 

@@ -74,6 +74,37 @@ def readout_confusions(model, dataset, collate, device, every: int = 1, mask_key
     return out
 
 
+@torch.no_grad()
+def image_part_confusions(model, dataset, collate, device, every: int = 1) -> dict:
+    """``{"depth", "image"}`` of :func:`readout_confusions` from the image part alone (backbone, neck,
+    depth head, 2D head: no 3D stage runs), over every ``every``-th frame of ``dataset``.
+
+    For an image part pre-trained on its own (``tools/pretrain_image.py``), before any 3D stage exists.
+    """
+    if model.image_sem_head is None:
+        raise ValueError("the image part has no 2D class head (model.loss.image_semantic_weight is 0)")
+    n = model.labels.num_nonfree
+    out = {"depth": np.zeros((n, 3)), "image": np.zeros((n, n), dtype=np.int64)}
+    was_training = model.training
+    model.eval()
+    try:
+        for i in range(0, len(dataset), every):
+            batch = to_device(collate([dataset[i]]), device)
+            if "lidar_depth" not in batch:
+                raise KeyError("image read-outs need batch['lidar_depth']")
+            feats = model.image_features(batch["images"])
+            logits, _ = model.lifting.head(feats.flatten(0, 1))
+            gt = model.labels.to_index(batch["semantics"])
+            t = pixel_class_targets(batch["lidar_depth"], gt, batch["intrinsics"], batch["cam_to_ego"],
+                                    model.grid, n, model.stride)[0]
+            out["depth"] += _depth_by_class(logits, batch["lidar_depth"], t, model.lifting.cfg, model.stride, n)
+            ok = t >= 0
+            out["image"] += _confusion(t[ok], model.image_sem_head(feats.flatten(0, 1)).argmax(1)[ok], n)
+    finally:
+        model.train(was_training)
+    return out
+
+
 def _depth_by_class(logits: torch.Tensor, lidar_depth: torch.Tensor, targets: torch.Tensor, lift_cfg: dict,
                     stride: int, n: int) -> np.ndarray:
     """(n, 3) [cells, within one bin, sum |error| m] per class of one frame's depth argmax.

@@ -136,3 +136,15 @@ def test_bad_image_part_files_are_named(tmp_path):
     narrow = {**tiny_cfg(loss={"image_semantic_weight": 1.0}, neck={"channels": 8}), "image_pretrained": str(full)}
     with pytest.raises(ValueError, match="full.pth does not fit.*shape mismatches"):
         build_model(narrow, TABLE)
+
+
+def test_image_part_readouts_score_every_labelled_cell():
+    from sgetaichi.training.readouts import image_part_confusions
+
+    model = build_model(MODEL, TABLE)
+    conf = image_part_confusions(model, _Frames(), collate, torch.device("cpu"))
+    n = model.labels.num_nonfree
+    assert conf["depth"].shape == (n, 3) and conf["image"].shape == (n, n)
+    assert conf["image"].sum() >= conf["depth"][:, 0].sum() > 0   # depth also needs the return in range
+    with pytest.raises(ValueError, match="2D class head"):
+        image_part_confusions(build_model(tiny_cfg(), TABLE), _Frames(), collate, torch.device("cpu"))
