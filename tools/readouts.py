@@ -52,7 +52,9 @@ def main(argv=None) -> int:
     launch.set_threads(cfg["train"]["num_threads"])
     dataset = build_eval_dataset(cfg, comp)
     table = class_table_for(dataset, cfg["data"])
-    model = comp.build_model(cfg["model"], table).to(ctx.device)
+    from sgetaichi.training.weights import for_checkpoint  # the checkpoint holds every weight
+
+    model = comp.build_model(for_checkpoint(cfg["model"]), table).to(ctx.device)
     load_weights(model, ckpt, args.checkpoint, cfg["eval"]["use_ema"])
     conf = readout_confusions(model, dataset, comp.collate, ctx.device, args.every)
     summary = summarise(conf, model.labels, table.names)

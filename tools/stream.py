@@ -79,7 +79,9 @@ def main(argv=None) -> int:
     dataset = build_eval_dataset(cfg, comp)      # checks model.grid against the data's grid
     table = class_table_for(dataset, cfg["data"])
     torch.manual_seed(args.seed)
-    model = comp.build_model(cfg["model"], table).to(ctx.device)
+    from sgetaichi.training.weights import for_checkpoint  # the checkpoint holds every weight
+
+    model = comp.build_model(for_checkpoint(cfg["model"]), table).to(ctx.device)
     if args.checkpoint != "none":
         ckpt = load_checkpoint(args.checkpoint)
         check_encoder_type(ckpt, cfg["model"], args.checkpoint)

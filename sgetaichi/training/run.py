@@ -112,7 +112,9 @@ def run_evaluation(config, checkpoint, overrides=(), save_preds=None, out=None, 
     set_threads(cfg["train"]["num_threads"])
     dataset = build_eval_dataset(cfg, components)
     table = class_table_for(dataset, cfg["data"])
-    model = components.build_model(cfg["model"], table).to(ctx.device)
+    from .weights import for_checkpoint  # the checkpoint holds every weight
+
+    model = components.build_model(for_checkpoint(cfg["model"]), table).to(ctx.device)
     which = load_weights(model, ckpt, checkpoint, cfg["eval"]["use_ema"])
     if save_preds:
         total: dict = {}

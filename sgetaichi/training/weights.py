@@ -1,6 +1,8 @@
 """Loading a checkpoint's weights into a model for evaluation."""
 from __future__ import annotations
 
+import copy
+
 from .checkpoint import CheckpointError
 
 
@@ -36,3 +38,15 @@ def load_weights(model, ckpt: dict, path, use_ema: bool = True) -> str:
         raise CheckpointError(f"checkpoint {path} does not fit the model of the config: "
                               f"missing {list(missing)[:5]}, unexpected {list(unexpected)[:5]}")
     return which
+
+
+def for_checkpoint(model_cfg: dict) -> dict:
+    """``model_cfg`` without its initialisation files (``backbone.pretrained``, ``image_pretrained``):
+    for a model whose weights a checkpoint is about to replace, so that evaluating a checkpoint
+    never needs the files it was initialised from."""
+    out = copy.deepcopy(model_cfg)
+    if "image_pretrained" in out:
+        out["image_pretrained"] = None
+    if isinstance(out.get("backbone"), dict) and "pretrained" in out["backbone"]:
+        out["backbone"]["pretrained"] = None
+    return out

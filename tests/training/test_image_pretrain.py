@@ -148,3 +148,17 @@ def test_image_part_readouts_score_every_labelled_cell():
     assert conf["image"].sum() >= conf["depth"][:, 0].sum() > 0   # depth also needs the return in range
     with pytest.raises(ValueError, match="2D class head"):
         image_part_confusions(build_model(tiny_cfg(), TABLE), _Frames(), collate, torch.device("cpu"))
+
+
+def test_a_checkpoint_is_evaluated_without_the_files_it_was_initialised_from(tmp_path):
+    from sgetaichi.training.weights import for_checkpoint
+
+    cfg = {**MODEL, "image_pretrained": str(tmp_path / "gone.pth"), "backbone": {**MODEL["backbone"],
+                                                                                 "pretrained": "gone_too.pth"}}
+    with pytest.raises(FileNotFoundError, match="gone.pth"):
+        build_model({**cfg, "backbone": MODEL["backbone"]}, TABLE)
+    off = for_checkpoint(cfg)
+    assert off["image_pretrained"] is None and off["backbone"]["pretrained"] is None
+    assert cfg["image_pretrained"].endswith("gone.pth")   # the config itself is left alone
+    build_model(off, TABLE)
+    assert for_checkpoint({"hidden": 4}) == {"hidden": 4}   # a model double's config passes through
