@@ -3,7 +3,7 @@
 #   python tools/make_synthetic.py --preset tiny --format nuscenes --out data/synthetic_tiny --seed 0
 # then train (2 CPU cores):
 #   python tools/train.py configs/cpu_tiny.yaml --ti-arch cpu
-# The model section is sgetaichi.models.presets.CPU_TINY.
+# The model section is sgetaichi.models.presets.CPU_TINY plus image_pretrained.
 data:
   format: nuscenes
   root: data/synthetic_tiny
@@ -11,6 +11,11 @@ data:
   val: {split: val}
 model:
   grid: {pc_range: [-40.0, -40.0, -1.0, 40.0, 40.0, 5.4], voxel_size: 0.8}
+  # the image part (backbone, neck, depth / context head, 2D head) pre-trained on the training
+  # images alone (val mIoU 21.3 -> 22.5, IoU 63.4 -> 76.1 at seed 0; see the README), made by
+  #   python tools/pretrain_image.py configs/cpu_tiny.yaml --iters 2000 --out checkpoints/cpu_tiny_image.pth
+  # (a path relative to the working directory, as data.root; evaluating a checkpoint does not read it)
+  image_pretrained: checkpoints/cpu_tiny_image.pth
   backbone: {type: resnet_tiny, widths: [16, 32, 64, 128]}
   # stride 8 (C3 + C4 + C5): a 32x14 map per camera instead of 16x7 (val mIoU 11.4 -> 19.0 at 400 iterations)
   neck: {channels: 64, stride: 8}

@@ -13,10 +13,10 @@ import torch
 
 REPO = Path(__file__).resolve().parents[2]
 
-# measured when shipped (the stride-8 recipe; per-frame seed 2, SGE seed 0):
+# measured when shipped (per-frame: the pre-trained image part recipe, seed 2; SGE: the stride-8 recipe, seed 0):
 #   tools/test.py configs/<name>.yaml checkpoints/<name>.pth data.root=SLICE
-PINNED = {"cpu_tiny": {"mIoU": 0.16474307001489902, "IoU": 0.7452663337494798, "STQ": 0.027267375632456212,
-                       "AQ": 0.00451314749575946, "mIoU_things": 0.02079002079002079},
+PINNED = {"cpu_tiny": {"mIoU": 0.28170255368298264, "IoU": 0.8057458446179173, "STQ": 0.0456477579989868,
+                       "AQ": 0.007396872279258783, "mIoU_things": 0.03935497884752635},
           "cpu_tiny_sge": {"mIoU": 0.30075684272528186, "IoU": 0.8389091931402868, "STQ": 0.0441304983116397,
                            "AQ": 0.006475333573748565, "mIoU_things": 0.04895947168337446}}
 
@@ -47,7 +47,9 @@ def _score(config: str, checkpoint: str, root) -> dict:
                                  comp.build_dataset)
     table = class_table_for(comp.build_dataset(**{**config_mod.data_kwargs(cfg, "val"), "clip_len": None}),
                             cfg["data"])
-    model = comp.build_model(cfg["model"], table)
+    from sgetaichi.training.weights import for_checkpoint
+
+    model = comp.build_model(for_checkpoint(cfg["model"]), table)
     model.load_state_dict(load_checkpoint(REPO / "checkpoints" / checkpoint)["model"])
     return evaluate_config(cfg, model, comp, dist_mod.DistContext(), table)
 

@@ -4,9 +4,11 @@ from pathlib import Path
 import pytest
 
 from sgetaichi.config import data_kwargs, load_config
-from sgetaichi.models import CPU_TINY, DEFAULTS, merge
+from sgetaichi.classes import get_table
+from sgetaichi.models import CPU_TINY, DEFAULTS, build_model, merge
 
-CONFIGS = sorted((Path(__file__).resolve().parents[2] / "configs").glob("*.yaml"))
+REPO = Path(__file__).resolve().parents[2]
+CONFIGS = sorted((REPO / "configs").glob("*.yaml"))
 
 
 def test_configs_exist():
@@ -34,5 +36,11 @@ def test_paper_scale_configs_follow_lags():
 
 
 def test_cpu_tiny_is_the_model_preset():
+    """The preset is the architecture; the config adds the pre-trained image part, which ships."""
     cfg = load_config(CONFIGS[0].parent / "cpu_tiny.yaml")
-    assert cfg["model"] == merge(DEFAULTS, CPU_TINY)
+    assert {**cfg["model"], "image_pretrained": None} == merge(DEFAULTS, CPU_TINY)
+    init = REPO / cfg["model"]["image_pretrained"]
+    assert init.is_file(), f"{init} is not in the repository"
+    from sgetaichi.models.image_pretrained import load_image_part
+
+    load_image_part(build_model(CPU_TINY, get_table("occ3d_nuscenes")), init)   # it fits the preset
