@@ -13,12 +13,12 @@ import torch
 
 REPO = Path(__file__).resolve().parents[2]
 
-# measured when shipped (per-frame: the pre-trained image part recipe, seed 2; SGE: the stride-8 recipe, seed 0):
+# measured when shipped (the pre-trained image part recipe; per-frame seed 2, SGE seed 0):
 #   tools/test.py configs/<name>.yaml checkpoints/<name>.pth data.root=SLICE
 PINNED = {"cpu_tiny": {"mIoU": 0.28170255368298264, "IoU": 0.8057458446179173, "STQ": 0.0456477579989868,
                        "AQ": 0.007396872279258783, "mIoU_things": 0.03935497884752635},
-          "cpu_tiny_sge": {"mIoU": 0.30075684272528186, "IoU": 0.8389091931402868, "STQ": 0.0441304983116397,
-                           "AQ": 0.006475333573748565, "mIoU_things": 0.04895947168337446}}
+          "cpu_tiny_sge": {"mIoU": 0.2772057990215761, "IoU": 0.7977065730275431, "STQ": 0.05466616858320093,
+                           "AQ": 0.01078040213485702, "mIoU_things": 0.04041233232412751}}
 
 
 @pytest.fixture(scope="module")
