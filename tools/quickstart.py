@@ -13,7 +13,7 @@ Steps, each printed with its progress:
    ``python tools/train.py configs/cpu_tiny.yaml``) on the val scenes, streaming
    each scene in order: the paper-style table (STQ, AQ, STQ_1, AQ_1, mIoU, IoU),
    ``results.json`` and the predictions;
-3. train briefly from scratch (``--train-iters`` single-frame iterations, then a
+3. train briefly from the shipped pre-trained image part (``--train-iters`` single-frame iterations, then a
    few clip iterations) into ``<out>/train``, to show the training loop, its
    checkpoints and its log (``tools/train.py --resume`` continues it exactly);
    with ``--checkpoint none`` this model is the one evaluated, after training;
@@ -138,7 +138,7 @@ def main(argv=None) -> int:
     if not use_trained:
         evaluate()
     if args.train_iters > 0:
-        run(f"train briefly from scratch ({args.train_iters} iterations) into {train_dir}", [
+        run(f"train briefly from the pre-trained image part ({args.train_iters} iterations) into {train_dir}", [
             "tools/train.py", args.config, "--ti-arch", args.ti_arch, "--work-dir", str(train_dir),
             *data_over, f"train.single.max_iters={args.train_iters}",
             f"train.multi.max_iters={max(1, args.train_iters // 10)}", "train.log_interval=5",
