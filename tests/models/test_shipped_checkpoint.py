@@ -13,12 +13,12 @@ import torch
 
 REPO = Path(__file__).resolve().parents[2]
 
-# measured when shipped (the pre-trained image part recipe; per-frame seed 2, SGE seed 0):
+# measured when shipped (the pre-trained image part recipe; per-frame seed 2, SGE seed 1):
 #   tools/test.py configs/<name>.yaml checkpoints/<name>.pth data.root=SLICE
 PINNED = {"cpu_tiny": {"mIoU": 0.28170255368298264, "IoU": 0.8057458446179173, "STQ": 0.0456477579989868,
                        "AQ": 0.007396872279258783, "mIoU_things": 0.03935497884752635},
-          "cpu_tiny_sge": {"mIoU": 0.2772057990215761, "IoU": 0.7977065730275431, "STQ": 0.05466616858320093,
-                           "AQ": 0.01078040213485702, "mIoU_things": 0.04041233232412751}}
+          "cpu_tiny_sge": {"mIoU": 0.28824415486257554, "IoU": 0.8593921218063325, "STQ": 0.05562795781652626,
+                           "AQ": 0.010735585227435254, "mIoU_things": 0.025615030706697704}}
 
 
 @pytest.fixture(scope="module")
