@@ -73,3 +73,24 @@ def make_batch(b: int = 1, h: int = 64, w: int = 128, shape=(16, 16, 4), car_x: 
         "mask_camera": torch.ones((b, *shape), dtype=torch.bool), "mask_lidar": torch.ones((b, *shape), dtype=torch.bool),
         "scene": ["synthetic"] * b, "frame_index": torch.full((b,), frame, dtype=torch.long),
     }
+
+
+class SceneFrames:
+    """Two frames of one scene from :func:`make_batch`, as unbatched dataset items (a dataset double)."""
+
+    table = TABLE
+
+    def __init__(self):
+        self.items = []
+        for f in range(2):
+            b = make_batch(1, frame=f, seed=f)
+            self.items.append({k: (v[0] if isinstance(v, (torch.Tensor, list)) else v) for k, v in b.items()})
+
+    def __len__(self):
+        return len(self.items)
+
+    def __getitem__(self, i):
+        return self.items[i]
+
+    def scenes(self):
+        return [("synthetic", list(range(len(self.items))))]

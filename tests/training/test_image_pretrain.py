@@ -10,32 +10,14 @@ from sgetaichi.models import DEFAULTS, build_model, merge
 from sgetaichi.models.image_pretrained import IMAGE_PARTS, image_part_state, load_image_part
 from sgetaichi.training.image_pretrain import image_losses, pretrain_image
 
-from synthetic import TABLE, make_batch, tiny_cfg
+from synthetic import TABLE, SceneFrames, tiny_cfg
 
 MODEL = tiny_cfg(loss={"image_semantic_weight": 1.0, "thing_weight": 5.0, "depth_thing_weight": 5.0})
 
 
-class _Frames:
-    """Two frames as unbatched dataset items."""
-
-    table = TABLE
-
-    def __init__(self):
-        self.items = []
-        for f in range(2):
-            b = make_batch(1, frame=f, seed=f)
-            self.items.append({k: (v[0] if isinstance(v, (torch.Tensor, list)) else v) for k, v in b.items()})
-
-    def __len__(self):
-        return len(self.items)
-
-    def __getitem__(self, i):
-        return self.items[i]
-
-
 def _build_dataset(root, format, split="train", clip_len=None):
     assert split == "train" and clip_len is None   # only the training split, as single frames
-    return _Frames()
+    return SceneFrames()
 
 
 @dataclass
@@ -76,7 +58,7 @@ def test_pretraining_fits_the_image_losses_and_writes_a_file_the_model_loads(tmp
 
 def test_the_losses_train_the_image_part_only():
     model = build_model(MODEL, TABLE).train()
-    batch = collate([_Frames()[0]])
+    batch = collate([SceneFrames()[0]])
     losses = image_losses(model, batch)
     assert set(losses) == {"depth", "image_sem", "loss"} and all(bool(torch.isfinite(v)) for v in losses.values())
     losses["loss"].backward()
@@ -142,12 +124,12 @@ def test_image_part_readouts_score_every_labelled_cell():
     from sgetaichi.training.readouts import image_part_confusions
 
     model = build_model(MODEL, TABLE)
-    conf = image_part_confusions(model, _Frames(), collate, torch.device("cpu"))
+    conf = image_part_confusions(model, SceneFrames(), collate, torch.device("cpu"))
     n = model.labels.num_nonfree
     assert conf["depth"].shape == (n, 3) and conf["image"].shape == (n, n)
     assert conf["image"].sum() >= conf["depth"][:, 0].sum() > 0   # depth also needs the return in range
     with pytest.raises(ValueError, match="2D class head"):
-        image_part_confusions(build_model(tiny_cfg(), TABLE), _Frames(), collate, torch.device("cpu"))
+        image_part_confusions(build_model(tiny_cfg(), TABLE), SceneFrames(), collate, torch.device("cpu"))
 
 
 def test_a_checkpoint_is_evaluated_without_the_files_it_was_initialised_from(tmp_path):

@@ -8,31 +8,12 @@ from sgetaichi.models.image_semantics import pixel_class_targets
 from sgetaichi.models.lifting import downsample_lidar_depth
 from sgetaichi.training.readouts import _confusion, _depth_by_class, readout_confusions, summarise
 
-from synthetic import TABLE, make_batch, tiny_cfg
-
-
-class _Frames:
-    """Two frames of one scene, as dataset items (unbatched)."""
-
-    def __init__(self):
-        self.items = []
-        for f in range(2):
-            b = make_batch(1, frame=f, seed=f)
-            self.items.append({k: (v[0] if isinstance(v, (torch.Tensor, list)) else v) for k, v in b.items()})
-
-    def __len__(self):
-        return len(self.items)
-
-    def __getitem__(self, i):
-        return self.items[i]
-
-    def scenes(self):
-        return [("synthetic", [0, 1])]
+from synthetic import TABLE, SceneFrames, tiny_cfg
 
 
 def test_every_readout_counts_every_visible_voxel_once_per_scored_frame():
     model = build_model(tiny_cfg(loss={"voxel_semantic_weight": 1.0, "image_semantic_weight": 1.0}), TABLE)
-    ds = _Frames()
+    ds = SceneFrames()
     conf = readout_confusions(model, ds, collate, torch.device("cpu"), every=1)
     assert set(conf) == {"panoptic", "voxel_head", "gaussians", "image", "depth"}
     # every cell with a labelled return in depth range is scored once, under its class
