@@ -59,6 +59,15 @@ def pixel_class_targets(lidar_depth: torch.Tensor, sem_index: torch.Tensor, intr
     return torch.where(torch.isfinite(d.gather(-1, near).squeeze(-1)), out, torch.full_like(out, IGNORE))
 
 
+def thing_cell_weight(targets: torch.Tensor, index_is_thing: torch.Tensor, weight: float) -> torch.Tensor:
+    """(B, N, h, w) ``weight`` where a cell's target (:func:`pixel_class_targets`) is a thing class, 1 elsewhere.
+
+    ``index_is_thing``: (C + 1,) bool per model class index (free last).
+    """
+    on_thing = (targets >= 0) & index_is_thing.to(targets.device)[targets.clamp_min(0)]
+    return torch.where(on_thing, float(weight), 1.0)
+
+
 def image_semantic_loss(logits: torch.Tensor, targets: torch.Tensor,
                         class_weight: torch.Tensor | None = None) -> torch.Tensor:
     """Weighted mean cross-entropy over the cells with a target.

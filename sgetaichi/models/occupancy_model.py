@@ -20,7 +20,7 @@ import engine
 from .backbones import build_backbone
 from .gaussian_encoder import FrameInputs, build_encoder, fine_source_channels
 from .labels import LabelSpace
-from .image_semantics import image_semantic_loss, pixel_class_targets
+from .image_semantics import image_semantic_loss, pixel_class_targets, thing_cell_weight
 from .image_pretrained import load_image_part
 from .lifting import Lifting, depth_loss
 from .criterion import assigned_slots, decoder_losses
@@ -266,8 +266,7 @@ class OccupancyModel(nn.Module):
         if "lidar_depth" in batch and lc["depth_weight"] > 0:
             cell_w = None
             if lc["depth_thing_weight"] != 1.0:  # cells whose return lies on an object weighted up
-                is_thing = self.labels.index_is_thing.to(targets.device)[targets.clamp_min(0)] & (targets >= 0)
-                cell_w = torch.where(is_thing, float(lc["depth_thing_weight"]), 1.0)
+                cell_w = thing_cell_weight(targets, self.labels.index_is_thing, lc["depth_thing_weight"])
             out["loss_depth"] = lc["depth_weight"] * depth_loss(outputs["depth_logits"], batch["lidar_depth"],
                                                                 self.cfg["lifting"], self.stride, cell_w)
         out.update(self._encoder_losses(outputs, batch, sem_index, valid))

@@ -17,7 +17,7 @@ import torch
 
 from sgetaichi import config as config_mod
 from sgetaichi.models.image_pretrained import IMAGE_PARTS, image_part_state
-from sgetaichi.models.image_semantics import image_semantic_loss, pixel_class_targets
+from sgetaichi.models.image_semantics import image_semantic_loss, pixel_class_targets, thing_cell_weight
 from sgetaichi.models.lifting import depth_loss
 
 from .batch import to_device
@@ -44,10 +44,8 @@ def image_losses(model, batch: dict) -> dict:
     sem_index = model.labels.to_index(batch["semantics"])
     targets = pixel_class_targets(batch["lidar_depth"], sem_index, batch["intrinsics"], batch["cam_to_ego"],
                                   model.grid, model.labels.num_nonfree, model.stride)
-    is_thing = model.labels.index_is_thing.to(targets.device)
-    on_thing = (targets >= 0) & is_thing[targets.clamp_min(0)]
-    cell_w = torch.where(on_thing, float(lc["depth_thing_weight"]), 1.0)
-    cw = torch.where(is_thing, float(lc["thing_weight"]), 1.0)
+    cell_w = thing_cell_weight(targets, model.labels.index_is_thing, lc["depth_thing_weight"])
+    cw = torch.where(model.labels.index_is_thing.to(targets.device), float(lc["thing_weight"]), 1.0)
     out = {"depth": lc["depth_weight"] * depth_loss(depth_logits, batch["lidar_depth"], model.cfg["lifting"],
                                                     model.stride, cell_w),
            "image_sem": lc["image_semantic_weight"] * image_semantic_loss(sem_logits, targets, cw)}
