@@ -23,6 +23,9 @@ DEFAULTS = {
     # a file of the image part (backbone, neck, lifting.head, image_sem_head) trained on the images
     # alone by tools/pretrain_image.py; loaded after model.backbone.pretrained; None = off
     "image_pretrained": None,
+    # True: the pre-trained image part is not trained further (backbone, neck, the depth branch and the
+    # 2D head keep their weights and BatchNorm statistics; the context projection still learns)
+    "freeze_image": False,
     "neck": {"channels": 256, "stride": 16},
     # depth_layers: residual blocks in the depth branch (1 = one 3x3 layer shared with the context)
     "lifting": {"depth_bins": 92, "depth_min": 1.0, "depth_max": 45.0, "context_channels": 256, "mid_channels": 256,

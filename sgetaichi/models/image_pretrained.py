@@ -12,11 +12,35 @@ import os
 import torch
 
 IMAGE_PARTS = ("backbone.", "neck.", "lifting.head.", "image_sem_head.")
+#: what ``model.freeze_image`` keeps fixed: the image part less the context projection, which the
+#: pre-training never trains (its targets are depth and 2D classes), so it stays learnable
+FROZEN_IMAGE_PARTS = ("backbone.", "neck.", "lifting.head.trunk.", "lifting.head.depth_blocks.",
+                      "lifting.head.depth.", "image_sem_head.")
 
 
 def image_part_state(model) -> dict:
     """``{name: tensor}`` of ``model``'s image-part parameters and buffers (CPU copies)."""
     return {k: v.detach().cpu().clone() for k, v in model.state_dict().items() if k.startswith(IMAGE_PARTS)}
+
+
+def freeze_image_part(model) -> list[str]:
+    """Stop training ``FROZEN_IMAGE_PARTS`` of ``model``; returns the frozen parameter names.
+
+    Their BatchNorm layers must also stay in eval mode: ``frozen_image_modules`` lists them for
+    ``model.train()``.
+    """
+    names = []
+    for name, p in model.named_parameters():
+        if name.startswith(FROZEN_IMAGE_PARTS):
+            p.requires_grad_(False)
+            names.append(name)
+    return names
+
+
+def frozen_image_modules(model) -> list:
+    """The BatchNorm modules inside ``FROZEN_IMAGE_PARTS`` (kept in eval mode while training)."""
+    return [m for name, m in model.named_modules()
+            if isinstance(m, torch.nn.modules.batchnorm._BatchNorm) and f"{name}.".startswith(FROZEN_IMAGE_PARTS)]
 
 
 def load_image_part(model, path) -> list[str]:

@@ -21,7 +21,7 @@ from .backbones import build_backbone
 from .gaussian_encoder import FrameInputs, build_encoder, fine_source_channels
 from .labels import LabelSpace
 from .image_semantics import image_semantic_loss, pixel_class_targets, thing_cell_weight
-from .image_pretrained import load_image_part
+from .image_pretrained import freeze_image_part, frozen_image_modules, load_image_part
 from .lifting import Lifting, depth_loss
 from .criterion import assigned_slots, decoder_losses
 from .losses import gaussian_semantic_loss, voxel_semantic_loss
@@ -114,6 +114,13 @@ class OccupancyModel(nn.Module):
         self.register_buffer("loss_calls", torch.zeros((), dtype=torch.long))
         if cfg["image_pretrained"]:   # the image part trained on images alone (tools/pretrain_image.py)
             load_image_part(self, cfg["image_pretrained"])
+        self._frozen_bn = []
+        if cfg.get("freeze_image"):   # the image part keeps its pre-trained weights (no backward through it)
+            if self.image_sem_head is None:
+                raise ValueError("model.freeze_image needs the 2D class head of the pre-trained image part: "
+                                 "set model.loss.image_semantic_weight > 0")
+            freeze_image_part(self)
+            self._frozen_bn = frozen_image_modules(self)
 
     # ------------------------------------------------------------------ state
     def init_state(self, batch: int, device) -> ModelState:
@@ -208,7 +215,7 @@ class OccupancyModel(nn.Module):
                         "encoder_aux": enc.aux, "image_feats": feats})
         if self.voxel_sem_head is not None:
             outputs["voxel_sem_logits"] = self.voxel_sem_head(vox)
-        if self.image_sem_head is not None and self.training:
+        if self.image_sem_head is not None and self.training and self.image_sem_head.weight.requires_grad:
             outputs["image_sem_logits"] = self.image_sem_head(feats.flatten(0, 1)).reshape(
                 b, feats.shape[1], -1, *feats.shape[-2:])
         enc_state = self.encoder.observe(enc.state, occupancy) if enc.state is not None else None
@@ -319,4 +326,7 @@ class OccupancyModel(nn.Module):
             for m in self.backbone.modules():
                 if isinstance(m, nn.BatchNorm2d):
                     m.eval()
+        if mode:
+            for m in self._frozen_bn:   # model.freeze_image: the pre-trained statistics stay
+                m.eval()
         return self

@@ -7,7 +7,7 @@ import torch
 
 from sgetaichi.data.dataset import collate
 from sgetaichi.models import DEFAULTS, build_model, merge
-from sgetaichi.models.image_pretrained import IMAGE_PARTS, image_part_state, load_image_part
+from sgetaichi.models.image_pretrained import FROZEN_IMAGE_PARTS, IMAGE_PARTS, image_part_state, load_image_part
 from sgetaichi.training.image_pretrain import image_losses, pretrain_image
 
 from synthetic import TABLE, SceneFrames, tiny_cfg
@@ -144,3 +144,32 @@ def test_a_checkpoint_is_evaluated_without_the_files_it_was_initialised_from(tmp
     assert cfg["image_pretrained"].endswith("gone.pth")   # the config itself is left alone
     build_model(off, TABLE)
     assert for_checkpoint({"hidden": 4}) == {"hidden": 4}   # a model double's config passes through
+
+
+def test_a_frozen_image_part_keeps_its_weights_and_statistics_while_the_rest_trains():
+    torch.manual_seed(0)
+    model = build_model({**MODEL, "freeze_image": True}, TABLE).train()
+    frozen = {k: v.clone() for k, v in model.state_dict().items() if k.startswith(FROZEN_IMAGE_PARTS)}
+    assert any(".running_mean" in k for k in frozen)   # BatchNorm statistics are among them
+    opt = torch.optim.SGD([p for p in model.parameters() if p.requires_grad], lr=0.1)
+    batch = collate([SceneFrames()[0]])
+    for _ in range(2):
+        out, state = model(batch)
+        losses, _ = model.losses(out, batch, state)
+        opt.zero_grad()
+        losses["loss"].backward()
+        opt.step()
+    for k, v in model.state_dict().items():
+        if k in frozen:
+            assert torch.equal(v, frozen[k]), k
+    names = {k for k, _ in model.named_parameters()}
+    assert all(not p.requires_grad for k, p in model.named_parameters() if k.startswith(FROZEN_IMAGE_PARTS))
+    ctx = model.lifting.head.context.weight   # the projection the pre-training leaves untrained still learns
+    assert ctx.requires_grad and ctx.grad is not None and float(ctx.grad.abs().sum()) > 0
+    assert "loss_image_sem" not in losses and "loss_depth" in losses   # depth is still logged
+    assert {k for k in names if k.startswith(IMAGE_PARTS) and not k.startswith(FROZEN_IMAGE_PARTS)} == {
+        "lifting.head.context.weight", "lifting.head.context.bias"}
+    # a model that trains its image part is unchanged by the key's default
+    assert all(p.requires_grad for p in build_model(MODEL, TABLE).parameters())
+    with pytest.raises(ValueError, match="freeze_image.*image_semantic_weight"):
+        build_model({**tiny_cfg(), "freeze_image": True}, TABLE)
