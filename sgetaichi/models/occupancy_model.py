@@ -114,13 +114,16 @@ class OccupancyModel(nn.Module):
         self.register_buffer("loss_calls", torch.zeros((), dtype=torch.long))
         if cfg["image_pretrained"]:   # the image part trained on images alone (tools/pretrain_image.py)
             load_image_part(self, cfg["image_pretrained"])
-        self._frozen_bn = []
+        # BatchNorm layers that train() keeps in eval mode: the backbone's with backbone.frozen_bn,
+        # the frozen image part's with freeze_image (their pre-trained statistics stay)
+        self._frozen_bn = ([m for m in self.backbone.modules() if isinstance(m, nn.BatchNorm2d)]
+                           if cfg["backbone"].get("frozen_bn") else [])
         if cfg.get("freeze_image"):   # the image part keeps its pre-trained weights (no backward through it)
             if self.image_sem_head is None:
                 raise ValueError("model.freeze_image needs the 2D class head of the pre-trained image part: "
                                  "set model.loss.image_semantic_weight > 0")
             freeze_image_part(self)
-            self._frozen_bn = frozen_image_modules(self)
+            self._frozen_bn += [m for m in frozen_image_modules(self) if m not in self._frozen_bn]
 
     # ------------------------------------------------------------------ state
     def init_state(self, batch: int, device) -> ModelState:
@@ -322,11 +325,7 @@ class OccupancyModel(nn.Module):
 
     def train(self, mode: bool = True):
         super().train(mode)
-        if mode and self.cfg["backbone"].get("frozen_bn"):
-            for m in self.backbone.modules():
-                if isinstance(m, nn.BatchNorm2d):
-                    m.eval()
         if mode:
-            for m in self._frozen_bn:   # model.freeze_image: the pre-trained statistics stay
+            for m in self._frozen_bn:
                 m.eval()
         return self

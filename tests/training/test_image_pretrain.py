@@ -173,3 +173,16 @@ def test_a_frozen_image_part_keeps_its_weights_and_statistics_while_the_rest_tra
     assert all(p.requires_grad for p in build_model(MODEL, TABLE).parameters())
     with pytest.raises(ValueError, match="freeze_image.*image_semantic_weight"):
         build_model({**tiny_cfg(), "freeze_image": True}, TABLE)
+
+
+def test_train_mode_keeps_the_frozen_batchnorm_layers_in_eval_mode():
+    def bn(model, prefix):
+        return [m for n, m in model.named_modules() if n.startswith(prefix) and isinstance(m, torch.nn.BatchNorm2d)]
+
+    frozen_bn = build_model({**MODEL, "backbone": {**MODEL["backbone"], "frozen_bn": True}}, TABLE).train()
+    assert bn(frozen_bn, "backbone.") and not any(m.training for m in bn(frozen_bn, "backbone."))
+    assert all(m.training for m in bn(frozen_bn, "lifting."))   # only the backbone's
+    both = build_model({**MODEL, "freeze_image": True, "backbone": {**MODEL["backbone"], "frozen_bn": True}},
+                       TABLE).train()
+    assert not any(m.training for m in bn(both, "backbone.") + bn(both, "lifting.head.trunk."))
+    assert all(m.training for m in bn(build_model(MODEL, TABLE).train(), ""))
