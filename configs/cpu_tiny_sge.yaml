@@ -11,6 +11,10 @@ model:
   # this budget (mean over iterations 200-540: 9.95 against 7.50 per-frame, 7.43 with DS off)
   loss: {depth_splat_weight: 0.2}
 train:
-  # the clip stage builds the state on 2 warm-up frames (encoder only, no gradient) before
-  # its 2 supervised frames; the single-frame stage is cpu_tiny's (a fresh state per frame)
-  multi: {warmup_frames: 2}
+  # the carried state trains only in the clip stage (the single-frame stage starts every frame
+  # from a fresh state), so SGE moves 150 single-frame iterations into 60 more clip iterations:
+  # 950 + 140 against cpu_tiny's 1100 + 80, at about the same CPU time (README: mIoU 21.7 -> 22.7
+  # over 3 seeds). Each clip builds the state on 2 warm-up frames (encoder only, no gradient)
+  # before its 2 supervised frames.
+  single: {max_iters: 950}
+  multi: {max_iters: 140, warmup_frames: 2}

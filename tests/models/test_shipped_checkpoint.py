@@ -13,12 +13,15 @@ import torch
 
 REPO = Path(__file__).resolve().parents[2]
 
-# measured when shipped (the pre-trained image part recipe; per-frame seed 2, SGE seed 1):
-#   tools/test.py configs/<name>.yaml checkpoints/<name>.pth data.root=SLICE
+# measured when shipped (per-frame: the pre-trained image part recipe, seed 2; SGE: its
+# 950 + 140-iteration schedule, seed 1):
+#   tools/test.py configs/<name>.yaml checkpoints/<name>.pth data.root=SLICE, with torch on one
+#   thread as tests/models/conftest.py sets it (SGE's score moves in the 4th digit on 2 threads:
+#   sums whose last bits depend on the thread count feed its sampling and pruning)
 PINNED = {"cpu_tiny": {"mIoU": 0.28170255368298264, "IoU": 0.8057458446179173, "STQ": 0.0456477579989868,
                        "AQ": 0.007396872279258783, "mIoU_things": 0.03935497884752635},
-          "cpu_tiny_sge": {"mIoU": 0.28824415486257554, "IoU": 0.8593921218063325, "STQ": 0.05562795781652626,
-                           "AQ": 0.010735585227435254, "mIoU_things": 0.025615030706697704}}
+          "cpu_tiny_sge": {"mIoU": 0.285910874324659, "IoU": 0.8338496198254013, "STQ": 0.0441447846265116,
+                           "AQ": 0.006815977231800658, "mIoU_things": 0.02985422386237997}}
 
 
 @pytest.fixture(scope="module")
