@@ -29,6 +29,8 @@ CASES = {
     "test.py": lambda t: (["configs/cpu_tiny.yaml", t / "nope.pth", "--ti-arch", "cpu"], [str(t / "nope.pth")]),
     "pretrain_image.py": lambda t: (["configs/cpu_tiny.yaml", f"data.root={t / 'no_data'}", "--out", t / "img.pth",
                                      "--iters", "1", "--ti-arch", "cpu"], [str(t / "no_data")]),
+    "profile_step.py": lambda t: (["configs/cpu_tiny.yaml", f"data.root={t / 'no_data'}", "--iters", "1",
+                                   "--ti-arch", "cpu"], [str(t / "no_data")]),
     "readouts.py": lambda t: (["configs/cpu_tiny.yaml", t / "nope.pth", "--ti-arch", "cpu"], [str(t / "nope.pth")]),
     "stream.py": lambda t: (["configs/cpu_tiny_sge.yaml", t / "nope.pth", "--root", t / "no_data", "--out", t / "s",
                              "--ti-arch", "cpu"], [str(t / "no_data")]),

@@ -1,0 +1,78 @@
+"""The step profiler: it runs the trainer's real step, its parts add up, and it leaves nothing patched."""
+import pytest
+import torch
+
+from sgetaichi.training import Trainer
+from sgetaichi.training.step_profile import PartClock, format_profile, profile_steps
+
+import training_double as d
+
+
+def trainer(tmp_path, **train):
+    return Trainer(d.base_config(batch_size=2, **train), tmp_path, d.COMPONENTS)
+
+
+def parts(res) -> dict:
+    return {r["part"]: r["seconds"] for r in res["parts"]}
+
+
+def test_profile_runs_real_optimiser_steps_and_its_parts_add_up(tmp_path):
+    t = trainer(tmp_path)
+    before = {n: p.detach().clone() for n, p in t.model.named_parameters()}
+    res = profile_steps(t, "single", iters=3, warmup=1)
+    moved = [n for n, p in t.model.named_parameters() if not torch.equal(p, before[n])]
+    assert "backbone.weight" in moved and "head.weight" in moved   # 4 optimiser steps happened
+    p = parts(res)
+    for name in ("data", "forward", "forward/backbone", "forward/head", "losses", "backward", "optimiser step",
+                 "rest of the step", "forward/(model's own code)"):
+        assert name in p, name
+    assert all(v >= 0 for k, v in p.items() if k != "forward/(model's own code)")
+    # the sub-modules are inside the forward; the top-level parts tile the iteration
+    assert p["forward/backbone"] + p["forward/head"] <= p["forward"] + 1e-6
+    top = sum(p[k] for k in ("data", "forward", "losses", "backward", "optimiser step", "rest of the step"))
+    assert top == pytest.approx(res["seconds_per_iteration"], rel=0.05, abs=2e-3)
+    assert res["iterations"] == 3 and res["stage"] == "single"
+    assert "s per iteration over 3 iterations" in format_profile(res)
+
+
+def test_profile_leaves_nothing_patched(tmp_path):
+    t = trainer(tmp_path)
+    backward, step = torch.Tensor.backward, type(t.model).losses
+    profile_steps(t, "single", iters=1, warmup=0, top_ops=3, op_iters=1)
+    assert torch.Tensor.backward is backward
+    assert "losses" not in vars(t.model) and type(t.model).losses is step
+    assert not hasattr(t.optimizer.step, "part_clock")
+    assert all(not m._forward_hooks and not m._forward_pre_hooks for m in t.model.modules())
+
+
+def test_profile_lists_operators_and_warmup_frames(tmp_path):
+    t = trainer(tmp_path, single={"enabled": False}, multi={"epochs": 1, "clip_len": 2, "warmup_frames": 1})
+    res = profile_steps(t, "multi", iters=2, warmup=1, top_ops=5, op_iters=1)
+    assert "warm-up frames" in parts(res)
+    assert 0 < len(res["top_ops"]) <= 5
+    assert all(r["self_cpu_s"] > 0 and r["calls"] >= 1 for r in res["top_ops"])
+    ops = [r["self_cpu_s"] for r in res["top_ops"]]
+    assert ops == sorted(ops, reverse=True)
+
+
+def test_profile_of_a_disabled_stage_is_an_error_naming_it(tmp_path):
+    t = trainer(tmp_path, multi={"enabled": False})
+    with pytest.raises(ValueError, match="'multi' is not enabled"):
+        profile_steps(t, "multi")
+    with pytest.raises(ValueError, match="iters must be >= 1"):
+        profile_steps(t, "single", iters=0)
+
+
+def test_part_clock_times_only_while_on_and_unwraps():
+    class Box:
+        def f(self, x):
+            return x + 1
+
+    box, clock = Box(), PartClock()
+    clock.wrap(box, "f", "f")
+    assert box.f(1) == 2 and "f" not in clock.seconds      # off: not timed
+    clock.on = True
+    box.f(1)
+    assert clock.seconds["f"] > 0
+    clock.remove()
+    assert "f" not in vars(box) and box.f(1) == 2

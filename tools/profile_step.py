@@ -1,0 +1,73 @@
+#!/usr/bin/env python
+"""Profile a config's training iteration on its real data: where the step's time goes.
+
+    python tools/profile_step.py configs/cpu_tiny.yaml --ti-arch cpu --iters 10 --top-ops 25
+    python tools/profile_step.py configs/cpu_tiny_sge.yaml --ti-arch cpu --stage multi train.num_threads=1
+
+Runs ``--warmup`` untimed then ``--iters`` timed iterations of the trainer's own step
+(forward, losses, backward, optimiser), and prints seconds per iteration split into
+data loading, each sub-module's forward, the losses, the backward pass and the
+optimiser step; ``--top-ops N`` adds the N operators with the most self CPU time from
+a ``torch.profiler`` pass. Nothing is saved but ``--json``. ``tools/bench_model.py``
+times the model on random inputs instead, beside SGE and the paper-scale config.
+The work is done by ``sgetaichi.training.step_profile``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+
+from sgetaichi import cli
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("config", help="YAML config (see configs/)")
+    p.add_argument("overrides", nargs="*", help="key=value config overrides, e.g. train.num_threads=1")
+    p.add_argument("--stage", choices=("single", "multi"), default="single", help="which stage's step")
+    p.add_argument("--iters", type=int, default=10, help="timed iterations (default 10)")
+    p.add_argument("--warmup", type=int, default=3, help="untimed iterations first (Taichi compiles; default 3)")
+    p.add_argument("--top-ops", type=int, default=0, help="also list this many operators by self CPU time")
+    p.add_argument("--op-iters", type=int, default=2, help="iterations of the profiler pass (default 2)")
+    p.add_argument("--seed", type=int, help="overrides train.seed")
+    p.add_argument("--json", help="also write the result here")
+    p.add_argument("--ti-arch", choices=("cpu", "cuda", "auto"), default="auto", help="Taichi / torch device")
+    cli.add_debug_flag(p)
+    args = p.parse_intermixed_args(argv)
+    for name in ("iters", "op_iters"):
+        if getattr(args, name) < 1:
+            raise cli.CommandError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    for name in ("warmup", "top_ops"):
+        if getattr(args, name) < 0:
+            raise cli.CommandError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    from sgetaichi.training import launch
+
+    ctx = launch.start(args.ti_arch)
+    from sgetaichi import config as config_mod
+    from sgetaichi.training import Components, Trainer
+    from sgetaichi.training.step_profile import format_profile, profile_steps
+
+    comp = Components.default()
+    overrides = list(args.overrides) + ([f"train.seed={args.seed}"] if args.seed is not None else [])
+    cfg = config_mod.load_config(args.config, overrides, comp.model_defaults, comp.build_dataset)
+    with tempfile.TemporaryDirectory(prefix="profile_step_") as work:
+        trainer = Trainer(cfg, work, comp, ctx)
+        res = profile_steps(trainer, args.stage, args.iters, args.warmup, args.top_ops, args.op_iters)
+    res["config"] = args.config
+    res["overrides"] = list(args.overrides)
+    print(format_profile(res))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(res, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    cli.run_main(main)
