@@ -11,6 +11,8 @@ import os
 
 import torch
 
+from .backbones.checkpoint import read_state_file
+
 IMAGE_PARTS = ("backbone.", "neck.", "lifting.head.", "image_sem_head.")
 #: what ``model.freeze_image`` keeps fixed: the image part less the context projection, which the
 #: pre-training never trains (its targets are depth and 2D classes), so it stays learnable
@@ -53,15 +55,8 @@ def load_image_part(model, path) -> list[str]:
         FileNotFoundError / ValueError naming ``path`` and the keys at fault.
     """
     path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"model.image_pretrained: file not found: {path}")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:   # pickle, zip and torch errors alike
-        raise ValueError(f"model.image_pretrained: {path} could not be read: {exc}") from exc
-    if isinstance(state, dict) and isinstance(state.get("state_dict"), dict):
-        state = state["state_dict"]
-    if not isinstance(state, dict) or not all(hasattr(v, "shape") for v in state.values()):
+    state = read_state_file(path, "model.image_pretrained")
+    if not all(hasattr(v, "shape") for v in state.values()):
         raise ValueError(f"model.image_pretrained: {path} is not a flat state dict of tensors")
     own = {k: v for k, v in model.state_dict().items() if k.startswith(IMAGE_PARTS)}
     counter = "num_batches_tracked"

@@ -6,6 +6,33 @@ import os
 import torch
 
 
+def read_state_file(path, what: str, weights_only: bool = True, wrappers=("state_dict",)) -> dict:
+    """The dict stored in the torch file at ``path``, unwrapped from the first of ``wrappers`` it has.
+
+    ``what`` names the file in the errors (e.g. ``"model.image_pretrained"``).
+    ``weights_only=False`` is for public checkpoints that pickle more than tensors.
+
+    Raises:
+        FileNotFoundError: ``path`` does not exist.
+        ValueError: the file cannot be read as a torch checkpoint, or holds no dict.
+    """
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{what}: file not found: {path}")
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=weights_only)
+    except Exception as exc:  # pickle, zip and torch errors alike
+        raise ValueError(f"{what}: {path} could not be read: {exc}") from exc
+    if isinstance(obj, dict):
+        for key in wrappers:
+            if key in obj and isinstance(obj[key], dict):
+                obj = obj[key]
+                break
+    if not isinstance(obj, dict):
+        raise ValueError(f"{what}: {path} holds a {type(obj).__name__}, not a state dict")
+    return obj
+
+
 def load_state_dict_file(path, prefixes=()) -> dict:
     """A flat ``{name: tensor}`` from a torch checkpoint at ``path``.
 
@@ -16,20 +43,8 @@ def load_state_dict_file(path, prefixes=()) -> dict:
         FileNotFoundError: ``path`` does not exist.
         ValueError: the file cannot be read as a torch checkpoint.
     """
-    path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"backbone checkpoint not found: {path}")
-    try:
-        obj = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:  # pickle, zip and torch errors alike
-        raise ValueError(f"backbone checkpoint {path} could not be read: {exc}") from exc
-    if isinstance(obj, dict):
-        for key in ("state_dict", "model", "model_state"):
-            if key in obj and isinstance(obj[key], dict):
-                obj = obj[key]
-                break
-    if not isinstance(obj, dict):
-        raise ValueError(f"backbone checkpoint {path} holds a {type(obj).__name__}, not a state dict")
+    obj = read_state_file(path, "backbone checkpoint", weights_only=False,
+                          wrappers=("state_dict", "model", "model_state"))
     out = {}
     for k, v in obj.items():
         if not hasattr(v, "shape"):
