@@ -8,8 +8,8 @@ itself, e.g. the splat), the losses, the backward pass and the optimiser step pl
 finite checks. An optional ``torch.profiler`` pass lists the operators with the most
 self CPU time, forward and backward alike.
 
-The timers read ``time.perf_counter`` around synchronous CPU work, so they are exact on
-the CPU backend; on CUDA they would time kernel launches, not kernels.
+The timers read ``time.perf_counter``; on CUDA each one first waits for the device
+(``torch.cuda.synchronize``), so that a part is charged its kernels, not their launches.
 """
 from __future__ import annotations
 
@@ -26,19 +26,25 @@ from .schedule import build_optimizer, build_scheduler
 class PartClock:
     """Wall seconds summed per named part, over the iterations being timed."""
 
-    def __init__(self):
+    def __init__(self, cuda: bool = False):
         self.seconds: dict = defaultdict(float)
         self._open: dict = {}
         self._undo: list = []
         self.on = False
+        self.cuda = cuda
+
+    def _now(self) -> float:
+        if self.cuda:
+            torch.cuda.synchronize()
+        return time.perf_counter()
 
     def start(self, name: str) -> None:
         if self.on:
-            self._open[name] = time.perf_counter()
+            self._open[name] = self._now()
 
     def stop(self, name: str) -> None:
         if self.on and name in self._open:
-            self.seconds[name] += time.perf_counter() - self._open.pop(name)
+            self.seconds[name] += self._now() - self._open.pop(name)
 
     def wrap(self, owner, attr: str, name: str) -> None:
         """Time every call of ``owner.attr`` (an instance or class attribute) as ``name``."""
@@ -57,9 +63,15 @@ class PartClock:
         setattr(owner, attr, timed)
         self._undo.append(lambda: setattr(owner, attr, inner) if had else delattr(owner, attr))
 
-    def hook_module(self, module: torch.nn.Module, name: str) -> None:
-        """Time ``module``'s forward (its __call__, hooks included) as ``name``."""
-        pre = module.register_forward_pre_hook(lambda *_: self.start(name))
+    def hook_module(self, module: torch.nn.Module, name: str, within: str | None = None) -> None:
+        """Time ``module``'s forward (its __call__, hooks included) as ``name``; with ``within``,
+        only the calls made while that part is being timed (a sub-module outside the forward,
+        e.g. in SGE's warm-up frames, is not charged to the forward)."""
+        def maybe_start(*_):
+            if within is None or within in self._open:
+                self.start(name)
+
+        pre = module.register_forward_pre_hook(maybe_start)
         post = module.register_forward_hook(lambda *_: self.stop(name))
         self._undo += [pre.remove, post.remove]
 
@@ -73,7 +85,7 @@ def _install(clock: PartClock, trainer) -> None:
     model = trainer.model
     clock.hook_module(model, "forward")
     for name, child in model.named_children():
-        clock.hook_module(child, f"forward/{name}")
+        clock.hook_module(child, f"forward/{name}", within="forward")
     clock.wrap(model, "losses", "losses")
     if callable(getattr(model, "warmup", None)):
         clock.wrap(model, "warmup", "warm-up frames")
@@ -122,7 +134,7 @@ def profile_steps(trainer, stage: str = "single", iters: int = 10, warmup: int =
     trainer.scheduler = build_scheduler(trainer.optimizer, max(total, warmup + iters + op_iters),
                                         trainer.tcfg["schedule"])
     trainer.model.train()
-    clock = PartClock()
+    clock = PartClock(cuda=trainer.device.type == "cuda")
     _install(clock, trainer)   # after the scheduler, whose own wrapper of the optimiser's step stays inside
 
     def batches():

@@ -48,7 +48,7 @@ def test_profile_leaves_nothing_patched(tmp_path):
 def test_profile_lists_operators_and_warmup_frames(tmp_path):
     t = trainer(tmp_path, single={"enabled": False}, multi={"epochs": 1, "clip_len": 2, "warmup_frames": 1})
     res = profile_steps(t, "multi", iters=2, warmup=1, top_ops=5, op_iters=1)
-    assert "warm-up frames" in parts(res)
+    assert parts(res)["warm-up frames"] > 0
     assert 0 < len(res["top_ops"]) <= 5
     assert all(r["self_cpu_s"] > 0 and r["calls"] >= 1 for r in res["top_ops"])
     ops = [r["self_cpu_s"] for r in res["top_ops"]]
@@ -76,3 +76,18 @@ def test_part_clock_times_only_while_on_and_unwraps():
     assert clock.seconds["f"] > 0
     clock.remove()
     assert "f" not in vars(box) and box.f(1) == 2
+
+
+def test_a_sub_module_is_timed_only_inside_its_parent_part():
+    """SGE's warm-up frames run the encoder outside the model's forward: not charged to it."""
+    layer, clock = torch.nn.Linear(2, 2), PartClock()
+    clock.hook_module(layer, "forward/layer", within="forward")
+    clock.on = True
+    layer(torch.zeros(1, 2))                       # outside the forward
+    assert "forward/layer" not in clock.seconds
+    clock.start("forward")
+    layer(torch.zeros(1, 2))
+    clock.stop("forward")
+    assert 0 < clock.seconds["forward/layer"] <= clock.seconds["forward"]
+    clock.remove()
+    assert not layer._forward_hooks and not layer._forward_pre_hooks
