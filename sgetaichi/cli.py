@@ -64,6 +64,15 @@ class CommandError(Exception):
     """A tool's own expected failure (a bad argument, an output folder that is not empty)."""
 
 
+def require_at_least(args, minimum: int, *names: str) -> None:
+    """A :class:`CommandError` naming the first option among ``names`` (argparse dests, e.g.
+    ``"batch_size"`` for ``--batch-size``) whose value is below ``minimum``; None (unset) passes."""
+    for name in names:
+        value = getattr(args, name)
+        if value is not None and value < minimum:
+            raise CommandError(f"--{name.replace('_', '-')} must be >= {minimum}, got {value}")
+
+
 def add_debug_flag(parser) -> None:
     """Add ``--debug`` to an argparse parser (run_main reads it; the parser only documents it)."""
     parser.add_argument(DEBUG_FLAG, action="store_true",

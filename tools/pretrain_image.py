@@ -37,11 +37,8 @@ def parse_args(argv=None):
     p.add_argument("--ti-arch", choices=("cpu", "cuda", "auto"), default="auto", help="Taichi / torch device")
     cli.add_debug_flag(p)
     args = p.parse_intermixed_args(argv)
-    if args.val_every < 0:
-        raise cli.CommandError(f"--val-every must be >= 0, got {args.val_every}")
-    for name in ("iters", "batch_size", "save_every"):
-        if getattr(args, name) < 1:
-            raise cli.CommandError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    cli.require_at_least(args, 0, "val_every")
+    cli.require_at_least(args, 1, "iters", "batch_size", "save_every")
     return args
 
 

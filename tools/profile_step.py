@@ -36,12 +36,8 @@ def parse_args(argv=None):
     p.add_argument("--ti-arch", choices=("cpu", "cuda", "auto"), default="auto", help="Taichi / torch device")
     cli.add_debug_flag(p)
     args = p.parse_intermixed_args(argv)
-    for name in ("iters", "op_iters"):
-        if getattr(args, name) < 1:
-            raise cli.CommandError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    for name in ("warmup", "top_ops"):
-        if getattr(args, name) < 0:
-            raise cli.CommandError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    cli.require_at_least(args, 1, "iters", "op_iters")
+    cli.require_at_least(args, 0, "warmup", "top_ops")
     return args
 
 

@@ -27,8 +27,7 @@ def parse_args(argv=None):
     p.add_argument("--ti-arch", choices=("cpu", "cuda", "auto"), default="auto", help="Taichi / torch device")
     cli.add_debug_flag(p)
     args = p.parse_intermixed_args(argv)
-    if args.every < 1:
-        raise cli.CommandError(f"--every must be >= 1, got {args.every}")
+    cli.require_at_least(args, 1, "every")
     return args
 
 

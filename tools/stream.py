@@ -43,8 +43,7 @@ def parse_args(argv=None):
     p.add_argument("--ti-arch", choices=("cpu", "cuda", "auto"), default="auto", help="Taichi / torch device")
     cli.add_debug_flag(p)
     args = p.parse_intermixed_args(argv)
-    if args.frames is not None and args.frames < 1:
-        raise cli.CommandError(f"--frames must be >= 1, got {args.frames}")
+    cli.require_at_least(args, 1, "frames")
     if args.loop and args.frames is None:
         raise cli.CommandError("--loop needs --frames (how many frames in all)")
     return args

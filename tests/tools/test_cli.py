@@ -110,3 +110,12 @@ def test_debug_flag_is_documented():
     p = argparse.ArgumentParser()
     cli.add_debug_flag(p)
     assert "--debug" in p.format_help()
+
+
+def test_require_at_least_names_the_first_option_below_its_bound():
+    from types import SimpleNamespace
+
+    args = SimpleNamespace(iters=3, batch_size=0, save_every=-1, frames=None)
+    cli.require_at_least(args, 0, "iters", "batch_size", "frames")   # None: an unset optional passes
+    with pytest.raises(cli.CommandError, match=r"^--batch-size must be >= 1, got 0$"):
+        cli.require_at_least(args, 1, "iters", "batch_size", "save_every")
