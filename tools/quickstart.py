@@ -79,6 +79,21 @@ def grid_overrides(data_root: Path) -> list[str]:
     return [f"model.grid.pc_range=[{','.join(f'{v:g}' for v in rng)}]", f"model.grid.voxel_size={vs:g}"]
 
 
+def preset_drift(data_root: Path, preset: str) -> list[str]:
+    """The preset fields in which the stored world differs from today's ``preset`` (a world generated
+    before the preset changed: the shipped figures were measured on today's)."""
+    from dataclasses import asdict
+
+    from sgetaichi.data.synthetic import get_preset
+
+    try:
+        stored = json.loads((data_root / "synthetic_meta.json").read_text())["preset"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return []          # grid_overrides names an unreadable file
+    now = json.loads(json.dumps(asdict(get_preset(preset))))     # tuples as the stored lists
+    return sorted(k for k in now if k != "name" and stored.get(k) != now[k])
+
+
 def export_occupancy(pred_file: Path, data_root: Path, out: Path) -> Path:
     """The predicted occupancy of one frame as coloured voxel cubes (.ply, open3d)."""
     import numpy as np
@@ -110,6 +125,11 @@ def main(argv=None) -> int:
 
     if (data / "synthetic_meta.json").is_file():
         print(f"[quickstart] using the synthetic world already in {data}")
+        drift = preset_drift(data, args.preset)
+        if drift:
+            print(f"[quickstart] note: this world was generated with another '{args.preset}' preset "
+                  f"(differs in {', '.join(drift)}): the shipped model's figures in the README were measured "
+                  f"on today's; remove {data} to regenerate it")
     else:
         if data.exists() and any(data.iterdir()):
             raise cli.CommandError(f"[quickstart] {data} exists but holds no finished synthetic world "

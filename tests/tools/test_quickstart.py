@@ -43,6 +43,26 @@ def test_quickstart_preset_test_checkpoint_none(tmp_path):
     assert "test.py: error: checkpoint" in r.stderr and "model.grid" in r.stderr, r.stderr[-3000:]
 
 
+def test_quickstart_notes_a_world_of_an_older_preset(tmp_path):
+    """A world generated before the preset changed (the tiny preset was 256x112 until it moved to
+    384x168) is named field by field; a world of today's preset is not."""
+    import importlib.util
+    from dataclasses import asdict
+
+    from sgetaichi.data.synthetic import get_preset
+
+    spec = importlib.util.spec_from_file_location("quickstart", ROOT / "tools" / "quickstart.py")
+    qs = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(qs)
+    meta = {"preset": json.loads(json.dumps(asdict(get_preset("tiny"))))}
+    (tmp_path / "synthetic_meta.json").write_text(json.dumps(meta))
+    assert qs.preset_drift(tmp_path, "tiny") == []
+    meta["preset"]["image_size"], meta["preset"]["frames"] = [256, 112], 4
+    (tmp_path / "synthetic_meta.json").write_text(json.dumps(meta))
+    assert qs.preset_drift(tmp_path, "tiny") == ["frames", "image_size"]
+    assert qs.preset_drift(tmp_path / "missing", "tiny") == []
+
+
 def readme_command(tool: str) -> list[str]:
     lines = [ln.strip() for ln in (ROOT / "README.md").read_text().splitlines()
              if ln.strip().startswith(f"python tools/{tool}")]
