@@ -53,7 +53,7 @@ def decoder_losses(outputs: dict, segments: list, pts: torch.Tensor, seg_pts: li
         seg_pts: list per sample of (S_b, P) targets at the points; slot_gt: (B, Q_i) GT
         instance id each slot tracked last frame (-1 none).
         lc: the ``model.loss`` section (weights, ``class_loss``, ``mask_pos_weight``,
-            ``box_weight``, ``semantic``, ``matcher`` with ``per_layer``).
+            ``decoder_thing_weight``, ``box_weight``, ``semantic``, ``matcher`` with ``per_layer``).
         box_t / box_w: lists per sample of (S_b, 10) box targets and their weights
             (:func:`matching.box_targets`), needed when ``boxes`` is in ``outputs``.
     Returns:
@@ -70,10 +70,9 @@ def decoder_losses(outputs: dict, segments: list, pts: torch.Tensor, seg_pts: li
     dev = cls_l[-1].device
     w = stream_weights(lc)
     (ci, mi, di), (cs, ms, ds) = w["instance"], w["semantic"]
-    query_cls_w = None
-    if cs != ci:
-        query_cls_w = torch.cat([torch.full((num_instance,), ci), torch.full((q_total - num_instance,), cs)]).to(dev)
+    stream_cls_w = torch.cat([torch.full((num_instance,), ci), torch.full((q_total - num_instance,), cs)]).to(dev)
     pos_w = float(lc.get("mask_pos_weight", 1.0))
+    thing_w = float(lc.get("decoder_thing_weight", 1.0))
     point_logits = [mask_logits(emb_l[li], feats, pts) for li in range(layers)]
     last = _assign(cls_l[-1], point_logits[-1], seg_pts, segments, slot_gt, num_instance, mc,
                    None if boxes_l is None else boxes_l[-1], box_t, box_w)
@@ -89,6 +88,7 @@ def decoder_losses(outputs: dict, segments: list, pts: torch.Tensor, seg_pts: li
         mask_i = mask_s = dice_i = dice_s = pl.sum() * 0.0
         box = None if boxes_l is None else boxes_l[li].sum() * 0.0  # keeps the box head in the graph
         n_masks, n_boxes = 0, 0
+        query_w = None if thing_w == 1.0 else torch.ones(b, q_total, device=dev)
         for i in range(b):
             ok = torch.nonzero(assign[i] >= 0).squeeze(1).to(dev)
             q_idx = assign[i].to(dev)[ok]
@@ -99,22 +99,28 @@ def decoder_losses(outputs: dict, segments: list, pts: torch.Tensor, seg_pts: li
             t = seg_pts[i][ok]
             inst = q_idx < num_instance
             lg = pl[i, q_idx]
+            row_w = None
+            if query_w is not None:  # matched thing segments count thing_w times in every set loss
+                row_w = torch.where(segments[i].is_thing[ok].to(dev), thing_w, 1.0)
+                query_w[i, q_idx] = row_w
+            sub = (lambda m: None) if row_w is None else (lambda m: row_w[m])
             if bool(inst.any()):
-                mask_i = mask_i + mask_bce(lg[inst], t[inst], pos_w)
-                dice_i = dice_i + dice_loss(lg[inst], t[inst])
+                mask_i = mask_i + mask_bce(lg[inst], t[inst], pos_w, sub(inst))
+                dice_i = dice_i + dice_loss(lg[inst], t[inst], sub(inst))
             if bool((~inst).any()):
-                mask_s = mask_s + mask_bce(lg[~inst], t[~inst])
-                dice_s = dice_s + dice_loss(lg[~inst], t[~inst])
+                mask_s = mask_s + mask_bce(lg[~inst], t[~inst], 1.0, sub(~inst))
+                dice_s = dice_s + dice_loss(lg[~inst], t[~inst], sub(~inst))
             if box is not None:
                 thing = inst & segments[i].is_thing[ok]
                 if bool(thing.any()):
                     box = box + box_l1_loss(boxes_l[li][i, q_idx[thing]], box_t[i][ok[thing]], box_w[i][ok[thing]])
                     n_boxes += int(thing.sum())
         num_masks = max(1.0, float(n_masks))
-        if query_cls_w is None:
+        if query_w is None and cs == ci:
             total["loss_cls"] = total["loss_cls"] + ci * class_loss(cls_l[li], target_cls, num_masks, lc)
         else:
-            total["loss_cls"] = total["loss_cls"] + class_loss(cls_l[li], target_cls, num_masks, lc, query_cls_w)
+            qw = stream_cls_w if query_w is None else stream_cls_w * query_w
+            total["loss_cls"] = total["loss_cls"] + class_loss(cls_l[li], target_cls, num_masks, lc, qw)
         total["loss_mask"] = total["loss_mask"] + (mi * mask_i + ms * mask_s) / num_masks
         total["loss_dice"] = total["loss_dice"] + (di * dice_i + ds * dice_s) / num_masks
         if box is not None:

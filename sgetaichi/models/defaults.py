@@ -86,6 +86,8 @@ DEFAULTS = {
         "class_weight": 2.0, "mask_weight": 5.0, "dice_weight": 5.0, "no_object_weight": 0.1,
         "class_loss": "ce", "focal_alpha": 0.25, "focal_gamma": 2.0,  # "ce" (softmax) | "focal" (sigmoid)
         "mask_pos_weight": 1.0,  # BCE weight of the positive points of instance masks
+        # weight of a matched thing segment in the class, mask and Dice terms (1 = unweighted, as LaGS)
+        "decoder_thing_weight": 1.0,
         "box_weight": 0.25,      # box L1 (only with model.decoder.box_head)
         "semantic": {"class_weight": None, "mask_weight": None, "dice_weight": None},
         # matching costs; class_cost "prob" (-softmax) | "focal"; box: L1 cost weight (0 = off);

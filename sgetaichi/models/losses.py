@@ -5,11 +5,13 @@ import torch
 import torch.nn.functional as F
 
 
-def dice_loss(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
-    """Sum over rows of 1 - Dice between sigmoid(logits) (M, P) and targets (M, P)."""
+def dice_loss(logits: torch.Tensor, targets: torch.Tensor, row_weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Sum over rows of 1 - Dice between sigmoid(logits) (M, P) and targets (M, P), each row times
+    ``row_weight`` (M,) if given."""
     s = logits.float().sigmoid()
     t = targets.to(s.dtype)
-    return (1 - (2 * (s * t).sum(-1) + 1) / (s.sum(-1) + t.sum(-1) + 1)).sum()
+    per_row = 1 - (2 * (s * t).sum(-1) + 1) / (s.sum(-1) + t.sum(-1) + 1)
+    return (per_row if row_weight is None else per_row * row_weight.to(per_row.dtype)).sum()
 
 
 def sigmoid_focal_loss(logits: torch.Tensor, targets: torch.Tensor, alpha: float = 0.25,
@@ -42,8 +44,8 @@ def class_loss(class_logits: torch.Tensor, targets_cls: torch.Tensor, num_masks:
             queries) or "focal" (sigmoid focal loss over the C classes, no object = all
             zeros, the no-object logit unused, summed and divided by ``num_masks``, as
             Deformable DETR / LaGS), ``focal_alpha``, ``focal_gamma``.
-        query_weight: optional (Q,) per-query factor (a stream's class weight relative to
-            ``class_weight``); None = 1.
+        query_weight: optional (Q,) or (B, Q) per-query factor (a stream's class weight, a
+            matched thing's weight); None = 1.
     """
     kind = cfg.get("class_loss", "ce")
     n_cls = class_logits.shape[-1]
@@ -54,7 +56,7 @@ def class_loss(class_logits: torch.Tensor, targets_cls: torch.Tensor, num_masks:
             return F.cross_entropy(class_logits.flatten(0, 1), targets_cls.flatten(), weight=weight)
         ce = F.cross_entropy(class_logits.flatten(0, 1), targets_cls.flatten(), weight=weight, reduction="none")
         w = weight[targets_cls.flatten()]
-        qw = query_weight.to(ce.dtype).repeat(class_logits.shape[0])
+        qw = query_weight.to(ce.dtype).expand(targets_cls.shape).flatten()
         return (ce * qw).sum() / w.sum()
     if kind == "focal":
         onehot = F.one_hot(targets_cls, n_cls)[..., :-1]
@@ -66,12 +68,15 @@ def class_loss(class_logits: torch.Tensor, targets_cls: torch.Tensor, num_masks:
     raise ValueError(f"model.loss.class_loss must be 'ce' or 'focal', got {kind!r}")
 
 
-def mask_bce(logits: torch.Tensor, targets: torch.Tensor, pos_weight: float = 1.0) -> torch.Tensor:
-    """Sum over rows of the mean over points of BCE between mask logits (M, P) and targets (M, P);
-    positives weighted ``pos_weight`` (LaGS weighs instance-mask positives 8: a mask is mostly negatives)."""
+def mask_bce(logits: torch.Tensor, targets: torch.Tensor, pos_weight: float = 1.0,
+             row_weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Sum over rows of the mean over points of BCE between mask logits (M, P) and targets (M, P),
+    each row times ``row_weight`` (M,) if given; positives weighted ``pos_weight`` (LaGS weighs
+    instance-mask positives 8: a mask is mostly negatives)."""
     pw = None if pos_weight == 1.0 else torch.tensor(pos_weight, dtype=logits.dtype, device=logits.device)
-    return F.binary_cross_entropy_with_logits(logits, targets.to(logits.dtype), reduction="none",
-                                              pos_weight=pw).mean(-1).sum()
+    per_row = F.binary_cross_entropy_with_logits(logits, targets.to(logits.dtype), reduction="none",
+                                                 pos_weight=pw).mean(-1)
+    return (per_row if row_weight is None else per_row * row_weight.to(per_row.dtype)).sum()
 
 
 def box_l1_loss(pred: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:

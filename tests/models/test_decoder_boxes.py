@@ -245,6 +245,32 @@ def test_semantic_stream_weights_split_the_mask_losses():
     assert float(cw0["loss_cls"]) < float(both["loss_cls"])
 
 
+def test_decoder_thing_weight_scales_the_matched_things_terms():
+    """decoder_thing_weight w: the matched car (a thing, on an instance query) counts w times in the
+    class, mask and Dice terms; the road (stuff, on the semantic query) and no-object queries once."""
+    outputs, segs, pts, seg_pts = _criterion_case()
+    slot_gt = torch.full((1, 2), -1)
+    base = decoder_losses(outputs, segs, pts, seg_pts, slot_gt, 2, LC)[0]
+    one = decoder_losses(outputs, segs, pts, seg_pts, slot_gt, 2, {**LC, "decoder_thing_weight": 1.0})[0]
+    w3 = decoder_losses(outputs, segs, pts, seg_pts, slot_gt, 2, {**LC, "decoder_thing_weight": 3.0})[0]
+    assert all(torch.equal(base[k], one[k]) for k in base)
+    no_sem = {**LC, "semantic": {"class_weight": None, "mask_weight": 0.0, "dice_weight": 0.0}}
+    no_inst = {**LC, "mask_weight": 0.0, "dice_weight": 0.0,
+               "semantic": {"class_weight": None, "mask_weight": 5.0, "dice_weight": 5.0}}
+    for lc, factor in ((no_sem, 3.0), (no_inst, 1.0)):
+        a = decoder_losses(outputs, segs, pts, seg_pts, slot_gt, 2, lc)[0]
+        b = decoder_losses(outputs, segs, pts, seg_pts, slot_gt, 2, {**lc, "decoder_thing_weight": 3.0})[0]
+        for k in ("loss_mask", "loss_dice"):
+            assert float(a[k]) > 0 and torch.allclose(b[k], factor * a[k]), (k, factor)
+    # equal logits: every query's NLL is the same, so the class term goes as the summed weights
+    # (no object 0.1, car 3, road 1) over the unweighted normaliser (0.1 + 1 + 1)
+    assert float(w3["loss_cls"]) == pytest.approx(float(base["loss_cls"]) * (0.1 + 3 + 1) / 2.1, rel=1e-6)
+    focal = {**LC, "class_loss": "focal"}
+    f1 = decoder_losses(outputs, segs, pts, seg_pts, slot_gt, 2, focal)[0]
+    f3 = decoder_losses(outputs, segs, pts, seg_pts, slot_gt, 2, {**focal, "decoder_thing_weight": 3.0})[0]
+    assert float(f3["loss_cls"]) > float(f1["loss_cls"])
+
+
 def _layer_inputs(d=16, qi=3, qs=2, grid=GRID, seed=0):
     g = torch.Generator().manual_seed(seed)
     q = torch.randn(1, qi + qs, d, generator=g)
