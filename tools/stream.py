@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 from sgetaichi import cli
@@ -88,12 +87,11 @@ def main(argv=None) -> int:
     start = log.count
     run = 1 + max((int(r.get("run", 0)) for r in streaming.read_log(log.path)), default=-1) if start else 0
     cli.on_failure(lambda: f"stream.py: {log.count} frames in {log.path} (continue with --resume)")
-    save = None
-    if args.save_preds:
-        def save(item, pred):
-            token = str(item.get("sample_token", f"{int(item['frame_index']):06d}"))
-            save_prediction(prediction_path(out / "preds", str(item["scene"]), token),
-                            pred["semantics"][0].cpu().numpy(), pred["instances"][0].cpu().numpy())
+    def save_one(item, pred):
+        token = str(item.get("sample_token", f"{int(item['frame_index']):06d}"))
+        save_prediction(prediction_path(out / "preds", str(item["scene"]), token),
+                        pred["semantics"][0].cpu().numpy(), pred["instances"][0].cpu().numpy())
+    save = save_one if args.save_preds else None
     if start:
         print(f"stream.py: resuming after frame {start - 1} ({log.path})")
     total = args.frames

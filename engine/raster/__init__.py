@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import math
 
-import torch
-
 from .._checks import check_choice
 from .._field_data import FieldData
 from .._runtime import check_device

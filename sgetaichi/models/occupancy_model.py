@@ -232,9 +232,6 @@ class OccupancyModel(nn.Module):
         sem, inst = batch["semantics"], batch["instances"]
         b = sem.shape[0]
         valid = batch["mask_camera"].bool() if lc["use_camera_mask"] and "mask_camera" in batch else None
-        last_cls = outputs["class_logits"][-1]
-        q_total = last_cls.shape[1]
-        n_cls = last_cls.shape[-1] - 1
         pts, seg_pts, segments = [], [], []
         gen = torch.Generator().manual_seed(int(lc["seed"]) * 1_000_003 + int(self.loss_calls))
         self.loss_calls += 1

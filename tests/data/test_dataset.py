@@ -6,7 +6,7 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from sgetaichi.data import FRAME_KEYS, ClipDataset, DatasetError, FrameDataset, build_dataset, collate
+from sgetaichi.data import FRAME_KEYS, ClipDataset, DatasetError, build_dataset, collate
 from sgetaichi.data.formats import write_nuscenes, write_waymo
 from sgetaichi.data.lidar_depth import depth_map
 from sgetaichi.data.transforms import apply_image, apply_intrinsics, plan_resize_crop

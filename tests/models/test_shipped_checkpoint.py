@@ -9,7 +9,6 @@ checkpoint's layout, the per-frame encoder's behaviour or SGE's streaming state 
 from pathlib import Path
 
 import pytest
-import torch
 
 REPO = Path(__file__).resolve().parents[2]
 
