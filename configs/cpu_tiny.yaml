@@ -1,4 +1,4 @@
-# CPU scale on the synthetic "tiny" world (8 train / 2 val scenes of 40 frames, 6 cameras at 256x112,
+# CPU scale on the synthetic "tiny" world (8 train / 2 val scenes of 40 frames, 6 cameras at 384x168,
 # a 100x100x8 grid at 0.8 m). Generate the data first:
 #   python tools/make_synthetic.py --preset tiny --format nuscenes --out data/synthetic_tiny --seed 0
 # then train (2 CPU cores):
@@ -7,17 +7,20 @@
 data:
   format: nuscenes
   root: data/synthetic_tiny
-  image_size: null            # the stored 256x112
+  image_size: null            # the stored 384x168 (val mIoU 22.5 -> 24.0 over 256x112; see the README)
   val: {split: val}
 model:
   grid: {pc_range: [-40.0, -40.0, -1.0, 40.0, 40.0, 5.4], voxel_size: 0.8}
   # the image part (backbone, neck, depth / context head, 2D head) pre-trained on the training
   # images alone (val mIoU 21.3 -> 22.5, IoU 63.4 -> 76.1 at seed 0; see the README), made by
   #   python tools/pretrain_image.py configs/cpu_tiny.yaml --iters 2000 --out checkpoints/cpu_tiny_image.pth
-  # (a path relative to the working directory, as data.root; evaluating a checkpoint does not read it)
+  # (a path relative to the working directory, as data.root; evaluating a checkpoint does not read it).
+  # The shipped file was pre-trained on the 256x112 render of the same world, before the tiny preset
+  # moved to 384x168; every recipe run since loads that file (its convolutions take any image size)
   image_pretrained: checkpoints/cpu_tiny_image.pth
   backbone: {type: resnet_tiny, widths: [16, 32, 64, 128]}
-  # stride 8 (C3 + C4 + C5): a 32x14 map per camera instead of 16x7 (val mIoU 11.4 -> 19.0 at 400 iterations)
+  # stride 8 (C3 + C4 + C5): a 48x21 map per camera instead of 24x11 (measured at 256x112, 32x14 against
+  # 16x7: val mIoU 11.4 -> 19.0 at 400 iterations)
   neck: {channels: 64, stride: 8}
   lifting: {depth_bins: 32, depth_min: 1.0, depth_max: 45.0, context_channels: 32, mid_channels: 64}
   pyramid: {blocks: [1, 1, 1], channels: [16, 32, 48], strides: [1, 2, 2], out_channels: 48}

@@ -36,6 +36,10 @@ from sgetaichi.models import CPU_TINY, build_model, merge, DEFAULTS  # noqa: E40
 from sgetaichi.models.gaussian_encoder import FrameInputs  # noqa: E402
 from sgetaichi.models.occupancy_model import frame_cameras  # noqa: E402
 from sgetaichi.models.splat_fusion import splat_gaussians  # noqa: E402
+from sgetaichi.data.synthetic import get_preset  # noqa: E402
+
+# CPU_TINY's images: the tiny world's (width, height)
+CPU_W, CPU_H = get_preset("tiny").image_size
 
 
 def rig(n: int, height: float = 1.6) -> torch.Tensor:
@@ -136,7 +140,7 @@ def bench_cpu(args) -> dict:
     cfg = merge(DEFAULTS, copy.deepcopy(CPU_TINY))
     cfg["splat"]["backend"] = args.backend
     model = build_model(cfg, OCC3D_NUSCENES).train()
-    batch = random_batch(cfg, 1, args.cpu_cams, 112, 256, OCC3D_NUSCENES)
+    batch = random_batch(cfg, 1, args.cpu_cams, CPU_H, CPU_W, OCC3D_NUSCENES)
     # warm-up (Taichi compiles), then timed steps
     out, state = model(batch)
     model.losses(out, batch, state)[0]["loss"].backward()
@@ -155,7 +159,7 @@ def bench_cpu(args) -> dict:
         staged_forward(model, batch, st)
     fwd = min(t[0] for t in times)
     bwd = min(t[1] for t in times)
-    return {"config": f"CPU_TINY ({args.cpu_cams} x 256x112, 100x100x8)", "stages": st.rows,
+    return {"config": f"CPU_TINY ({args.cpu_cams} x {CPU_W}x{CPU_H}, 100x100x8)", "stages": st.rows,
             "forward_plus_losses_seconds": fwd, "backward_seconds": bwd, "step_seconds": fwd + bwd,
             "step_cpu_seconds": min(t[2] for t in times),
             "all_steps": times, "peak_rss_mb": rss_mb(),
@@ -192,7 +196,7 @@ def moving_frames(cfg, n_frames: int, cams: int, table, speed_m: float = 2.0) ->
     """A sequence of random frames with the ego moving ``speed_m`` forward per frame (first: a scene start)."""
     frames = []
     for i in range(n_frames):
-        b = random_batch(cfg, 1, cams, 112, 256, table, seed=i)
+        b = random_batch(cfg, 1, cams, CPU_H, CPU_W, table, seed=i)
         b["is_first"] = torch.tensor([i == 0])
         motion = torch.eye(4, dtype=torch.float64)
         motion[0, 3] = -speed_m if i else 0.0   # the world moves back as the ego drives forward
@@ -255,7 +259,7 @@ def bench_sge(args) -> dict:
     t2 = time.perf_counter()
     stages = {k: v / n for k, v in clock.seconds.items()}
     train = train_steps(models, frames, args)
-    return {"config": f"CPU_TINY, K = {k}, M = {k // 4}, {args.cpu_cams} x 256x112, eval forward",
+    return {"config": f"CPU_TINY, K = {k}, M = {k // 4}, {args.cpu_cams} x {CPU_W}x{CPU_H}, eval forward",
             "frames": n, "median_seconds": med, "mean_seconds": {k: v / n for k, v in tot.items()},
             "samples_per_s": {k: n / v for k, v in tot.items()},
             "overhead_pct_mean": 100.0 * (tot["streaming"] - tot["per_frame"]) / tot["per_frame"],

@@ -1,6 +1,6 @@
 """Overrides of ``DEFAULTS`` for named scales (copy into configs/*.yaml as the model section).
 
-CPU_TINY trains on 2 CPU cores: images ~256x112 (features at stride 8), a 100x100x8 grid at 0.8 m,
+CPU_TINY trains on 2 CPU cores: images ~384x168 (features at stride 8), a 100x100x8 grid at 0.8 m,
 64-channel features, 128 coarse + 1024 fine Gaussians, 2 point-transformer
 layers, 2 decoder layers with 48 instance queries.
 """

@@ -12,15 +12,15 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[2]
 
-# measured when shipped (per-frame: the pre-trained image part recipe, seed 2; SGE: its
-# 950 + 140-iteration schedule, seed 1):
+# measured when shipped (per-frame: the recipe on the 384x168 tiny world, seed 2; SGE: its
+# 950 + 140-iteration schedule on that world, seed 1):
 #   tools/test.py configs/<name>.yaml checkpoints/<name>.pth data.root=SLICE, with torch on one
 #   thread as tests/models/conftest.py sets it (SGE's score moves in the 4th digit on 2 threads:
 #   sums whose last bits depend on the thread count feed its sampling and pruning)
-PINNED = {"cpu_tiny": {"mIoU": 0.28170255368298264, "IoU": 0.8057458446179173, "STQ": 0.0456477579989868,
-                       "AQ": 0.007396872279258783, "mIoU_things": 0.03935497884752635},
-          "cpu_tiny_sge": {"mIoU": 0.285910874324659, "IoU": 0.8338496198254013, "STQ": 0.0441447846265116,
-                           "AQ": 0.006815977231800658, "mIoU_things": 0.02985422386237997}}
+PINNED = {"cpu_tiny": {"mIoU": 0.2930151414566149, "IoU": 0.7480627956123579, "STQ": 0.05075400642990094,
+                       "AQ": 0.008791249339132992, "mIoU_things": 0.048463078213477964},
+          "cpu_tiny_sge": {"mIoU": 0.29913089471171284, "IoU": 0.8263389622694087, "STQ": 0.0497884070017055,
+                           "AQ": 0.008286959038973559, "mIoU_things": 0.036617608302040694}}
 
 
 @pytest.fixture(scope="module")

@@ -80,9 +80,9 @@ import warnings  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 SHIPPED = Path(__file__).resolve().parents[2] / "checkpoints" / "cpu_tiny.pth"
-# content_hash(model state dict) of checkpoints/cpu_tiny.pth as shipped (the pre-trained image part recipe,
-# seed 2): the file must hold exactly those weights.
-SHIPPED_MODEL_SHA256 = "3aa21c99a4a35b112a4cb9c108dd5d21667865e3f2a19f10f9551ad561803dcd"
+# content_hash(model state dict) of checkpoints/cpu_tiny.pth as shipped (the recipe on the 384x168 tiny
+# world, seed 2): the file must hold exactly those weights.
+SHIPPED_MODEL_SHA256 = "c1dc48ec67a8cb856a58af003b81b2c82ff9fdc83eebea6dd011074edf5cb939"
 
 
 def flip_tensor_byte(path, tensor: torch.Tensor, at: int) -> None:

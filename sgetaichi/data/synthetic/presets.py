@@ -45,8 +45,9 @@ PRESETS = {
     "test": Preset("test", num_train=1, num_val=1, frames=4, image_size=(96, 48),
                    grid_range=(-16.0, -16.0, -1.0, 16.0, 16.0, 5.4), voxel_size=0.8,
                    lidar_azimuths=360, town_blocks=3),
-    # minutes on 2 cores: a CPU training run with a held-out split
-    "tiny": Preset("tiny", num_train=8, num_val=2, frames=40, image_size=(256, 112),
+    # minutes on 2 cores: a CPU training run with a held-out split; 384x168 rather than 256x112
+    # (val mIoU 22.5 -> 24.0 over seeds with the CPU recipe, the same labels; see the README)
+    "tiny": Preset("tiny", num_train=8, num_val=2, frames=40, image_size=(384, 168),
                    voxel_size=0.8, lidar_azimuths=720),
     # nuScenes-sized images and the full Occ3D grid
     "full": Preset("full", num_train=8, num_val=2, frames=40, image_size=(1600, 900),
