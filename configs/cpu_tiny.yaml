@@ -7,7 +7,7 @@
 data:
   format: nuscenes
   root: data/synthetic_tiny
-  image_size: null            # the stored 384x168 (val mIoU 22.5 -> 24.0 over 256x112; see the README)
+  image_size: null            # the stored 384x168 (mean val mIoU of 3 seeds 22.5 -> 23.8 against 256x112; README)
   val: {split: val}
 model:
   grid: {pc_range: [-40.0, -40.0, -1.0, 40.0, 40.0, 5.4], voxel_size: 0.8}
