@@ -103,7 +103,8 @@ def decoder_losses(outputs: dict, segments: list, pts: torch.Tensor, seg_pts: li
             if query_w is not None:  # matched thing segments count thing_w times in every set loss
                 row_w = torch.where(segments[i].is_thing[ok].to(dev), thing_w, 1.0)
                 query_w[i, q_idx] = row_w
-            sub = (lambda m: None) if row_w is None else (lambda m: row_w[m])
+            def sub(m):  # the row weights of the queries selected by m (None: unweighted)
+                return None if row_w is None else row_w[m]
             if bool(inst.any()):
                 mask_i = mask_i + mask_bce(lg[inst], t[inst], pos_w, sub(inst))
                 dice_i = dice_i + dice_loss(lg[inst], t[inst], sub(inst))
