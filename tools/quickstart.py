@@ -68,11 +68,23 @@ def run(step: str, args: list[str]) -> None:
     print(f"[quickstart] {step}: done in {time.perf_counter() - t0:.0f} s", flush=True)
 
 
+def meta_file(data_root: Path) -> Path:
+    """The world's ``synthetic_meta.json``, as make_synthetic.py writes it."""
+    from sgetaichi.data.synthetic.dataset_writer import META_FILE
+
+    return data_root / META_FILE
+
+
+def stored_preset(data_root: Path) -> dict:
+    """The preset the world was generated with (OSError / ValueError / KeyError / TypeError if unreadable)."""
+    return json.loads(meta_file(data_root).read_text())["preset"]
+
+
 def grid_overrides(data_root: Path) -> list[str]:
     """``model.grid`` overrides for the world's voxel grid (a checkpoint of another grid is then an error)."""
-    meta = data_root / "synthetic_meta.json"
+    meta = meta_file(data_root)
     try:
-        preset = json.loads(meta.read_text())["preset"]
+        preset = stored_preset(data_root)
         rng, vs = [float(v) for v in preset["grid_range"]], float(preset["voxel_size"])
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise cli.CommandError(f"[quickstart] {meta}: cannot read the world's grid ({e})") from None
@@ -87,7 +99,7 @@ def preset_drift(data_root: Path, preset: str) -> list[str]:
     from sgetaichi.data.synthetic import get_preset
 
     try:
-        stored = json.loads((data_root / "synthetic_meta.json").read_text())["preset"]
+        stored = stored_preset(data_root)
     except (OSError, ValueError, KeyError, TypeError):
         return []          # grid_overrides names an unreadable file
     now = json.loads(json.dumps(asdict(get_preset(preset))))     # tuples as the stored lists
@@ -103,7 +115,7 @@ def export_occupancy(pred_file: Path, data_root: Path, out: Path) -> Path:
     from sgetaichi.classes import OCC3D_NUSCENES as table
     from sgetaichi.metrics.predictions import load_prediction
 
-    preset = json.loads((data_root / "synthetic_meta.json").read_text())["preset"]
+    preset = stored_preset(data_root)
     grid = VoxelGrid.from_range(preset["grid_range"], preset["voxel_size"])
     sem, _ = load_prediction(pred_file)
     if not (sem != table.free_class).any():
@@ -123,7 +135,7 @@ def main(argv=None) -> int:
     t_start = time.perf_counter()
     data_over = [f"data.root={data}"]
 
-    if (data / "synthetic_meta.json").is_file():
+    if meta_file(data).is_file():
         print(f"[quickstart] using the synthetic world already in {data}")
         drift = preset_drift(data, args.preset)
         if drift:
