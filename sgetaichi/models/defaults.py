@@ -27,9 +27,11 @@ DEFAULTS = {
     # 2D head keep their weights and BatchNorm statistics; the context projection still learns)
     "freeze_image": False,
     "neck": {"channels": 256, "stride": 16},
-    # depth_layers: residual blocks in the depth branch (1 = one 3x3 layer shared with the context)
+    # depth_layers: residual blocks in the depth branch (1 = one 3x3 layer shared with the context);
+    # oracle_depth: a diagnostic that lifts each cell with a LiDAR return at that return's depth bin
+    # (train and test; it reads batch["lidar_depth"], so it is no camera-only model)
     "lifting": {"depth_bins": 92, "depth_min": 1.0, "depth_max": 45.0, "context_channels": 256, "mid_channels": 256,
-                "depth_layers": 1},
+                "depth_layers": 1, "oracle_depth": False},
     "pyramid": {"blocks": [1, 2, 4], "channels": [32, 64, 96], "strides": [1, 2, 2], "out_channels": 256},
     "encoder": {
         "type": "per_frame",

@@ -73,8 +73,11 @@ def pool_frustum(values: torch.Tensor, points: torch.Tensor, grid) -> torch.Tens
 class Lifting(nn.Module):
     """Image features -> dense voxel volume.
 
-    ``forward(feats (B, N, C, h, w), intrinsics (B, N, 3, 3), cam_to_ego (B, N, 4, 4), image_hw)``
-    returns ``(volume (B, context, X, Y, Z), depth_logits (B, N, D, h, w))``.
+    ``forward(feats (B, N, C, h, w), intrinsics (B, N, 3, 3), cam_to_ego (B, N, 4, 4), image_hw,
+    lidar_depth (B, N, H, W) | None)`` returns ``(volume (B, context, X, Y, Z), depth_logits (B, N, D, h, w))``.
+    ``cfg["oracle_depth"]`` (a diagnostic, not a camera-only model) lifts every cell that has a
+    LiDAR return at that return's bin (:func:`oracle_depth_prob`); the logits are still returned
+    and trained by the depth loss.
     """
 
     def __init__(self, cfg: dict, in_ch: int, grid, stride: int):
@@ -84,12 +87,16 @@ class Lifting(nn.Module):
                                      cfg.get("depth_layers", 1))
         self.register_buffer("depths", depth_bin_centres(cfg), persistent=False)
 
-    def forward(self, feats, intrinsics, cam_to_ego, image_hw):
+    def forward(self, feats, intrinsics, cam_to_ego, image_hw, lidar_depth=None):
         b, n, c, h, w = feats.shape
         logits, ctx = self.head(feats.flatten(0, 1))
         d = logits.shape[1]
         logits = logits.reshape(b, n, d, h, w)
         prob = logits.softmax(dim=2)
+        if self.cfg.get("oracle_depth"):
+            if lidar_depth is None:
+                raise KeyError("model.lifting.oracle_depth lifts with the LiDAR depth: it needs batch['lidar_depth']")
+            prob = oracle_depth_prob(prob, lidar_depth, self.cfg, self.stride)
         ctx = ctx.reshape(b, n, -1, h, w)
         uv = feature_pixel_centres(h, w, self.stride, dtype=feats.dtype, device=feats.device)
         pts = unproject(uv, self.depths.to(feats.dtype), intrinsics, cam_to_ego)  # (B, N, D, h, w, 3)
@@ -108,6 +115,32 @@ def downsample_lidar_depth(depth: torch.Tensor, stride: int) -> torch.Tensor:
     return torch.where(torch.isfinite(d), d, torch.zeros_like(d))
 
 
+def lidar_depth_bins(lidar_depth: torch.Tensor, cfg: dict, stride: int, hw) -> tuple[torch.Tensor, torch.Tensor]:
+    """The depth bin of each feature cell's nearest LiDAR return.
+
+    Args:
+        lidar_depth: (B, N, H, W) metres, 0 = none; hw: the feature map's (h, w).
+    Returns:
+        bins (B, N, h, w) long in [0, D), valid (B, N, h, w) bool: a return in [depth_min, depth_max).
+    """
+    target = downsample_lidar_depth(lidar_depth, stride)[..., :hw[0], :hw[1]]
+    d0, d1, nb = cfg["depth_min"], cfg["depth_max"], cfg["depth_bins"]
+    valid = (target >= d0) & (target < d1)
+    bins = ((target - d0) / ((d1 - d0) / nb)).long().clamp(0, nb - 1)
+    return bins, valid
+
+
+def oracle_depth_prob(prob: torch.Tensor, lidar_depth: torch.Tensor, cfg: dict, stride: int) -> torch.Tensor:
+    """(B, N, D, h, w) depth distributions with each cell that has a LiDAR return set to that return's one-hot bin.
+
+    The oracle-depth diagnostic: it measures how much of the 3D error is the camera depth's, by
+    lifting with the depth a LiDAR would give. Cells without a return keep ``prob``.
+    """
+    bins, valid = lidar_depth_bins(lidar_depth, cfg, stride, prob.shape[-2:])
+    onehot = F.one_hot(bins, prob.shape[2]).permute(0, 1, 4, 2, 3).to(prob.dtype)
+    return torch.where(valid[:, :, None], onehot, prob)
+
+
 def depth_loss(logits: torch.Tensor, lidar_depth: torch.Tensor, cfg: dict, stride: int,
                cell_weight: torch.Tensor | None = None) -> torch.Tensor:
     """Cross-entropy of the depth bins against LiDAR depth, over cells with a return in range.
@@ -116,12 +149,9 @@ def depth_loss(logits: torch.Tensor, lidar_depth: torch.Tensor, cfg: dict, strid
         logits: (B, N, D, h, w); lidar_depth: (B, N, H, W) metres, 0 = none.
         cell_weight: optional (B, N, h, w) weight per cell (a weighted mean over the valid cells).
     """
-    target = downsample_lidar_depth(lidar_depth, stride)[..., :logits.shape[-2], :logits.shape[-1]]
-    d0, d1, nb = cfg["depth_min"], cfg["depth_max"], cfg["depth_bins"]
-    valid = (target >= d0) & (target < d1)
+    bins, valid = lidar_depth_bins(lidar_depth, cfg, stride, logits.shape[-2:])
     if not bool(valid.any()):
         return logits.sum() * 0.0
-    bins = ((target - d0) / ((d1 - d0) / nb)).long().clamp(0, nb - 1)
     logp = F.log_softmax(logits.float(), dim=2)
     picked = logp.gather(2, bins[:, :, None]).squeeze(2)
     if cell_weight is None:

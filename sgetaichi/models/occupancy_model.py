@@ -170,7 +170,7 @@ class OccupancyModel(nn.Module):
         state = state.reset(batch["is_first"])
         intr, c2e = batch["intrinsics"].float(), batch["cam_to_ego"].float()
         feats = self.image_features(images)
-        volume, depth_logits = self.lifting(feats, intr, c2e, hw)
+        volume, depth_logits = self.lifting(feats, intr, c2e, hw, batch.get("lidar_depth"))
         levels, full = self.pyramid(volume)
         enc_img = self.encoder_tokens(feats, intr, c2e, hw, self.stride, self.grid)
         ego_motion = batch.get("ego_motion")

@@ -311,3 +311,25 @@ def test_stride_8_features(model):
     assert float(m.neck.lateral[0].weight.grad.abs().sum()) > 0
     with pytest.raises(ValueError, match="model.neck.stride"):
         build_model(tiny_cfg(neck={"stride": 4}), TABLE)
+
+
+def test_oracle_depth_lifts_from_the_batch_lidar_depth():
+    """model.lifting.oracle_depth: the forward reads batch['lidar_depth']; the depth head and its loss are kept."""
+    batch = make_batch(1)
+    torch.manual_seed(0)
+    a = build_model(tiny_cfg(), TABLE)
+    torch.manual_seed(0)
+    b = build_model(tiny_cfg(lifting={"oracle_depth": True}), TABLE)
+    a.eval(), b.eval()
+    with torch.no_grad():
+        out_a, _ = a(batch)
+        out_b, st_b = b(batch)
+        moved = dict(batch, lidar_depth=batch["lidar_depth"] * 0.5)
+        out_m, _ = b(moved)
+    assert torch.allclose(out_a["depth_logits"], out_b["depth_logits"])   # the same head, only the lifting differs
+    assert not torch.allclose(out_a["mask_feats"], out_b["mask_feats"])
+    assert not torch.allclose(out_b["mask_feats"], out_m["mask_feats"])  # the LiDAR depth is what it lifts with
+    lb, _ = b.losses(out_b, batch, st_b)
+    assert torch.isfinite(lb["loss_depth"]) and float(lb["loss_depth"]) > 0
+    with pytest.raises(KeyError, match="oracle_depth"):
+        b({k: v for k, v in batch.items() if k != "lidar_depth"})

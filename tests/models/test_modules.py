@@ -8,7 +8,8 @@ import engine
 from sgetaichi.models.attention import MultiHeadAttention, sliding_window_attention, window_attention
 from sgetaichi.models.camera_geometry import feature_pixel_centres, project, unproject
 from sgetaichi.models.gaussian_head import GaussianHead, inverse_sigmoid
-from sgetaichi.models.lifting import Lifting, depth_loss, downsample_lidar_depth, pool_frustum
+from sgetaichi.models.lifting import (Lifting, depth_loss, downsample_lidar_depth, oracle_depth_prob,
+                                     pool_frustum)
 from sgetaichi.models.mask_decoder import sample_volume
 from sgetaichi.models.neck import FPNNeck
 from sgetaichi.models.pyramid3d import Pyramid3D, StridedConv3d
@@ -105,6 +106,46 @@ def test_depth_loss_cell_weights_are_a_weighted_mean():
     assert torch.allclose(depth_loss(logits, lidar, cfg, 2, w), (c0 + 5 * c1) / 6)
     lidar[..., 2:] = 0.0   # no return: the weighted cell drops out
     assert torch.allclose(depth_loss(logits, lidar, cfg, 2, w), c0)
+
+
+def test_oracle_depth_puts_cells_with_a_return_in_that_returns_bin():
+    cfg = {"depth_bins": 4, "depth_min": 1.0, "depth_max": 5.0}
+    prob = torch.rand(1, 2, 4, 1, 3).softmax(dim=2)
+    lidar = torch.zeros(1, 2, 2, 6)
+    lidar[0, 0, :, 0:2] = 3.5          # camera 0, cell 0 -> bin 2
+    lidar[0, 0, 1, 3] = 1.2            # cell 1: one return -> bin 0
+    lidar[0, 1, :, 4:6] = 9.0          # camera 1, cell 2: beyond depth_max, not a valid return
+    got = oracle_depth_prob(prob, lidar, cfg, 2)
+    assert torch.equal(got[0, 0, :, 0, 0], torch.tensor([0.0, 0.0, 1.0, 0.0]))
+    assert torch.equal(got[0, 0, :, 0, 1], torch.tensor([1.0, 0.0, 0.0, 0.0]))
+    # no return (camera 0's cell 2, camera 1's cells 0-1) or one out of range: the prediction stays
+    assert torch.equal(got[0, 0, :, :, 2], prob[0, 0, :, :, 2]) and torch.equal(got[0, 1], prob[0, 1])
+
+
+def test_lifting_with_oracle_depth_pools_the_context_at_the_lidar_depth():
+    cfg = {"depth_bins": 6, "depth_min": 1.0, "depth_max": 7.0, "context_channels": 5, "mid_channels": 8}
+    torch.manual_seed(0)
+    plain = Lifting(cfg, 12, GRID, 16)
+    oracle = Lifting({**cfg, "oracle_depth": True}, 12, GRID, 16)
+    oracle.load_state_dict(plain.state_dict())
+    plain.eval(), oracle.eval()
+    feats = torch.rand(1, 1, 12, 2, 4, requires_grad=True)
+    k = torch.tensor([[[32.0, 0, 32], [0, 32, 16], [0, 0, 1]]]).expand(1, 1, 3, 3)
+    c2e = cam_to_ego(0.0).float()[None, None]
+    lidar = torch.full((1, 1, 32, 64), 3.4)   # every cell has a return, in bin 2 (centre 3.5 m)
+    vol, logits = oracle(feats, k, c2e, (32, 64), lidar)
+    v_plain, l_plain = plain(feats, k, c2e, (32, 64), lidar)
+    assert torch.allclose(logits, l_plain) and not torch.allclose(vol, v_plain)
+    # the volume is the context pooled at the bin-2 points alone
+    _, ctx = oracle.head(feats.flatten(0, 1))
+    from sgetaichi.models.camera_geometry import unproject
+    pts = unproject(feature_pixel_centres(2, 4, 16), oracle.depths[2:3], k, c2e)  # (1, 1, 1, 2, 4, 3)
+    want = pool_frustum(ctx.permute(0, 2, 3, 1).reshape(1, 8, 5), pts.reshape(1, 8, 3), GRID)
+    assert torch.allclose(vol, want, atol=1e-6)
+    vol.square().sum().backward()
+    assert _grads_ok(feats)   # the context still learns through the oracle lifting
+    with pytest.raises(KeyError, match="lidar_depth"):
+        oracle(feats, k, c2e, (32, 64))
 
 
 def test_depth_layers_deepen_the_depth_branch_only():
