@@ -74,9 +74,11 @@ DEFAULTS = {
                 "deform_points": 8, "deform_radius_m": 2.0, "ffn_ratio": 4.0, "box_head": False,
                 "class_prior": None, "streams": "joint", "keypoint_attention": False},
     # stuff_label: "owner" (the owning query's class) or "sum" (semantic inference, see panoptic.py);
-    # class_activation: "softmax" | "sigmoid"; overlap_threshold: 0 = off (LaGS: sigmoid, 0.2, 0.5, on)
+    # class_activation: "softmax" | "sigmoid"; overlap_threshold: 0 = off (LaGS: sigmoid, 0.2, 0.5, on);
+    # semantics: "queries" (classes and occupancy from the queries' masks, LaGS) | "voxel_head" (from the
+    # per-voxel head of loss.voxel_semantic_weight; the instance queries give the thing voxels' ids)
     "panoptic": {"score_threshold": 0.3, "mask_threshold": 0.5, "stuff_label": "owner",
-                 "class_activation": "softmax", "overlap_threshold": 0.0},
+                 "class_activation": "softmax", "overlap_threshold": 0.0, "semantics": "queries"},
     # a track starts above new_score, is seen above record_score, is written out above
     # output_score and ends after more than max_missed unseen frames (tracker.py); the
     # zeros keep the plain detected-or-not life cycle (LaGS: 0.4 / 0.4 / 0.2, 7)

@@ -29,7 +29,7 @@ from .mask_decoder import MaskDecoder
 from .matching import batch_box_targets, build_segments, sample_points
 from .model_state import ModelState
 from .neck import FPNNeck
-from .panoptic import panoptic_fusion
+from .panoptic import SEMANTICS, panoptic_fusion, voxel_head_fusion
 from .point_transformer import ImageContext
 from .position_encoding import CameraRayEncoder
 from .pyramid3d import Pyramid3D
@@ -103,6 +103,11 @@ class OccupancyModel(nn.Module):
         self.decoder = MaskDecoder(cfg["decoder"], cfg["fusion"]["channels"], self.labels.num_nonfree, self.grid,
                                    keypoint_ch=ed)
         self.num_instance = cfg["decoder"]["instance_queries"]
+        if cfg["panoptic"]["semantics"] not in SEMANTICS:
+            raise ValueError(f"model.panoptic.semantics must be one of {SEMANTICS}, got {cfg['panoptic']['semantics']!r}")
+        if cfg["panoptic"]["semantics"] == "voxel_head" and cfg["loss"]["voxel_semantic_weight"] <= 0:
+            raise ValueError("model.panoptic.semantics = voxel_head reads the per-voxel head, which exists only with "
+                             "model.loss.voxel_semantic_weight > 0")
         # Optional dense supervision of the volume the masks are read from (classes + free).
         self.voxel_sem_head = (nn.Conv3d(cfg["fusion"]["channels"], self.labels.num_nonfree + 1, 1)
                                if cfg["loss"]["voxel_semantic_weight"] > 0 else None)
@@ -294,9 +299,14 @@ class OccupancyModel(nn.Module):
     @torch.no_grad()
     def predict(self, outputs: dict, state: ModelState):
         """{"semantics": (B, X, Y, Z) class ids, "instances": (B, X, Y, Z) track ids (0 = stuff/free)}."""
-        sem, slot, detected, scores = panoptic_fusion(outputs["class_logits"][-1], outputs["mask_embed"][-1],
-                                                      outputs["mask_feats"], self.labels, self.num_instance,
-                                                      self.cfg["panoptic"])
+        pc = self.cfg["panoptic"]
+        if pc["semantics"] == "voxel_head":
+            sem, slot, detected, scores = voxel_head_fusion(
+                outputs["voxel_sem_logits"], outputs["class_logits"][-1], outputs["mask_embed"][-1],
+                outputs["mask_feats"], self.labels, self.num_instance, pc)
+        else:
+            sem, slot, detected, scores = panoptic_fusion(outputs["class_logits"][-1], outputs["mask_embed"][-1],
+                                                          outputs["mask_feats"], self.labels, self.num_instance, pc)
         tracks, shown = step_tracks(state.tracks, torch.where(detected, scores, 0.0), self.cfg["tracker"])
         inst = slots_to_instances(slot, shown)
         # inference carries the queries that hold a track (training: losses() carries the matched ones)

@@ -99,3 +99,50 @@ def panoptic_fusion(class_logits, mask_embed, mask_feats, labels, num_instance: 
         slot_out.append(slot.reshape(shape))
         det_out.append(det)
     return torch.stack(sem_out), torch.stack(slot_out), torch.stack(det_out), score[:, :num_instance]
+
+
+SEMANTICS = ("queries", "voxel_head")
+
+
+def voxel_head_fusion(voxel_logits, class_logits, mask_embed, mask_feats, labels, num_instance: int, cfg: dict,
+                      chunk: int = 64):
+    """Voxel classes from the dense voxel head; the thing voxels' instances from the instance queries.
+
+    ``model.panoptic.semantics: voxel_head``: a voxel's class (or free) is the argmax of the
+    per-voxel head (the ``voxel_semantic_weight`` auxiliary, which reads the same fused volume
+    as the masks); each voxel the head calls a thing goes to the instance query with the
+    largest score * mask probability among those scoring above ``score_threshold`` with a thing
+    class, whatever that query's own mask threshold says. A thing voxel no such query exists
+    for keeps its class and no instance. The queries' class scores still drive the tracker.
+
+    Args:
+        voxel_logits: (B, C+1, X, Y, Z), the last channel free; the rest as :func:`panoptic_fusion`.
+    Returns:
+        as :func:`panoptic_fusion`.
+    """
+    probs = class_scores(class_logits, cfg.get("class_activation", "softmax"))
+    score, label = probs.max(-1)
+    is_thing_idx = labels.index_is_thing.to(class_logits.device)
+    idx_all = voxel_logits.argmax(1).flatten(1)   # (B, V) in [0, C]; C = free
+    sem_out, slot_out, det_out = [], [], []
+    for i in range(class_logits.shape[0]):
+        idx = idx_all[i]
+        pos = torch.nonzero(is_thing_idx[idx]).squeeze(1)   # the voxels the head calls a thing
+        keep = torch.nonzero((score[i, :num_instance] > cfg["score_threshold"])
+                             & is_thing_idx[label[i, :num_instance]]).squeeze(1)
+        best = torch.full((len(pos),), -1.0, device=idx.device)
+        owner = torch.full((len(pos),), -1, dtype=torch.long, device=idx.device)
+        for s in range(0, len(keep), chunk):
+            ids = keep[s:s + chunk]
+            m = mask_logits(mask_embed[i:i + 1, ids], mask_feats[i:i + 1], pos[None])[0].sigmoid()  # (k, T)
+            val, arg = (m * score[i, ids, None]).max(0)
+            better = val > best
+            best, owner = torch.where(better, val, best), torch.where(better, ids[arg], owner)
+        slot = torch.full_like(idx, -1)
+        slot[pos] = owner
+        det = torch.zeros(num_instance, dtype=torch.bool, device=idx.device)
+        det[owner[owner >= 0].unique()] = True
+        sem_out.append(labels.to_class(idx).reshape(mask_feats.shape[-3:]))
+        slot_out.append(slot.reshape(mask_feats.shape[-3:]))
+        det_out.append(det)
+    return torch.stack(sem_out), torch.stack(slot_out), torch.stack(det_out), score[:, :num_instance]

@@ -333,3 +333,22 @@ def test_oracle_depth_lifts_from_the_batch_lidar_depth():
     assert torch.isfinite(lb["loss_depth"]) and float(lb["loss_depth"]) > 0
     with pytest.raises(KeyError, match="oracle_depth"):
         b({k: v for k, v in batch.items() if k != "lidar_depth"})
+
+
+def test_panoptic_semantics_from_the_voxel_head():
+    """model.panoptic.semantics: voxel_head: predict() writes the head's classes; it needs the head."""
+    torch.manual_seed(0)
+    m = build_model(tiny_cfg(loss={"voxel_semantic_weight": 2.0}, panoptic={"semantics": "voxel_head"}), TABLE)
+    m.eval()
+    batch = make_batch(1)
+    with torch.no_grad():
+        out, state = m(batch)
+        pred, _ = m.predict(out, state)
+    want = m.labels.to_class(out["voxel_sem_logits"].argmax(1))
+    assert torch.equal(pred["semantics"], want)
+    thing = m.labels.index_is_thing[out["voxel_sem_logits"].argmax(1)]
+    assert bool((pred["instances"][~thing] == 0).all())   # ids only on the voxels the head calls things
+    with pytest.raises(ValueError, match="voxel_semantic_weight"):
+        build_model(tiny_cfg(panoptic={"semantics": "voxel_head"}), TABLE)
+    with pytest.raises(ValueError, match="model.panoptic.semantics"):
+        build_model(tiny_cfg(panoptic={"semantics": "votes"}), TABLE)

@@ -4,7 +4,7 @@ import torch
 from sgetaichi.models.labels import LabelSpace
 from sgetaichi.models.losses import dice_loss, gaussian_semantic_loss
 from sgetaichi.models.matching import build_segments, match_queries, sample_points
-from sgetaichi.models.panoptic import panoptic_fusion
+from sgetaichi.models.panoptic import panoptic_fusion, voxel_head_fusion
 from sgetaichi.models.tracker import init_tracks, output_ids, reset_tracks, slots_to_instances, step_tracks, update_tracks
 
 from synthetic import TABLE
@@ -103,6 +103,37 @@ def test_panoptic_fusion_assigns_voxels_to_confident_queries():
     assert slot[0, :, :, 0].tolist() == [[0, 0], [-1, -1]]
     assert det.tolist() == [[True, False]]
     assert score.shape == (1, 2) and bool((score > 0.99).all())
+
+
+def test_voxel_head_fusion_takes_classes_from_the_head_and_ids_from_thing_queries():
+    """semantics: voxel_head: the head's argmax per voxel; its thing voxels go to the best thing query."""
+    d, c = 2, LABELS.num_nonfree
+    feats = torch.zeros(1, d, 3, 1, 1)
+    feats[0, 0, 0], feats[0, 1, 1], feats[0, :, 2] = 1.0, 1.0, -1.0
+    # query 0 (car) covers voxel 0 only; query 1 (car) voxel 1 only; query 2 is road (stuff);
+    # both masks are at 0.5 on voxel 2 (none above the threshold), yet the head calls it car:
+    # it still goes to a car query, the higher-scoring one
+    embed = torch.tensor([[[4.0, -4.0], [-4.0, 4.0], [4.0, 4.0]]])
+    logits = torch.full((1, 3, c + 1), -10.0)
+    car_i, road_i = int(LABELS.to_index(torch.tensor(CAR))), int(LABELS.to_index(torch.tensor(ROAD)))
+    logits[0, 0, car_i] = logits[0, 1, car_i] = logits[0, 2, road_i] = 10.0
+    logits[0, 1, car_i] = 2.0                     # query 1: a car scoring a little below query 0
+    vox = torch.full((1, c + 1, 3, 1, 1), -5.0)
+    vox[0, car_i, 0], vox[0, car_i, 1], vox[0, car_i, 2] = 5.0, 5.0, 5.0
+    cfg = {"score_threshold": 0.3, "mask_threshold": 0.5}
+    sem, slot, det, score = voxel_head_fusion(vox, logits, embed, feats, LABELS, 3, cfg)
+    assert sem[0, :, 0, 0].tolist() == [CAR, CAR, CAR]
+    assert slot[0, :, 0, 0].tolist() == [0, 1, 0]
+    assert det.tolist() == [[True, True, False]]    # the road query owns no thing voxel
+    # a voxel the head calls road or free is that, with no instance, whatever the masks say
+    vox[0, car_i, 1], vox[0, road_i, 1] = -5.0, 5.0
+    vox[0, car_i, 2], vox[0, -1, 2] = -5.0, 5.0
+    sem, slot, det, _ = voxel_head_fusion(vox, logits, embed, feats, LABELS, 3, cfg)
+    assert sem[0, :, 0, 0].tolist() == [CAR, ROAD, TABLE.free_class]
+    assert slot[0, :, 0, 0].tolist() == [0, -1, -1] and det.tolist() == [[True, False, False]]
+    # no thing query above the threshold: the car voxel keeps its class and gets no instance
+    sem, slot, det, _ = voxel_head_fusion(vox, logits, embed, feats, LABELS, 3, {**cfg, "score_threshold": 1.0})
+    assert sem[0, 0, 0, 0] == CAR and slot[0, 0, 0, 0] == -1 and not bool(det.any())
 
 
 def test_panoptic_fusion_stuff_label_sum_keeps_a_class_its_queries_lean_to():
