@@ -37,6 +37,10 @@ model:
   # thing_weight: thing voxels x5 in the dense losses (mIoU 11.4 -> 15.8 at 400 iterations);
   # image_semantic_weight: a 2D class loss on LiDAR-projected voxel labels (11.4 -> 14.3 at 400)
   loss: {num_points: 4096, voxel_semantic_weight: 5.0, thing_weight: 5.0, image_semantic_weight: 1.0}
+  # classes and occupancy from that voxel head, ids from the instance queries (a test-time choice:
+  # the same 4 trained seeds score mIoU 25.0 / things 5.3 / STQ 2.6 / AQ 0.28 against 24.0 / 3.7 /
+  # 1.6 / 0.11 with LaGS' mask fusion, every seed up on all four; the paper-scale configs keep "queries")
+  panoptic: {semantics: voxel_head}
 train:
   batch_size: 1
   num_workers: 0              # loading a frame costs ~0.03 s CPU: no worker process

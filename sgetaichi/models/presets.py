@@ -23,6 +23,7 @@ CPU_TINY = {
     "decoder": {"layers": 2, "dim": 64, "heads": 4, "instance_queries": 48, "semantic_queries": 16,
                 "deform_points": 4, "ffn_ratio": 2.0},
     "loss": {"num_points": 4096, "voxel_semantic_weight": 5.0, "thing_weight": 5.0, "image_semantic_weight": 1.0},
+    "panoptic": {"semantics": "voxel_head"},
 }
 
 PRESETS = {"cpu_tiny": CPU_TINY}

@@ -13,14 +13,15 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 
 # measured when shipped (per-frame: the recipe on the 384x168 tiny world, seed 2; SGE: its
-# 950 + 140-iteration schedule on that world, seed 1):
+# 950 + 140-iteration schedule on that world, seed 1), and again when the CPU configs took their
+# classes from the voxel head (model.panoptic.semantics: voxel_head; the weights are unchanged):
 #   tools/test.py configs/<name>.yaml checkpoints/<name>.pth data.root=SLICE, with torch on one
 #   thread as tests/models/conftest.py sets it (SGE's score moves in the 4th digit on 2 threads:
 #   sums whose last bits depend on the thread count feed its sampling and pruning)
-PINNED = {"cpu_tiny": {"mIoU": 0.2930151414566149, "IoU": 0.7480627956123579, "STQ": 0.05075400642990094,
-                       "AQ": 0.008791249339132992, "mIoU_things": 0.048463078213477964},
-          "cpu_tiny_sge": {"mIoU": 0.29913089471171284, "IoU": 0.8263389622694087, "STQ": 0.0497884070017055,
-                           "AQ": 0.008286959038973559, "mIoU_things": 0.036617608302040694}}
+PINNED = {"cpu_tiny": {"mIoU": 0.2920458219065292, "IoU": 0.7803797790561523, "STQ": 0.0550582553235217,
+                       "AQ": 0.010379917300239018, "mIoU_things": 0.03403336264514438},
+          "cpu_tiny_sge": {"mIoU": 0.29982780797054376, "IoU": 0.8374376039933444, "STQ": 0.04768476551827291,
+                           "AQ": 0.007583809113383037, "mIoU_things": 0.03352391401700325}}
 
 
 @pytest.fixture(scope="module")
