@@ -1,4 +1,4 @@
-"""Panoptic fusion: per-voxel semantics and instance slots from query classes and masks."""
+"""Panoptic fusion: per-voxel semantics and instance slots from query classes and masks (or the voxel head)."""
 from __future__ import annotations
 
 import torch
@@ -6,6 +6,7 @@ import torch
 from .mask_decoder import mask_logits
 
 ACTIVATIONS = ("softmax", "sigmoid")
+SEMANTICS = ("queries", "voxel_head")   # model.panoptic.semantics: panoptic_fusion | voxel_head_fusion
 
 
 def class_scores(class_logits: torch.Tensor, activation: str = "softmax") -> torch.Tensor:
@@ -99,9 +100,6 @@ def panoptic_fusion(class_logits, mask_embed, mask_feats, labels, num_instance: 
         slot_out.append(slot.reshape(shape))
         det_out.append(det)
     return torch.stack(sem_out), torch.stack(slot_out), torch.stack(det_out), score[:, :num_instance]
-
-
-SEMANTICS = ("queries", "voxel_head")
 
 
 def voxel_head_fusion(voxel_logits, class_logits, mask_embed, mask_feats, labels, num_instance: int, cfg: dict,

@@ -138,7 +138,6 @@ def test_lifting_with_oracle_depth_pools_the_context_at_the_lidar_depth():
     assert torch.allclose(logits, l_plain) and not torch.allclose(vol, v_plain)
     # the volume is the context pooled at the bin-2 points alone
     _, ctx = oracle.head(feats.flatten(0, 1))
-    from sgetaichi.models.camera_geometry import unproject
     pts = unproject(feature_pixel_centres(2, 4, 16), oracle.depths[2:3], k, c2e)  # (1, 1, 1, 2, 4, 3)
     want = pool_frustum(ctx.permute(0, 2, 3, 1).reshape(1, 8, 5), pts.reshape(1, 8, 3), GRID)
     assert torch.allclose(vol, want, atol=1e-6)
