@@ -69,6 +69,9 @@ TRAIN_DEFAULTS: dict = {
     "batch_size": 1,            # per rank
     "num_workers": 0,
     "num_threads": None,        # torch CPU threads (train and test tools); None: torch's default
+    # "keep": glibc keeps freed memory for the next tensor instead of unmapping it (a faster
+    # step, the peak memory held; launch.configure_allocator); "system": glibc's defaults
+    "allocator": "keep",
     "optimizer": {"lr": 2e-4, "backbone_lr": 2e-5, "weight_decay": 0.01, "betas": [0.9, 0.999]},
     "schedule": {
         "warmup_iters": 500,        # linear warm-up from warmup_ratio * lr to lr
@@ -174,6 +177,7 @@ RULES: dict = {
     "train.schedule.min_lr_ratio": FRACTION,
     "train.grad_clip": Rule(kind="float", above=0, nullable=True),
     "train.amp": Rule(kind="str", choices=("auto", "bf16", "none")),
+    "train.allocator": Rule(kind="str", choices=("keep", "system")),
     "train.ema.decay": FRACTION,
     "train.ema.start_iter": COUNT0,
     "train.nonfinite.action": Rule(kind="str", choices=("stop", "skip")),

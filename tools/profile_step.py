@@ -3,6 +3,13 @@
 
     python tools/profile_step.py configs/cpu_tiny.yaml --ti-arch cpu --iters 10 --top-ops 25
     python tools/profile_step.py configs/cpu_tiny_sge.yaml --ti-arch cpu --stage multi train.num_threads=1
+    python tools/profile_step.py configs/cpu_tiny.yaml --ti-arch cpu --iters 8 \
+        --compare "model.fusion.channels=32"  --compare "train.num_threads=1"
+
+With ``--compare OVERRIDES`` (repeatable; space-separated key=value pairs, added to the
+common overrides) the config is built once more per variant and the variants take turns,
+one iteration each (today's path, then each new one, and again), so every variant runs
+under the same host load; the table gives medians and ratios to today's path.
 
 Runs ``--warmup`` untimed then ``--iters`` timed iterations of the trainer's own step
 (forward, losses, backward, optimiser), and prints seconds per iteration split into
@@ -31,6 +38,11 @@ def parse_args(argv=None):
     p.add_argument("--warmup", type=int, default=3, help="untimed iterations first (Taichi compiles; default 3)")
     p.add_argument("--top-ops", type=int, default=0, help="also list this many operators by self CPU time")
     p.add_argument("--op-iters", type=int, default=2, help="iterations of the profiler pass (default 2)")
+    p.add_argument("--compare", action="append", default=[], metavar="OVERRIDES",
+                   help="a variant to time alternately with the config as given: space-separated key=value "
+                        "overrides (repeatable)")
+    p.add_argument("--cpu-clock", action="store_true",
+                   help="split the parts by process CPU time instead of wall time (steadier on a shared host)")
     p.add_argument("--seed", type=int, help="overrides train.seed")
     p.add_argument("--json", help="also write the result here")
     p.add_argument("--ti-arch", choices=("cpu", "cuda", "auto"), default="auto", help="Taichi / torch device")
@@ -48,17 +60,29 @@ def main(argv=None) -> int:
     ctx = launch.start(args.ti_arch)
     from sgetaichi import config as config_mod
     from sgetaichi.training import Components, Trainer
-    from sgetaichi.training.step_profile import format_profile, profile_steps
+    from sgetaichi.training.step_profile import compare_steps, format_comparison, format_profile, profile_steps
 
     comp = Components.default()
     overrides = list(args.overrides) + ([f"train.seed={args.seed}"] if args.seed is not None else [])
-    cfg = config_mod.load_config(args.config, overrides, comp.model_defaults, comp.build_dataset)
+    variants = {"as given": overrides}
+    for extra in args.compare:
+        variants[extra] = overrides + extra.split()
     with tempfile.TemporaryDirectory(prefix="profile_step_") as work:
-        trainer = Trainer(cfg, work, comp, ctx)
-        res = profile_steps(trainer, args.stage, args.iters, args.warmup, args.top_ops, args.op_iters)
+        trainers = {}
+        for i, (name, ov) in enumerate(variants.items()):
+            cfg = config_mod.load_config(args.config, ov, comp.model_defaults, comp.build_dataset)
+            trainers[name] = Trainer(cfg, f"{work}/{i}", comp, ctx)
+        if len(trainers) == 1:
+            res = profile_steps(trainers["as given"], args.stage, args.iters, args.warmup, args.top_ops,
+                                args.op_iters, args.cpu_clock)
+            text = format_profile(res)
+        else:
+            res = compare_steps(trainers, args.stage, args.iters, args.warmup, args.cpu_clock)
+            text = format_comparison(res)
     res["config"] = args.config
     res["overrides"] = list(args.overrides)
-    print(format_profile(res))
+    res["compare"] = list(args.compare)
+    print(text)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(res, f, indent=2)

@@ -31,23 +31,27 @@ def pixel_class_targets(lidar_depth: torch.Tensor, sem_index: torch.Tensor, intr
     """
     b, n, hh, ww = lidar_depth.shape
     dev = lidar_depth.device
-    v, u = torch.meshgrid(torch.arange(hh, device=dev, dtype=torch.float64) + 0.5,
-                          torch.arange(ww, device=dev, dtype=torch.float64) + 0.5, indexing="ij")
-    pix = torch.stack([u, v, torch.ones_like(u)], dim=-1)                        # (H, W, 3)
-    rays = torch.einsum("bnij,hwj->bnhwi", torch.linalg.inv(intrinsics.double()), pix)   # camera, z = 1
     depth = lidar_depth.double()
+    # Only the pixels with a return can get a class (about 5% of them at CPU scale), so the
+    # geometry is done for those alone; every other pixel stays IGNORE, as before.
+    bi, ni, vi, ui = (depth > 0).nonzero(as_tuple=True)
+    pix = torch.stack([ui.double() + 0.5, vi.double() + 0.5, torch.ones_like(ui, dtype=torch.float64)], dim=-1)
+    k_inv = torch.linalg.inv(intrinsics.double())[bi, ni]                                   # (R, 3, 3)
+    rays = (k_inv @ pix[..., None])[..., 0]                                                 # camera, z = 1
+    d = depth[bi, ni, vi, ui]
     # half a voxel past the surface, along the ray (rays have z = 1, so scale by their length)
     step = 0.5 * float(grid.voxel_size) / rays.norm(dim=-1)
-    cam = rays * (depth + step)[..., None]
-    c2e = cam_to_ego.double()
-    ego = torch.einsum("bnij,bnhwj->bnhwi", c2e[..., :3, :3], cam) + c2e[:, :, None, None, :3, 3]
-    idx = grid.world_to_index(ego.reshape(-1, 3)).reshape(b, n, hh, ww, 3)
-    inside = grid.contains_index(idx.reshape(-1, 3)).reshape(b, n, hh, ww) & (depth > 0)
+    cam = rays * (d + step)[..., None]
+    c2e = cam_to_ego.double()[bi, ni]
+    ego = (c2e[:, :3, :3] @ cam[..., None])[..., 0] + c2e[:, :3, 3]
+    idx = grid.world_to_index(ego)
+    inside = grid.contains_index(idx)
     shape = torch.tensor(sem_index.shape[1:], device=dev)
     idx = torch.minimum(idx.clamp_min(0), shape - 1)
-    bi = torch.arange(b, device=dev).view(b, 1, 1, 1).expand(b, n, hh, ww)
-    label = sem_index[bi, idx[..., 0], idx[..., 1], idx[..., 2]]
-    label = torch.where(inside & (label != free_index), label, torch.full_like(label, IGNORE))
+    hit = sem_index[bi, idx[:, 0], idx[:, 1], idx[:, 2]]
+    hit = torch.where(inside & (hit != free_index), hit, torch.full_like(hit, IGNORE))
+    label = torch.full((b, n, hh, ww), IGNORE, dtype=sem_index.dtype, device=dev)
+    label[bi, ni, vi, ui] = hit
     # per cell: the nearest labelled return
     h, w = hh // stride, ww // stride
     d = torch.where(label != IGNORE, depth, torch.full_like(depth, float("inf")))

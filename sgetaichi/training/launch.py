@@ -66,6 +66,39 @@ def set_threads(num_threads) -> None:
         torch.set_num_threads(int(num_threads))
 
 
+#: glibc's mallopt parameters (malloc.h): M_TRIM_THRESHOLD, M_TOP_PAD, M_MMAP_THRESHOLD.
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
+_MMAP_THRESHOLD_MAX = 32 * 1024 * 1024   # glibc's ceiling for M_MMAP_THRESHOLD on 64-bit hosts
+
+
+def configure_allocator(mode: str) -> bool:
+    """``"keep"``: tell glibc's malloc to keep freed memory for the next allocation; ``"system"``: leave it.
+
+    A training step at CPU scale allocates and frees hundreds of tensors of 1-30 MB (the
+    (C, X, Y, Z) volumes and their gradients). With glibc's defaults most of them are fresh
+    ``mmap`` regions that the kernel zero-fills page by page on first touch and unmaps when
+    freed, every step. "keep" serves them from the heap instead: every block up to 32 MB
+    (glibc's ceiling) comes from the heap, and freed memory is never trimmed, so the
+    process holds its peak. Process-wide and one-way: the first "keep" stays. Returns True
+    when the setting was applied (False for "system" and where libc has no ``mallopt``,
+    e.g. macOS or musl, where this is a no-op).
+    """
+    if mode not in ("keep", "system"):
+        raise ValueError(f"train.allocator must be 'keep' or 'system', got {mode!r}")
+    if mode == "system":
+        return False
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    return bool(mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD_MAX) and mallopt(_M_TRIM_THRESHOLD, 2**31 - 1)
+                and mallopt(_M_TOP_PAD, 64 * 1024 * 1024))
+
+
 def autocast_context(device, amp: str):
     """bf16 autocast on CUDA for ``amp="auto"`` / ``"bf16"``; ``"bf16"`` also on CPU; else nothing.
 

@@ -101,7 +101,7 @@ def run_evaluation(config, checkpoint, overrides=(), save_preds=None, out=None, 
     from sgetaichi.training.eval_data import build_eval_dataset
     from sgetaichi.training.grid_check import check_checkpoint_grid
     from sgetaichi.training.evaluate import build_metrics, evaluate, scene_sequences
-    from sgetaichi.training.launch import autocast_context, set_threads
+    from sgetaichi.training.launch import autocast_context, configure_allocator, set_threads
     from sgetaichi.training.weights import load_weights
 
     components = components or Components.default()
@@ -110,6 +110,7 @@ def run_evaluation(config, checkpoint, overrides=(), save_preds=None, out=None, 
     check_encoder_type(ckpt, cfg["model"], checkpoint)
     check_checkpoint_grid(ckpt, cfg["model"], checkpoint)
     set_threads(cfg["train"]["num_threads"])
+    configure_allocator(cfg["train"]["allocator"])
     dataset = build_eval_dataset(cfg, components)
     table = class_table_for(dataset, cfg["data"])
     from .weights import for_checkpoint  # the checkpoint holds every weight

@@ -24,19 +24,21 @@ from .schedule import build_optimizer, build_scheduler
 
 
 class PartClock:
-    """Wall seconds summed per named part, over the iterations being timed."""
+    """Seconds summed per named part, over the iterations being timed: wall time, or the
+    process's CPU time with ``cpu`` (all its threads, Taichi's included)."""
 
-    def __init__(self, cuda: bool = False):
+    def __init__(self, cuda: bool = False, cpu: bool = False):
         self.seconds: dict = defaultdict(float)
         self._open: dict = {}
         self._undo: list = []
         self.on = False
         self.cuda = cuda
+        self.cpu = cpu
 
     def _now(self) -> float:
         if self.cuda:
             torch.cuda.synchronize()
-        return time.perf_counter()
+        return time.process_time() if self.cpu else time.perf_counter()
 
     def start(self, name: str) -> None:
         if self.on:
@@ -108,8 +110,81 @@ def _table(seconds: dict, iters: int, total: float) -> list[dict]:
     return [{"part": k, "seconds": per[k], "pct": 100.0 * per[k] / it} for k in order if k in per]
 
 
+class _StepRunner:
+    """One trainer's real training iterations of one stage, each timed in wall and CPU seconds.
+
+    The part clock is installed around each iteration and removed after it, so several
+    runners (several configs) can take turns in one process without timing each other.
+    """
+
+    def __init__(self, trainer, stage: str, cpu_clock: bool = False):
+        if stage not in trainer.stages:
+            raise ValueError(f"stage {stage!r} is not enabled in this config (enabled: {trainer.stages})")
+        self.trainer, self.stage = trainer, stage
+        _, self.sampler, self.loader, _, self.total = trainer._stage_data(stage)
+        self.clock = PartClock(cuda=trainer.device.type == "cuda", cpu=cpu_clock)
+        self.source = self._batches()
+        self.wall: list[float] = []
+        self.cpu: list[float] = []
+
+    def prepare(self, steps: int) -> None:
+        t = self.trainer
+        lr_scale = float(t.tcfg["multi"]["lr_scale"]) if self.stage == "multi" else 1.0
+        t.optimizer = build_optimizer(t.model, t.tcfg["optimizer"], lr_scale)
+        t.scheduler = build_scheduler(t.optimizer, max(self.total, steps), t.tcfg["schedule"])
+        t.model.train()
+
+    def _batches(self):
+        epoch = 0
+        while True:
+            self.sampler.set_epoch(epoch)
+            yield from self.loader
+            epoch += 1
+
+    def one(self, where: str, timed: bool) -> None:
+        """One iteration; with ``timed`` its parts and its wall / CPU seconds are recorded."""
+        clock, t = self.clock, self.trainer
+        torch.set_num_threads(self.threads)
+        _install(clock, t)   # after the scheduler, whose own wrapper of the optimiser's step stays inside
+        try:
+            clock.on = timed
+            w0, c0 = time.perf_counter(), time.process_time()
+            clock.start("data")
+            batch = to_device(next(self.source), t.device)
+            clock.stop("data")
+            clock.start("step")
+            t._step(batch, self.stage, where)
+            clock.stop("step")
+            if timed:
+                self.wall.append(time.perf_counter() - w0)
+                self.cpu.append(time.process_time() - c0)
+        finally:
+            clock.on = False
+            clock.remove()
+
+    @property
+    def threads(self) -> int:
+        n = self.trainer.tcfg.get("num_threads")
+        return int(n) if n else torch.get_num_threads()
+
+    def result(self) -> dict:
+        iters = len(self.wall)
+        total = sum(self.cpu) if self.clock.cpu else sum(self.wall)
+        return {"stage": self.stage, "iterations": iters, "seconds_per_iteration": sum(self.wall) / iters,
+                "cpu_seconds_per_iteration": sum(self.cpu) / iters,
+                "median_seconds": _median(self.wall), "median_cpu_seconds": _median(self.cpu),
+                "clock": "cpu" if self.clock.cpu else "wall",
+                "parts": _table(dict(self.clock.seconds), iters, total), "threads": self.threads}
+
+
+def _median(xs: list[float]) -> float:
+    s = sorted(xs)
+    n = len(s)
+    return 0.5 * (s[(n - 1) // 2] + s[n // 2])
+
+
 def profile_steps(trainer, stage: str = "single", iters: int = 10, warmup: int = 3,
-                  top_ops: int = 0, op_iters: int = 2) -> dict:
+                  top_ops: int = 0, op_iters: int = 2, cpu_clock: bool = False) -> dict:
     """Time ``iters`` training iterations of ``stage`` after ``warmup`` untimed ones.
 
     Args:
@@ -119,75 +194,78 @@ def profile_steps(trainer, stage: str = "single", iters: int = 10, warmup: int =
         iters, warmup: timed and untimed iterations (the first ones compile Taichi kernels).
         top_ops: > 0 adds a ``torch.profiler`` pass of ``op_iters`` more iterations and
             returns that many operators by self CPU time.
+        cpu_clock: split the parts by process CPU time instead of wall time (steadier on a
+            shared host; with one thread the two agree on an idle one).
 
     Returns:
-        {"stage", "iterations", "seconds_per_iteration", "parts": [{part, seconds, pct}],
-        "top_ops": [{name, self_cpu_s, pct, calls}] (per iteration)}.
+        {"stage", "iterations", "seconds_per_iteration", "cpu_seconds_per_iteration",
+        "median_seconds", "median_cpu_seconds", "parts": [{part, seconds, pct}],
+        "top_ops": [{name, self_cpu_s, pct, calls}] (per iteration), "threads"}.
     """
-    if stage not in trainer.stages:
-        raise ValueError(f"stage {stage!r} is not enabled in this config (enabled: {trainer.stages})")
     if iters < 1 or warmup < 0:
         raise ValueError(f"iters must be >= 1 and warmup >= 0, got {iters} and {warmup}")
-    _, sampler, loader, _, total = trainer._stage_data(stage)
-    lr_scale = float(trainer.tcfg["multi"]["lr_scale"]) if stage == "multi" else 1.0
-    trainer.optimizer = build_optimizer(trainer.model, trainer.tcfg["optimizer"], lr_scale)
-    trainer.scheduler = build_scheduler(trainer.optimizer, max(total, warmup + iters + op_iters),
-                                        trainer.tcfg["schedule"])
-    trainer.model.train()
-    clock = PartClock(cuda=trainer.device.type == "cuda")
-    _install(clock, trainer)   # after the scheduler, whose own wrapper of the optimiser's step stays inside
+    run = _StepRunner(trainer, stage, cpu_clock)
+    run.prepare(warmup + iters + op_iters)
+    for i in range(warmup):
+        run.one(f"profile warm-up {i}", timed=False)
+    for i in range(iters):
+        run.one(f"profile iteration {i}", timed=True)
+    res = run.result()
+    res["top_ops"] = _top_ops(run, top_ops, op_iters) if top_ops > 0 else []
+    return res
 
-    def batches():
-        epoch = 0
-        while True:
-            sampler.set_epoch(epoch)
-            yield from loader
-            epoch += 1
 
-    source = batches()
+def compare_steps(trainers: dict, stage: str = "single", iters: int = 10, warmup: int = 3,
+                  cpu_clock: bool = False) -> dict:
+    """Time several trainers' iterations alternately (A, B, A, B, ...) in one process.
 
-    def one(where: str) -> None:
-        clock.start("data")
-        batch = to_device(next(source), trainer.device)
-        clock.stop("data")
-        clock.start("step")
-        trainer._step(batch, stage, where)
-        clock.stop("step")
+    Each variant runs its own real steps on its own data; taking turns puts every
+    variant under the same host load, so their ratio holds on a busy machine where
+    two separate runs would not compare. The first name is the reference.
 
-    try:
-        for i in range(warmup):
-            one(f"profile warm-up {i}")
-        clock.on = True
-        t0 = time.perf_counter()
-        for i in range(iters):
-            one(f"profile iteration {i}")
-        wall = time.perf_counter() - t0
-        clock.on = False
-        ops = []
-        if top_ops > 0:
-            from torch.profiler import ProfilerActivity, profile
+    Returns ``{"variants": {name: profile_steps-like result}, "reference": first name,
+    "ratios": {name: {"wall": median wall / reference's, "cpu": median CPU / reference's}}}``.
+    """
+    if iters < 1 or warmup < 0:
+        raise ValueError(f"iters must be >= 1 and warmup >= 0, got {iters} and {warmup}")
+    if len(trainers) < 2:
+        raise ValueError(f"compare_steps needs at least two trainers, got {len(trainers)}")
+    runs = {name: _StepRunner(t, stage, cpu_clock) for name, t in trainers.items()}
+    for r in runs.values():
+        r.prepare(warmup + iters)
+    for i in range(warmup):
+        for r in runs.values():
+            r.one(f"profile warm-up {i}", timed=False)
+    for i in range(iters):
+        for r in runs.values():
+            r.one(f"profile iteration {i}", timed=True)
+    res = {name: r.result() for name, r in runs.items()}
+    ref = next(iter(res))
+    ratios = {name: {"wall": v["median_seconds"] / res[ref]["median_seconds"],
+                     "cpu": v["median_cpu_seconds"] / res[ref]["median_cpu_seconds"]} for name, v in res.items()}
+    return {"variants": res, "reference": ref, "ratios": ratios}
 
-            with profile(activities=[ProfilerActivity.CPU]) as prof:
-                for i in range(op_iters):
-                    one(f"profiler iteration {i}")
-            events = [e for e in prof.key_averages() if e.self_cpu_time_total > 0]
-            events.sort(key=lambda e: e.self_cpu_time_total, reverse=True)
-            all_self = sum(e.self_cpu_time_total for e in events) or 1.0
-            ops = [{"name": e.key, "self_cpu_s": e.self_cpu_time_total / 1e6 / op_iters,
-                    "pct": 100.0 * e.self_cpu_time_total / all_self, "calls": e.count // op_iters}
-                   for e in events[:top_ops]]
-    finally:
-        clock.remove()
-    return {"stage": stage, "iterations": iters, "seconds_per_iteration": wall / iters,
-            "parts": _table(dict(clock.seconds), iters, wall), "top_ops": ops,
-            "threads": torch.get_num_threads()}
+
+def _top_ops(run: _StepRunner, top_ops: int, op_iters: int) -> list[dict]:
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for i in range(op_iters):
+            run.one(f"profiler iteration {i}", timed=False)
+    events = [e for e in prof.key_averages() if e.self_cpu_time_total > 0]
+    events.sort(key=lambda e: e.self_cpu_time_total, reverse=True)
+    all_self = sum(e.self_cpu_time_total for e in events) or 1.0
+    return [{"name": e.key, "self_cpu_s": e.self_cpu_time_total / 1e6 / op_iters,
+             "pct": 100.0 * e.self_cpu_time_total / all_self, "calls": e.count // op_iters}
+            for e in events[:top_ops]]
 
 
 def format_profile(res: dict) -> str:
     """The profile as a text table."""
     lines = [f"stage {res['stage']}: {res['seconds_per_iteration']:.3f} s per iteration over "
-             f"{res['iterations']} iterations, {res['threads']} torch thread(s)",
-             f"{'part':<40}{'s / iter':>10}{'%':>8}"]
+             f"{res['iterations']} iterations, {res['threads']} torch thread(s) "
+             f"(median {res['median_seconds']:.3f} s wall, {res['median_cpu_seconds']:.3f} s CPU)",
+             f"{'part (' + res['clock'] + ' clock)':<40}{'s / iter':>10}{'%':>8}"]
     lines += [f"{r['part']:<40}{r['seconds']:>10.4f}{r['pct']:>8.1f}" for r in res["parts"]]
     if res["top_ops"]:
         lines += ["", f"{'operator (self CPU, profiler on)':<56}{'s / iter':>10}{'%':>8}{'calls':>8}"]
@@ -196,4 +274,18 @@ def format_profile(res: dict) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["PartClock", "format_profile", "profile_steps"]
+def format_comparison(res: dict) -> str:
+    """A comparison as one line per variant (medians and ratios to the reference), then each split."""
+    ref = res["reference"]
+    lines = [f"{'variant':<28}{'wall s':>9}{'CPU s':>9}{'wall x':>9}{'CPU x':>9}   (medians over "
+             f"{res['variants'][ref]['iterations']} alternated iterations; x = / {ref})"]
+    for name, v in res["variants"].items():
+        r = res["ratios"][name]
+        lines.append(f"{name[:27]:<28}{v['median_seconds']:>9.3f}{v['median_cpu_seconds']:>9.3f}"
+                     f"{r['wall']:>9.3f}{r['cpu']:>9.3f}")
+    for name, v in res["variants"].items():
+        lines += ["", f"== {name}", format_profile(dict(v, top_ops=[]))]
+    return "\n".join(lines)
+
+
+__all__ = ["PartClock", "compare_steps", "format_comparison", "format_profile", "profile_steps"]

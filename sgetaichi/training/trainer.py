@@ -53,7 +53,7 @@ from .components import Components, class_table_for
 from .ema import ModelEMA
 from .evaluate import evaluate_config
 from .image_rescale import ImageRescale
-from .launch import autocast_context, seed_everything, set_threads
+from .launch import autocast_context, configure_allocator, seed_everything, set_threads
 from .logging import TrainLogger
 from .sampler import ResumableSampler
 from .schedule import build_optimizer, build_scheduler
@@ -124,6 +124,7 @@ class Trainer:
         self.device = self.ctx.device
         self.seed = int(self.tcfg["seed"])
         set_threads(self.tcfg["num_threads"])
+        configure_allocator(self.tcfg["allocator"])
         self.stages = [s for s in STAGES if self.tcfg[s]["enabled"]]
         if not self.stages:
             raise ValueError("train.single.enabled and train.multi.enabled are both false: nothing to train")
@@ -302,6 +303,11 @@ class Trainer:
         pairs = [(p, t) for p, t in tensors if t is not None]
         if not pairs:
             return None
+        # One fused pass first: a tensor with a NaN or an infinity has a non-finite norm, so finite
+        # norms clear them all; only when one is not (or a norm overflowed) is each tensor looked at.
+        norms = torch._foreach_norm([t.detach() for _, t in pairs])
+        if bool(torch.isfinite(torch.stack(norms)).all()):
+            return None
         ok = torch.stack([torch.isfinite(t.detach()).all() for _, t in pairs])
         if bool(ok.all()):
             return None
@@ -366,7 +372,8 @@ class Trainer:
             return sums
         self._consecutive_skips = 0
         if self.tcfg["grad_clip"]:
-            sums["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(params, float(self.tcfg["grad_clip"])))
+            sums["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(params, float(self.tcfg["grad_clip"]),
+                                                                     foreach=True))
         self.optimizer.step()
         self.optimizer.zero_grad(set_to_none=True)
         bad_param = self._first_bad((p, p) for p in params)

@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from sgetaichi.training import Trainer
-from sgetaichi.training.step_profile import PartClock, format_profile, profile_steps
+from sgetaichi.training.step_profile import PartClock, compare_steps, format_comparison, format_profile, profile_steps
 
 import training_double as d
 
@@ -91,3 +91,35 @@ def test_a_sub_module_is_timed_only_inside_its_parent_part():
     assert 0 < clock.seconds["forward/layer"] <= clock.seconds["forward"]
     clock.remove()
     assert not layer._forward_hooks and not layer._forward_pre_hooks
+
+
+def test_compare_takes_turns_and_gives_ratios_to_the_first(tmp_path):
+    a, b = trainer(tmp_path / "a"), trainer(tmp_path / "b")
+    order = []
+    for name, t in (("a", a), ("b", b)):
+        step = t._step
+        t._step = lambda batch, stage, where, _s=step, _n=name: (order.append(_n), _s(batch, stage, where))[1]
+    res = compare_steps({"a": a, "b": b}, "single", iters=3, warmup=1, cpu_clock=True)
+    assert order == ["a", "b"] * 4                      # one warm-up round, then three timed rounds
+    assert res["reference"] == "a" and res["ratios"]["a"] == {"wall": 1.0, "cpu": 1.0}
+    for name in ("a", "b"):
+        v = res["variants"][name]
+        assert v["iterations"] == 3 and v["clock"] == "cpu" and v["median_cpu_seconds"] > 0
+        assert res["ratios"][name]["cpu"] == pytest.approx(v["median_cpu_seconds"] / res["variants"]["a"]["median_cpu_seconds"])
+        assert "forward/backbone" in parts(v)
+    text = format_comparison(res)
+    assert text.splitlines()[1].startswith("a") and "== b" in text
+    assert all(not m._forward_hooks for m in a.model.modules()) and torch.Tensor.backward.__name__ == "backward"
+    with pytest.raises(ValueError, match="at least two"):
+        compare_steps({"a": a}, "single")
+
+
+def test_the_allocator_setting_is_checked_and_applied_once():
+    from sgetaichi.training.launch import configure_allocator
+
+    assert configure_allocator("system") is False
+    with pytest.raises(ValueError, match="train.allocator must be 'keep' or 'system'"):
+        configure_allocator("jemalloc")
+    import ctypes.util
+    if ctypes.util.find_library("c"):   # glibc hosts (Linux): mallopt accepts all three settings
+        assert configure_allocator("keep") is True
