@@ -41,7 +41,7 @@ class StateConfig:
     lam: float = 0.8          # confidence gain per observation
     lam_dist: float = 20.0    # metres; observations at this range count half
     lam_dyn: float = 0.9      # per-frame decay of dynamic-class slots
-    tau_rho: float = 0.01     # eligibility thresholds (both must hold)
+    tau_rho: float = 0.01     # eligibility thresholds: rho >= tau_rho OR alpha >= tau_alpha (either suffices)
     tau_alpha: float = 0.01
     policy: str = "multinomial"
     beta: float = 0.0         # density penalty of new-slot sampling
@@ -120,7 +120,8 @@ def _emc_kernel(real):
                 o_pos[i, c], o_disp[i, c] = xr, ti.cast(x - p[c], real)
                 if not (xr >= box[c] and xr < box[3 + c]):
                     inside = 0
-            elig[i] = ti.cast(inside and rho[i] >= tau_rho and opac[i] >= tau_alpha, ti.u8)
+            # the paper's OR: seen well in the past (rho) or visible now (alpha), inside V_p
+            elig[i] = ti.cast(inside and (rho[i] >= tau_rho or opac[i] >= tau_alpha), ti.u8)
 
     return emc
 
@@ -278,8 +279,8 @@ class GaussianState:
                 instead of the composed kernels CUDA uses (the same function; False is for tests).
 
         Returns:
-            ``(new_state, Refresh)``. Survivors (rho >= tau_rho, alpha >= tau_alpha, inside the
-            region; then the policy) sit at p = T mu (``ref_positions`` and ``means``), keep
+            ``(new_state, Refresh)``. Survivors (rho >= tau_rho or alpha >= tau_alpha, and inside
+            the region; then the policy) sit at p = T mu (``ref_positions`` and ``means``), keep
             slot id, confidence, opacity and class, and grow one frame older; new slots have
             rho = 0, alpha = 0, class ``NO_CLASS``, age 0 and fresh ids.
         """

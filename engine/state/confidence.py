@@ -9,7 +9,11 @@ opacity alpha_k and argmax class:
 
 and at the refresh of frame t+1, on the ego-motion-compensated centre p_k:
 
-- eligible     rho_k >= tau_rho and alpha_k >= tau_alpha and lo <= p_k < hi
+- eligible     (rho_k >= tau_rho or alpha_k >= tau_alpha) and lo <= p_k < hi
+
+The paper's rule: a slot is kept if it is visible now (alpha) OR was observed well in
+the past (rho). The OR is what lets an occluded slot, whose opacity is trained to mean
+visibility and so goes faint, survive on its accumulated confidence.
 
 The small functions are plain torch. :func:`confidence_step` fuses the first three
 (and the FoV test over N cameras) into one Taichi pass over the slots; its torch
@@ -73,9 +77,17 @@ def dynamic_decay(rho: torch.Tensor, classes: torch.Tensor, dynamic_classes, lam
 
 def eligible(rho: torch.Tensor, opacities: torch.Tensor, positions: torch.Tensor, region=None,
              tau_rho: float = 0.01, tau_alpha: float = 0.01) -> torch.Tensor:
-    """bool (K,): rho >= tau_rho and alpha >= tau_alpha and lo <= position < hi.
+    """bool (K,): (rho >= tau_rho or alpha >= tau_alpha) and lo <= position < hi.
 
-    ``region``: None, a VoxelGrid, six numbers [x0, y0, z0, x1, y1, z1] metres or a (2, 3) tensor.
+    The paper's K' = {k | (rho_k >= tau_rho or alpha_k >= tau_alpha) and p_k in V_p}: either
+    visible in the current frame or observed well in the past. The torch reference of the
+    eligibility that the Taichi EMC kernel and the fused CPU prune kernel re-derive.
+
+    Args:
+        rho: (K,) accumulated confidence. opacities: (K,) the last decoded alpha.
+        positions: (K, 3) metres (the compensated centres p = T mu).
+        region: None, a VoxelGrid, six numbers [x0, y0, z0, x1, y1, z1] metres or a (2, 3) tensor.
+        tau_rho, tau_alpha: the thresholds (the paper's 0.01 each).
     """
     validate_tensor(rho, "rho", (None,))
     k = rho.shape[0]
@@ -84,7 +96,7 @@ def eligible(rho: torch.Tensor, opacities: torch.Tensor, positions: torch.Tensor
     tau_rho, tau_alpha = check_real(tau_rho, "tau_rho"), check_real(tau_alpha, "tau_alpha")
     lo, hi = region_bounds(region, positions.dtype, positions.device)
     inside = ((positions >= lo) & (positions < hi)).all(dim=-1)
-    return (rho >= tau_rho) & (opacities >= tau_alpha) & inside
+    return ((rho >= tau_rho) | (opacities >= tau_alpha)) & inside
 
 
 @functools.cache

@@ -5,7 +5,8 @@ microseconds more, while the work of a refresh over K = 8192 slots is a few hund
 thousand simple operations. So the whole slot-side step runs as ONE serial kernel over
 packed tensors (no thread-pool wake-ups, no host round trip in between):
 
-1. EMC p = T mu in float64, displacement p - mu, eligibility (thresholds, region box),
+1. EMC p = T mu in float64, displacement p - mu, eligibility ((rho >= tau_rho or
+   alpha >= tau_alpha) and inside the region box),
    compaction of the eligible slots in ascending order;
 2. if more than ``budget`` are eligible: both ranks from stable LSD radix sorts of the
    eligible slots (8-bit digits of the order-preserving bit pattern of the value, so
@@ -96,7 +97,7 @@ def prune_kernel(real, sampled: bool, col_a: int, col_b: int):
                     if not (ti.cast(xr, ti.f64) >= par[_BOX + c] and ti.cast(xr, ti.f64) < par[_BOX + 3 + c]):
                         inside = 0
                 out[s, 6], out[s, 7] = src[s, 4], src[s, 3]
-                if inside and src[s, 3] >= tau_rho and src[s, 4] >= tau_alpha:
+                if inside and (src[s, 3] >= tau_rho or src[s, 4] >= tau_alpha):  # the paper's OR
                     work[0, n] = s
                     n += 1
             if n > budget:

@@ -139,7 +139,7 @@ def select_survivors(rho: torch.Tensor, opacities: torch.Tensor, positions: torc
         budget: how many may survive (K - M in a refresh).
         policy: one of :data:`POLICIES` (see the module docstring).
         generator: torch.Generator on the inputs' device (the only randomness).
-        tau_rho, tau_alpha: eligibility thresholds.
+        tau_rho, tau_alpha: eligibility thresholds (rho >= tau_rho or alpha >= tau_alpha, inside ``region``).
         score: (K,) per-slot score (acc), required by "multinomial_acc" and "score".
         backend: "taichi" (ranks and keys in one kernel) or "torch" (the reference).
 

@@ -193,12 +193,13 @@ def test_eligible_thresholds_and_region_box():
     rho = torch.tensor([0.02, 0.001, 0.001, 0.5, 0.5, 0.5], dtype=F64)
     opac = torch.tensor([0.0, 0.5, 0.001, 0.5, 0.5, 0.5], dtype=F64)
     pos = torch.tensor([[0, 0, 0], [0, 0, 0], [0, 0, 0], [-1, -1, -1], [1, 0, 0], [0.999, 0.999, 0.999]], dtype=F64)
-    region = [-1, -1, -1, 1, 1, 1]  # lo <= p < hi; both thresholds must hold
-    assert eligible(rho, opac, pos, region, 0.01, 0.01).tolist() == [False, False, False, True, False, True]
-    assert eligible(rho, opac, pos, None, 0.01, 0.01).tolist() == [False, False, False, True, True, True]
+    region = [-1, -1, -1, 1, 1, 1]  # lo <= p < hi; either threshold suffices (the paper's OR)
+    assert eligible(rho, opac, pos, region, 0.01, 0.01).tolist() == [True, True, False, True, False, True]
+    assert eligible(rho, opac, pos, None, 0.01, 0.01).tolist() == [True, True, False, True, True, True]
     assert eligible(rho, opac, pos, None, 0.0, 0.0).tolist() == [True] * 6
-    assert eligible(rho, opac, pos, None, 0.001, 0.0).tolist() == [True] * 6
-    assert eligible(rho, opac, pos, None, 0.002, 0.0).tolist() == [True, False, False, True, True, True]
+    assert eligible(rho, opac, pos, None, 0.001, 0.0).tolist() == [True] * 6  # alpha >= 0 always holds
+    assert eligible(rho, opac, pos, None, 0.03, 1.0).tolist() == [False, False, False, True, True, True]
+    assert eligible(rho, opac, pos, None, 1.0, 0.4).tolist() == [False, True, False, True, True, True]
     assert eligible(rho, opac, pos, torch.tensor([[-1.0, -1, -1], [1, 1, 1]]), 0.6, 0.6).tolist() == [False] * 6
 
 
@@ -301,8 +302,11 @@ def test_topk_keeps_largest_hybrid_ranks_ties_by_index(backend, gen):
     # region and thresholds apply before the budget
     pos[0] = torch.tensor([5.0, 0, 0])
     assert select_survivors(rho, opac, pos, [-1, -1, -1, 1, 1, 1], 9, "topk", gen, backend=backend).tolist() == [1, 2, 3]
+    # either threshold suffices: slot 0 by alpha 0.4, slot 3 by rho 0.4; slot 4 has neither
     assert select_survivors(rho, opac, pos, None, 9, "topk", gen, tau_rho=0.15, tau_alpha=0.15,
-                            backend=backend).tolist() == [1, 2]
+                            backend=backend).tolist() == [0, 1, 2, 3]
+    assert select_survivors(rho, opac, pos, None, 9, "topk", gen, tau_rho=0.35, tau_alpha=0.35,
+                            backend=backend).tolist() == [0, 3]
 
 
 def _exact_subset_probs(weights, n):
@@ -613,28 +617,106 @@ def test_rigid_motion_moves_carried_centres_exactly_by_t(device, backend, motion
 
 @pytest.mark.parametrize("backend", ["taichi", "torch"])
 def test_refresh_prunes_by_thresholds_and_region(device, backend):
-    cfg = StateConfig(num_slots=8, num_new=2, tau_rho=0.1, tau_alpha=0.2)
+    cfg = StateConfig(num_slots=8, num_new=1, tau_rho=0.1, tau_alpha=0.2)  # budget 7: nothing sampled away
     g = gen_on(device, 0)
     state, _ = GaussianState.fresh(torch.ones(GRID.shape, dtype=F64, device=device), GRID, g, cfg, backend=backend)
     # GRID spans [-4, 4] x [-4, 4] x [-1, 1]; its pruning box V_p [-5, 5] x [-5, 5] x [-2, 2]
     means = torch.tensor([[0.0, 0, 0], [4.5, 0, 0], [0, 0, 1.5], [5.5, 0, 0], [0, 0, -2.5],
                           [1.0, 1, 0], [1.0, 1, 0], [-3.9, 4.9, 1.9]], dtype=F64, device=device)
-    rho = torch.tensor([0.5, 0.5, 0.5, 0.5, 0.5, 0.05, 0.5, 0.1], dtype=F64, device=device)
-    alpha = torch.tensor([0.9, 0.9, 0.9, 0.9, 0.9, 0.9, 0.1, 0.2], dtype=F64, device=device)
+    # 5: low rho, visible now (kept); 6: faint now, seen well before (kept); 7: both below
+    rho = torch.tensor([0.5, 0.5, 0.5, 0.5, 0.5, 0.05, 0.5, 0.09], dtype=F64, device=device)
+    alpha = torch.tensor([0.9, 0.9, 0.9, 0.9, 0.9, 0.9, 0.1, 0.19], dtype=F64, device=device)
     state = GaussianState(GRID, cfg, means, means, alpha, state.classes, rho, state.age, state.slot_id, state.next_id)
     prio = torch.ones(GRID.shape, dtype=F64, device=device)
     new, info = state.refresh(torch.eye(4, dtype=F64), prio, g, backend=backend)
-    assert info.keep_idx.tolist() == [0, 1, 2, 7]  # 3, 4 leave V_p; 5 low rho; 6 low alpha
-    assert info.new_voxels.numel() == 4
-    assert state.refresh(torch.eye(4, dtype=F64), prio, g, region="grid", backend=backend)[1].keep_idx.tolist() == [0]
+    assert info.keep_idx.tolist() == [0, 1, 2, 5, 6]  # 3, 4 leave V_p; 7 below both thresholds
+    assert info.new_voxels.numel() == 3
+    assert state.refresh(torch.eye(4, dtype=F64), prio, g, region="grid",
+                         backend=backend)[1].keep_idx.tolist() == [0, 5, 6]
     assert state.refresh(torch.eye(4, dtype=F64), prio, g, region=None, backend=backend)[1].keep_idx.tolist() == \
-        [0, 1, 2, 3, 4, 7]
+        [0, 1, 2, 3, 4, 5, 6]
     # the ego moves 1 m forward: everything moves 1 m back, slot 1 (4.5 -> 3.5) now inside the grid too
     assert state.refresh(yaw_motion(0.0, -1.0, 0.0), prio, g, region="grid",
-                         backend=backend)[1].keep_idx.tolist() == [0, 1]
+                         backend=backend)[1].keep_idx.tolist() == [0, 1, 5, 6]
     wide = dataclasses.replace(cfg, margin_xy=2.0, margin_z=1.2)  # slot 3 comes in, slot 4 (z = -2.5) stays out
     state = GaussianState(GRID, wide, means, means, alpha, state.classes, rho, state.age, state.slot_id, state.next_id)
-    assert state.refresh(torch.eye(4, dtype=F64), prio, g, backend=backend)[1].keep_idx.tolist() == [0, 1, 2, 3, 7]
+    assert state.refresh(torch.eye(4, dtype=F64), prio, g, backend=backend)[1].keep_idx.tolist() == [0, 1, 2, 3, 5, 6]
+
+
+# ---------------------------------------------------------------- the paper's eligibility rule, every path
+# K' = {k | (rho_k >= tau_rho OR alpha_k >= tau_alpha) and p_k in V_p}, tau_rho = tau_alpha = 0.01.
+
+ELIGIBILITY_CASES = {  # name: (rho, alpha, centre, eligible)
+    "seen_well_before_faint_now": (0.5, 0.001, (1.0, 1.0, 0.0), True),    # occluded: the memory SGE keeps
+    "new_and_visible_now": (0.0, 0.9, (-2.0, 0.5, 0.5), True),
+    "both_below": (0.005, 0.005, (0.5, -1.0, 0.0), False),
+    "outside_pruning_region": (0.5, 0.9, (5.5, 0.0, 0.0), False),          # V_p of GRID is [-5, 5) in x
+    "outside_pruning_region_seen_well": (0.5, 0.001, (0.0, 0.0, -2.5), False),
+    "at_the_thresholds": (0.01, 0.0, (0.0, 3.0, 0.0), True),               # >= on each side
+}
+ELIGIBILITY_PATHS = ["eligible", "select_torch", "select_taichi", "emc_torch", "emc_taichi", "refresh_torch",
+                     "refresh_taichi_fused", "refresh_taichi_composed"]
+
+
+def _eligible_by_path(path, rho, alpha, means, device):
+    """bool (K,) eligibility of slots at decoded centres ``means`` (K, 3) as the named path computes it
+    (identity ego motion, the default pruning region V_p and the paper's thresholds 0.01)."""
+    k = rho.shape[0]
+    cfg = StateConfig(num_slots=k, num_new=0)  # budget K: every eligible slot survives, so keep_idx = eligible
+    box = pruning_region(GRID, cfg.margin_xy, cfg.margin_z)
+    g = gen_on(device, 0)
+    if path == "eligible":
+        return eligible(rho, alpha, means, box, cfg.tau_rho, cfg.tau_alpha)
+    if path.startswith("select_"):
+        keep = select_survivors(rho, alpha, means, box, k, "multinomial", g, cfg.tau_rho, cfg.tau_alpha,
+                                backend=path.split("_")[1])
+    else:
+        ids = torch.arange(k, device=device)
+        state = GaussianState(GRID, cfg, means, means, alpha, torch.zeros(k, dtype=torch.int64, device=device), rho,
+                              torch.zeros_like(ids), ids, k)
+        eye = torch.eye(4, dtype=F64)
+        if path.startswith("emc_"):
+            return state._emc(eye, box, backend=path.split("_")[1])[2]
+        backend = path.split("_")[1]
+        keep = state.refresh(eye, torch.ones(GRID.shape, dtype=rho.dtype, device=device), g, backend=backend,
+                             fused=path.endswith("fused"))[1].keep_idx
+    mask = torch.zeros(k, dtype=torch.bool, device=device)
+    mask[keep] = True
+    return mask
+
+
+@pytest.mark.parametrize("path", ELIGIBILITY_PATHS)
+@pytest.mark.parametrize("case", list(ELIGIBILITY_CASES))
+def test_eligibility_is_the_papers_or_rule(case, path, device):
+    rho, alpha, centre, want = ELIGIBILITY_CASES[case]
+    # the case's slot beside a plainly eligible one, so a path that dropped or kept everything fails too
+    t = dict(dtype=F64, device=device)
+    got = _eligible_by_path(path, torch.tensor([rho, 0.5], **t), torch.tensor([alpha, 0.5], **t),
+                            torch.tensor([centre, (0.0, 0.0, 0.0)], **t), device)
+    assert got.tolist() == [want, True], f"{case} via {path}"
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_eligibility_paths_agree_on_random_states(device, dtype):
+    g = torch.Generator().manual_seed(11)
+    for trial in range(6):
+        k = 200
+        # values on both sides of 0.01, some exactly at it, and zeros as a new slot has
+        rho = torch.rand(k, generator=g, dtype=F64) * 0.03
+        alpha = torch.rand(k, generator=g, dtype=F64) * 0.03
+        rho[torch.rand(k, generator=g) < 0.1], alpha[torch.rand(k, generator=g) < 0.1] = 0.01, 0.01
+        rho[torch.rand(k, generator=g) < 0.2], alpha[torch.rand(k, generator=g) < 0.2] = 0.0, 0.0
+        means = (torch.rand(k, 3, generator=g, dtype=F64) - 0.5) * torch.tensor([12.0, 12.0, 5.0], dtype=F64)
+        rho, alpha, means = (x.to(device=device, dtype=dtype) for x in (rho, alpha, means))
+        masks = {p: _eligible_by_path(p, rho, alpha, means, device) for p in ELIGIBILITY_PATHS}
+        ref = masks["eligible"]
+        # the OR rule written out here once more, independently of the engine
+        box = pruning_region(GRID).to(device=device, dtype=dtype)
+        inside = ((means >= box[0]) & (means < box[1])).all(-1)
+        assert torch.equal(ref, ((rho >= 0.01) | (alpha >= 0.01)) & inside)
+        assert 0 < int(ref.sum()) < k and bool((ref & ((rho < 0.01) | (alpha < 0.01))).any())
+        for p, m in masks.items():
+            assert torch.equal(m, ref), f"{p}, trial {trial}"
 
 
 def test_refresh_gather_indexes_model_features():
