@@ -56,3 +56,6 @@ train:
 eval:
   protocol: lags
   mask: camera
+  # also the hidden-voxel figures (mIoU_hidden, IoU_hidden, by age): the synthetic world's labels are
+  # complete behind occluders, so voxels the cameras saw earlier but not now can be scored (docs/data.md)
+  hidden: true

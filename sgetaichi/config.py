@@ -122,6 +122,10 @@ EVAL_DEFAULTS: dict = {
     "max_scenes": None,         # evaluate only the first N validation scenes
     "per_scene": False,
     "progress": True,
+    # also score the hidden voxels (seen by the cameras in an earlier frame, not now; see
+    # sgetaichi/metrics/hidden.py): only meaningful where labels are complete behind occluders,
+    # i.e. the synthetic world (docs/data.md); tools/test.py --hidden sets it
+    "hidden": False,
 }
 
 

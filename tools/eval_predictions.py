@@ -9,7 +9,12 @@ error (nothing is skipped silently). The work is done by
 :func:`sgetaichi.metrics.offline.evaluate_predictions`.
 
     python tools/eval_predictions.py --format occ3d_nuscenes --root data/occ3d \\
-        --split val --pred-dir work/preds --out results.json [--per-scene]
+        --split val --pred-dir work/preds --out results.json [--per-scene] [--hidden]
+
+``--hidden`` adds the hidden-voxel figures (voxels the cameras saw in an earlier frame of the
+scene but not now: mIoU_hidden, IoU_hidden, mIoU_hidden_by_age; docs/data.md), with the ego
+poses and grid of ``annotations.json`` (occ3d_nuscenes only). Score them on the synthetic
+world alone: its labels are complete behind occluders, real Occ3D labels there are not.
 """
 from __future__ import annotations
 
@@ -19,7 +24,7 @@ import time
 from pathlib import Path
 
 from sgetaichi import cli
-from sgetaichi.metrics import PROTOCOLS, format_per_scene, format_table
+from sgetaichi.metrics import PROTOCOLS, format_hidden, format_per_scene, format_table
 from sgetaichi.metrics.gt_files import FORMATS, MASKS
 from sgetaichi.metrics.offline import evaluate_predictions
 
@@ -37,6 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                  "(instead of a split)")
     p.add_argument("--class-table", default=None, help="class table name (default: the format's)")
     p.add_argument("--per-scene", action="store_true", help="also print/write a per-scene breakdown")
+    p.add_argument("--hidden", action="store_true", help="also score hidden voxels (seen earlier, not now); "
+                                                          "needs annotations.json's ego poses")
     p.add_argument("--out", default=None, help="write the results as json here")
     cli.add_debug_flag(p)
     return p
@@ -46,8 +53,10 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     t0 = time.perf_counter()
     results = evaluate_predictions(args.format, args.root, args.pred_dir, args.split, args.protocol, args.mask,
-                                   args.order, args.class_table, args.per_scene)
+                                   args.order, args.class_table, args.per_scene, args.hidden)
     print(format_table(results, title=f"{args.format} {args.split or ''} ({args.mask} mask)"))
+    if args.hidden:
+        print(format_hidden(results))
     if args.per_scene:
         print()
         print(format_per_scene(results))

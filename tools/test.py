@@ -12,8 +12,11 @@ and the metrics reduced. ``--save-preds`` writes ``DIR/<scene>/<sample_token>.np
 (the format of ``tools/eval_predictions.py``); a run that fails part-way says how
 many it wrote. The results go to ``--out`` (default ``<checkpoint stem>.results.json``
 beside the checkpoint, as the shipped ``checkpoints/cpu_tiny.results.json``; a
-results file already there is kept and ``<stem>.results.<n>.json`` written). The work is
-done by ``sgetaichi.training.run.run_evaluation``.
+results file already there is kept and ``<stem>.results.<n>.json`` written). ``--hidden``
+(the same as the override ``eval.hidden=true``; configs/cpu_tiny.yaml sets it) adds the
+hidden-voxel figures (mIoU_hidden, IoU_hidden, mIoU_hidden_by_age; docs/data.md) to the table
+and the results; they are meaningful only on the synthetic world, whose labels are complete
+behind occluders. The work is done by ``sgetaichi.training.run.run_evaluation``.
 """
 from __future__ import annotations
 
@@ -31,6 +34,8 @@ def parse_args(argv=None):
     p.add_argument("--save-preds", metavar="DIR", help="write per-sample predictions here")
     p.add_argument("--out", metavar="JSON", help="results file (default: <checkpoint stem>.results.json, or .results.<n>.json if taken)")
     p.add_argument("--ti-arch", choices=("cpu", "cuda", "auto"), default="auto", help="Taichi / torch device")
+    p.add_argument("--hidden", action="store_true",
+                   help="also score hidden voxels (seen earlier, not now): the override eval.hidden=true")
     cli.add_debug_flag(p)
     return p.parse_intermixed_args(argv)
 
@@ -39,7 +44,8 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     from sgetaichi.training.run import run_evaluation
 
-    return run_evaluation(args.config, args.checkpoint, args.overrides, args.save_preds, args.out, args.ti_arch)
+    overrides = list(args.overrides) + (["eval.hidden=true"] if args.hidden else [])
+    return run_evaluation(args.config, args.checkpoint, overrides, args.save_preds, args.out, args.ti_arch)
 
 
 if __name__ == "__main__":

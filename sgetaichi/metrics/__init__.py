@@ -7,7 +7,7 @@ scores; :mod:`sgetaichi.metrics.offline` is that scoring of a prediction folder.
 """
 from .panoptic_tracking import PROTOCOLS, PanopticTrackingMetrics
 from .predictions import load_prediction, prediction_path, save_prediction
-from .report import format_per_scene, format_table
+from .report import format_hidden, format_per_scene, format_table
 
-__all__ = ["PROTOCOLS", "PanopticTrackingMetrics", "format_table", "format_per_scene",
+__all__ = ["PROTOCOLS", "PanopticTrackingMetrics", "format_table", "format_per_scene", "format_hidden",
            "save_prediction", "load_prediction", "prediction_path"]

@@ -24,7 +24,13 @@ Occ3D-Waymo (``fmt="occ3d_waymo"``)
     non-numeric stems). The sample token is that stem, e.g. ``000``.
 
 Valid masks (``mask``): "camera" -> mask_camera (Waymo: mask_camera & infov),
-"lidar" -> mask_lidar, "none" -> every voxel.
+"lidar" -> mask_lidar, "none" -> every voxel. ``GTFrame.camera`` is always the
+camera mask (what the hidden-voxel figures need, whatever ``mask`` is).
+
+Ego poses and the grid (for the hidden-voxel figures): :func:`sample_poses` reads
+Occ3D-nuScenes' ``annotations.json`` ``scene_infos[scene][token]["ego_pose"]``
+({translation, rotation wxyz}, ego -> global); :func:`grid_of` its ``grid`` entry, else
+the Occ3D grid. The Occ3D-Waymo label files carry no poses.
 """
 from __future__ import annotations
 
@@ -38,6 +44,8 @@ from typing import Iterator
 import numpy as np
 
 from sgetaichi.data.errors import DatasetError
+from sgetaichi.data.occ3d_nuscenes import OCC3D_GRID
+from sgetaichi.data.poses import check_quaternion, check_rigid, make_transform
 
 FORMATS = ("occ3d_nuscenes", "occ3d_waymo")
 MASKS = ("camera", "lidar", "none")
@@ -60,6 +68,7 @@ class GTFrame:
     semantics: np.ndarray   # (X, Y, Z) uint8 class ids
     instances: np.ndarray   # (X, Y, Z) int, 0 = no instance
     valid: np.ndarray       # (X, Y, Z) bool
+    camera: np.ndarray | None = None   # (X, Y, Z) bool camera mask (Waymo: mask_camera & infov)
 
 
 def _read_npz(path: Path, keys) -> dict:
@@ -200,18 +209,60 @@ def read_sample(fmt: str, sample: GTSample, mask: str = "camera") -> GTFrame:
         arrays = _read_npz(labels_path, ("semantics", "mask_lidar", "mask_camera"))
         arrays["instances"] = _read_npz(inst_path, ("instances",))["instances"]
         _check_shapes(arrays, labels_path.parent)
-        valid = {"camera": arrays["mask_camera"] != 0, "lidar": arrays["mask_lidar"] != 0}.get(mask)
+        camera = arrays["mask_camera"] != 0
+        valid = {"camera": camera, "lidar": arrays["mask_lidar"] != 0}.get(mask)
     elif fmt == "occ3d_waymo":
         (path,) = sample.files
         arrays = _read_npz(path, ("semantics", "instances", "mask_camera", "mask_lidar", "infov"))
         _check_shapes(arrays, path)
-        valid = {"camera": (arrays["mask_camera"] != 0) & (arrays["infov"] != 0),
-                 "lidar": arrays["mask_lidar"] != 0}.get(mask)
+        camera = (arrays["mask_camera"] != 0) & (arrays["infov"] != 0)
+        valid = {"camera": camera, "lidar": arrays["mask_lidar"] != 0}.get(mask)
     else:
         raise ValueError(f"unknown ground-truth format {fmt!r}; known: {FORMATS}")
     if valid is None:
         valid = np.ones(arrays["semantics"].shape, dtype=bool)
-    return GTFrame(sample.scene, sample.token, arrays["semantics"], arrays["instances"], valid)
+    return GTFrame(sample.scene, sample.token, arrays["semantics"], arrays["instances"], valid, camera)
+
+
+def _annotations(root: Path, why: str) -> tuple[Path, dict]:
+    path = Path(root) / "annotations.json"
+    if not path.is_file():
+        raise DatasetError(f"{why} needs {path} (the Occ3D annotation index with the ego poses); it does not exist")
+    try:
+        return path, json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise DatasetError(f"{path} cannot be read as json: {e}") from e
+
+
+def sample_poses(fmt: str, root, samples, why: str = "hidden-voxel scoring") -> dict:
+    """{(scene, token): (4, 4) float64 ego_to_global} for ``samples``, or DatasetError naming the file
+    and the sample whose pose is missing or not a finite rigid transform (NaN poses included)."""
+    if fmt != "occ3d_nuscenes":
+        raise DatasetError(f"{why} needs ego poses, and the {fmt} ground-truth files carry none "
+                           f"(only occ3d_nuscenes' annotations.json has them)")
+    path, ann = _annotations(root, why)
+    infos = ann.get("scene_infos") or {}
+    out = {}
+    for s in samples:
+        where = f"{path}: scene_infos[{s.scene!r}][{s.token!r}]['ego_pose']"
+        rec = (infos.get(s.scene) or {}).get(s.token, {}).get("ego_pose")
+        if not isinstance(rec, dict) or "rotation" not in rec or "translation" not in rec:
+            raise DatasetError(f"{where} is missing; {why} needs every sample's ego pose "
+                               "({translation, rotation})")
+        t = np.asarray(rec["translation"], dtype=np.float64)
+        if t.shape != (3,) or not np.isfinite(t).all():
+            raise DatasetError(f"{where}: translation must be 3 finite numbers, got {rec['translation']!r}")
+        out[(s.scene, s.token)] = check_rigid(make_transform(check_quaternion(rec["rotation"], where), t), where)
+    return out
+
+
+def grid_of(fmt: str, root, why: str = "hidden-voxel scoring") -> dict:
+    """The grid {"range", "voxel_size", "shape"} of the ground truth: annotations.json's ``grid``
+    entry (the synthetic world writes one), else the Occ3D-nuScenes grid."""
+    if fmt != "occ3d_nuscenes":
+        raise DatasetError(f"{why}: the {fmt} ground-truth files record no grid or poses")
+    _, ann = _annotations(root, why)
+    return ann.get("grid") or OCC3D_GRID
 
 
 def iter_frames(fmt: str, root, split=None, mask: str = "camera", order=None, scenes=None) -> Iterator[GTFrame]:

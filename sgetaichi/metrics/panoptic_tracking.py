@@ -65,6 +65,19 @@ And deeplab2's segmentation term averages IoU over every class with a
 non-empty union (free space included); here SQ is the paper's mIoU in both
 protocols, so "step" changes only AQ (and with it STQ, AQ_1, STQ_1).
 
+Hidden voxels (optional, ``hidden=True``; off by default, so neither protocol's figures move)
+--------------------------------------------------------------------------------------------
+Voxels outside this frame's camera mask that contain the centre of a voxel that was in
+the camera mask of an earlier frame of the scene, moved into this frame by the ego poses
+(:mod:`.hidden` has the exact rule). They are scored whatever the ``valid`` mask says
+(only gt ``ignore_index`` voxels are left out), in one confusion matrix over all frames
+with free as a class: ``mIoU_hidden`` (mean IoU over the non-free classes with ground
+truth there, 0 when none), ``IoU_hidden`` (occupied against free), ``num_hidden_voxels``,
+and ``mIoU_hidden_by_age``: the same split by how many frames ago the voxel was last
+visible (1-2, 3-5, 6+), each bin with its mIoU, IoU and voxel count. Each frame then
+also needs ``camera_mask``, ``ego_to_global`` and the grid (origin, voxel size). Only
+meaningful where labels are complete behind occluders (the synthetic world).
+
 Memory: the state holds the global confusion matrix, the pooled AQ sums of
 finished scenes, and the track tables of the one open scene; a scene's AQ is
 folded into the sums when the next scene starts (or provisionally in
@@ -77,6 +90,8 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from .hidden import AGE_BINS, SceneVisibility, age_bin, check_pose, hidden_scores, parse_grid
 
 PROTOCOLS = ("lags", "step")
 MAX_INSTANCE_ID = 2**32 - 1          # ids must fit 32 bits: keys are (class << 32) | id
@@ -116,6 +131,7 @@ class _SceneTracks:
     confusion: np.ndarray | None = None         # (C, C) int64, this scene only
     aq1_sum: float = 0.0                        # sum over frames of the per-frame AQ numerators
     n_gt_1: int = 0                             # gt tracks counted frame by frame
+    visibility: SceneVisibility | None = None   # earlier frames' camera masks (hidden voxels only)
 
     def track_aq(self) -> dict:
         """gt key -> 1/|g| sum_p TPA^2 / (|p| + |g| - TPA), for every gt track of the scene."""
@@ -156,10 +172,17 @@ class PanopticTrackingMetrics:
         per_scene: also keep a small per-scene summary (AQ, AQ_1, mIoU, STQ,
             track count, frames), returned by ``compute()["per_scene"]``, for
             finding the scenes where tracking fails. O(C^2) ints per scene.
+        hidden: also score the hidden voxels (see the module docstring); every
+            ``update`` then needs ``camera_mask`` and ``ego_to_global``.
+        grid: the grid's origin and voxel size for ``hidden``: a dict with
+            ``range`` (6 numbers, metres) and ``voxel_size`` (as the data readers'
+            ``grid``) or ``(origin (3,), voxel_size)``; ``update(grid=...)`` may
+            give it per frame instead.
     """
 
     def __init__(self, num_classes: int, thing_classes, free_class: int, ignore_index: int = 255,
-                 protocol: str = "lags", class_names=None, per_scene: bool = False):
+                 protocol: str = "lags", class_names=None, per_scene: bool = False, hidden: bool = False,
+                 grid=None):
         if int(num_classes) < 2:
             raise ValueError(f"num_classes must be >= 2, got {num_classes}")
         self.num_classes = C = int(num_classes)
@@ -180,6 +203,8 @@ class PanopticTrackingMetrics:
             raise ValueError(f"class_names has {len(class_names)} names for {C} classes")
         self.class_names = list(class_names) if class_names is not None else [str(i) for i in range(C)]
         self.keep_per_scene = bool(per_scene)
+        self.hidden = bool(hidden)
+        self.grid = parse_grid(grid) if grid is not None else None
         # class id -> is a thing class (ids are range-checked before the lookup)
         self._is_thing = np.zeros(C, dtype=bool)
         self._is_thing[self.thing_classes] = True
@@ -200,6 +225,7 @@ class PanopticTrackingMetrics:
         self._scene_summaries: list[dict] = []
         self._class_aq_sum = np.zeros(C, dtype=np.float64)   # per gt class, finished scenes
         self._class_n_gt = np.zeros(C, dtype=np.int64)
+        self._hidden_confusion = np.zeros((len(AGE_BINS), C, C), dtype=np.int64)  # per age bin, every frame
 
     # ------------------------------------------------------------------ input
     def _check(self, pred_semantics, pred_instances, gt_semantics, gt_instances, valid):
@@ -242,7 +268,7 @@ class PanopticTrackingMetrics:
 
     # ----------------------------------------------------------------- update
     def update(self, scene_id, pred_semantics, pred_instances, gt_semantics, gt_instances,
-               valid=None) -> None:
+               valid=None, camera_mask=None, ego_to_global=None, grid=None) -> None:
         """Add one frame.
 
         Args:
@@ -253,10 +279,16 @@ class PanopticTrackingMetrics:
             gt_semantics: (X, Y, Z) int class ids in 0..C-1 or ``ignore_index``.
             gt_instances: (X, Y, Z) int >= 0, 0 = no instance.
             valid: optional (X, Y, Z) bool / 0-1 mask of the voxels to score.
+            camera_mask: (X, Y, Z) bool / 0-1, the frame's camera visibility mask
+                (``hidden=True`` only; needed whatever ``valid`` is).
+            ego_to_global: (4, 4) float ego -> global pose of the frame (``hidden=True`` only).
+            grid: this frame's grid (see the constructor) if not given there.
         Numpy arrays or torch tensors (any device).
         """
         ps, pi, gs, gi, valid = self._check(pred_semantics, pred_instances, gt_semantics,
                                             gt_instances, valid)
+        if self.hidden:  # checked before anything is counted, so a bad frame changes nothing
+            hidden_inputs = self._check_hidden(scene_id, gs.shape, camera_mask, ego_to_global, grid)
         C = self.num_classes
         gs, ps = gs.reshape(-1), ps.reshape(-1)
         keep = gs != self.ignore_index
@@ -268,7 +300,11 @@ class PanopticTrackingMetrics:
         gid = gi.reshape(-1)[idx]
         pid = pi.reshape(-1)[idx]
         self._check_values(g, p, gid, pid)
+        if self.hidden:
+            hidden_inputs = self._hidden_voxels(scene_id, gs, ps, *hidden_inputs)
         scene = self._open_scene(scene_id)
+        if self.hidden:
+            self._add_hidden(scene, *hidden_inputs)
 
         code = g.astype(np.intp) * C
         code += p
@@ -324,6 +360,57 @@ class PanopticTrackingMetrics:
         rows, cols = np.nonzero(tpa)
         _add_counts(scene.pairs, [(gkeys[r], pkeys[c]) for r, c in zip(rows.tolist(), cols.tolist())],
                     tpa[rows, cols].tolist())
+
+    # ------------------------------------------------------------ hidden voxels
+    def _check_hidden(self, scene_id, shape, camera_mask, ego_to_global, grid):
+        """The hidden-voxel inputs of one frame, checked: (camera mask bool (X, Y, Z), pose (4, 4),
+        origin (3,), voxel size)."""
+        frame = self._scene.frames if self._scene is not None and self._scene.scene_id == scene_id else 0
+        where = f"hidden voxels, scene {scene_id!r} frame {frame}"
+        if camera_mask is None:
+            raise ValueError(f"{where}: camera_mask is missing; hidden-voxel scoring needs every frame's camera mask")
+        cam = _to_numpy(camera_mask, "camera_mask")
+        if cam.dtype != np.bool_:
+            if not np.issubdtype(cam.dtype, np.integer):
+                raise TypeError(f"{where}: camera_mask must be a bool or 0/1 integer mask, got dtype {cam.dtype}")
+            cam = cam != 0
+        if cam.shape != shape:
+            raise ValueError(f"{where}: camera_mask has shape {tuple(cam.shape)}, gt_semantics has {tuple(shape)}")
+        pose = check_pose(ego_to_global, where)
+        if grid is None and self.grid is None:
+            raise ValueError(f"{where}: no grid; pass grid= (origin and voxel size) to the metrics or to update")
+        origin, size = parse_grid(grid, f"{where}: grid") if grid is not None else self.grid
+        return cam, pose, origin, size
+
+    def _hidden_voxels(self, scene_id, gs, ps, cam, pose, origin, size):
+        """This frame's hidden voxels (flat indices), their age bins, and what ``_add_hidden`` records.
+
+        ``gs``, ``ps``: the frame's flat gt and predicted classes (every voxel)."""
+        scene = self._scene if self._scene is not None and self._scene.scene_id == scene_id else None
+        t = scene.frames if scene is not None else 0
+        if scene is not None and scene.visibility is not None and scene.visibility.frames:
+            last = scene.visibility.last_seen(pose, origin, size, cam.shape).reshape(-1)
+            idx = np.flatnonzero((last >= 0) & ~cam.reshape(-1) & (gs != self.ignore_index))
+        else:
+            last, idx = None, np.zeros(0, dtype=np.intp)
+        g, p = gs[idx], ps[idx]
+        for name, a in (("gt_semantics", g), ("pred_semantics", p)):  # range checks on the hidden voxels
+            if a.size and (int(a.min()) < 0 or int(a.max()) >= self.num_classes):
+                bad = np.unique(a[(a < 0) | (a >= self.num_classes)])[:5].tolist()
+                raise ValueError(f"{name} has ids {bad} outside the classes 0..{self.num_classes - 1} "
+                                 f"on hidden voxels of scene {scene_id!r} frame {t}")
+        bins = age_bin(t - last[idx]) if idx.size else np.zeros(0, dtype=np.intp)
+        return g, p, bins, t, cam, pose, origin, size
+
+    def _add_hidden(self, scene, g, p, bins, t, cam, pose, origin, size) -> None:
+        """Count this frame's hidden voxels and remember its camera-visible centres for later frames."""
+        C = self.num_classes
+        if g.size:
+            code = (bins * C + g.astype(np.intp)) * C + p
+            self._hidden_confusion += np.bincount(code, minlength=len(AGE_BINS) * C * C).reshape(-1, C, C)
+        if scene.visibility is None:
+            scene.visibility = SceneVisibility()
+        scene.visibility.add(t, cam, pose, origin, size)
 
     def _open_scene(self, scene_id) -> _SceneTracks:
         if self._scene is not None and self._scene.scene_id == scene_id:
@@ -383,7 +470,8 @@ class PanopticTrackingMetrics:
         """
         if not isinstance(other, PanopticTrackingMetrics):
             raise TypeError(f"can only merge PanopticTrackingMetrics, got {type(other).__name__}")
-        setup = ("num_classes", "thing_classes", "free_class", "ignore_index", "protocol", "keep_per_scene")
+        setup = ("num_classes", "thing_classes", "free_class", "ignore_index", "protocol", "keep_per_scene",
+                 "hidden")
         differ = [a for a in setup if getattr(self, a) != getattr(other, a)]
         if differ:
             raise ValueError(f"cannot merge metrics set up differently: {differ}")
@@ -403,6 +491,7 @@ class PanopticTrackingMetrics:
         self._scene_summaries += other._scene_summaries
         self._class_aq_sum += other._class_aq_sum
         self._class_n_gt += other._class_n_gt
+        self._hidden_confusion += other._hidden_confusion
         return self
 
     # ---------------------------------------------------------------- compute
@@ -417,7 +506,10 @@ class PanopticTrackingMetrics:
         per_class_num_gt_tracks, thing_classes, class_names, free_class,
         protocol, and the counts num_frames, num_scenes, num_gt_tracks,
         num_gt_tracks_1 (per-frame), num_voxels. With
-        ``per_scene=True`` also ``per_scene``: one summary dict per scene.
+        ``per_scene=True`` also ``per_scene``: one summary dict per scene. With
+        ``hidden=True`` also mIoU_hidden, IoU_hidden, per_class_IoU_hidden,
+        num_hidden_voxels and mIoU_hidden_by_age ({"1-2" | "3-5" | "6+": {mIoU, IoU,
+        num_voxels}}).
         """
         confusion = self._confusion.copy()
         aq_sum, n_gt = self._aq_sum, self._n_gt
@@ -463,6 +555,9 @@ class PanopticTrackingMetrics:
         }
         if self.keep_per_scene:
             out["per_scene"] = summaries
+        if self.hidden:
+            out.update(hidden_scores(self._hidden_confusion, lambda m: _segmentation_scores(
+                m, self.free_class, self.thing_classes, self._stuff)))
         return out
 
 

@@ -58,3 +58,16 @@ def format_per_scene(results: dict, sort_by: str = "AQ") -> str:
                      f"{_pct(r['STQ'])}  {_pct(r['AQ'])}  {_pct(r['STQ_1'])}  {_pct(r['AQ_1'])}  "
                      f"{_pct(r['mIoU'])}")
     return "\n".join(lines)
+
+
+def format_hidden(results: dict) -> str:
+    """The hidden-voxel figures of ``compute()`` with ``hidden=True`` (values x 100), one line in all
+    and one per age bin (frames since the voxel was last visible)."""
+    if "mIoU_hidden" not in results:
+        raise ValueError("results hold no hidden-voxel figures; create the metrics with hidden=True")
+    lines = [f"hidden voxels (seen earlier, not now): mIoU {_pct(results['mIoU_hidden']).strip()}, "
+             f"IoU {_pct(results['IoU_hidden']).strip()}, {results['num_hidden_voxels']} voxels"]
+    for label, row in results["mIoU_hidden_by_age"].items():
+        lines.append(f"  last seen {label:>3} frames ago: mIoU {_pct(row['mIoU'])}, IoU {_pct(row['IoU'])}, "
+                     f"{row['num_voxels']} voxels")
+    return "\n".join(lines)

@@ -68,7 +68,33 @@ def build_metrics(class_table, eval_cfg: dict):
 
     return PanopticTrackingMetrics(class_table.num_classes, class_table.thing_classes, class_table.free_class,
                                    ignore_index=class_table.ignore_index, protocol=eval_cfg["protocol"],
-                                   class_names=class_table.names, per_scene=eval_cfg["per_scene"])
+                                   class_names=class_table.names, per_scene=eval_cfg["per_scene"],
+                                   hidden=bool(eval_cfg.get("hidden", False)))
+
+
+def dataset_grid(dataset):
+    """The grid (origin and voxel size) of a frame dataset for the hidden-voxel figures: its ``grid``
+    dict ({"range", "voxel_size", "shape"}), else its ``grid_range`` and ``voxel_size``; None if neither."""
+    grid = getattr(dataset, "grid", None)
+    if grid is not None:
+        return grid
+    if getattr(dataset, "grid_range", None) is not None and getattr(dataset, "voxel_size", None) is not None:
+        return {"range": list(dataset.grid_range), "voxel_size": dataset.voxel_size}
+    return None
+
+
+def _hidden_inputs(item, scene, grid) -> dict:
+    """The keyword arguments ``metrics.update`` needs for hidden voxels (eval.hidden): the frame's
+    camera mask, ego pose and grid; a clear error where the dataset gives none."""
+    where = f"eval.hidden: scene {scene}, sample {item.get('sample_token', item.get('frame_index'))}"
+    for key in ("mask_camera", "ego_to_global"):
+        if item.get(key) is None:
+            raise ValueError(f"{where}: the dataset item has no {key!r}; hidden-voxel scoring needs every frame's "
+                             f"camera mask and ego pose (set eval.hidden=false to score without them)")
+    if grid is None:
+        raise ValueError(f"{where}: the dataset has no grid (grid, or grid_range and voxel_size)")
+    return {"camera_mask": _numpy(item["mask_camera"]).astype(bool), "ego_to_global": _numpy(item["ego_to_global"]),
+            "grid": grid}
 
 
 @torch.no_grad()
@@ -80,7 +106,8 @@ def evaluate(model, dataset, collate, metrics, eval_cfg: dict, ctx: dist_mod.Dis
         model: the model of ``sgetaichi.models`` (not DDP-wrapped).
         dataset: frame dataset of the validation split (clip_len None).
         collate: ``sgetaichi.data.collate``.
-        metrics: a fresh ``PanopticTrackingMetrics`` (see :func:`build_metrics`).
+        metrics: a fresh ``PanopticTrackingMetrics`` (see :func:`build_metrics`); with ``hidden`` on,
+            each frame's ``mask_camera``, ``ego_to_global`` and the dataset's grid go to it too.
         eval_cfg: the config's ``eval`` section.
         amp: a context manager factory for autocast (default none).
         save_dir: write ``<save_dir>/<scene>/<sample_token>.npz`` predictions.
@@ -96,6 +123,7 @@ def evaluate(model, dataset, collate, metrics, eval_cfg: dict, ctx: dist_mod.Dis
     if eval_cfg["mask"] not in MASK_KEYS:
         raise ValueError(f"eval.mask must be one of {sorted(MASK_KEYS)}, got {eval_cfg['mask']!r}")
     mask_key = MASK_KEYS[eval_cfg["mask"]]
+    hidden, grid = bool(getattr(metrics, "hidden", False)), dataset_grid(dataset)
     seqs = scene_sequences(dataset)
     if eval_cfg.get("max_scenes"):
         seqs = seqs[: int(eval_cfg["max_scenes"])]
@@ -128,7 +156,8 @@ def evaluate(model, dataset, collate, metrics, eval_cfg: dict, ctx: dist_mod.Dis
                 inst = _numpy(pred["instances"][0])
                 model_time += time.perf_counter() - t0
                 valid = _numpy(item[mask_key]).astype(bool) if mask_key else None
-                metrics.update(scene, sem, inst, _numpy(item["semantics"]), _numpy(item["instances"]), valid)
+                extra = _hidden_inputs(item, scene, grid) if hidden else {}
+                metrics.update(scene, sem, inst, _numpy(item["semantics"]), _numpy(item["instances"]), valid, **extra)
                 if save_dir is not None:
                     token = item.get("sample_token", f"{int(item['frame_index']):06d}")
                     save_prediction(prediction_path(save_dir, scene, str(token)), sem, inst)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -93,7 +94,7 @@ def run_evaluation(config, checkpoint, overrides=(), save_preds=None, out=None, 
     ctx = launch.start(ti_arch)
     from sgetaichi import cli
     from sgetaichi import config as config_mod
-    from sgetaichi.metrics import format_table
+    from sgetaichi.metrics import format_hidden, format_table
     from sgetaichi.training import Components
     from sgetaichi.training import distributed as dist_mod
     from sgetaichi.training.checkpoint import check_encoder_type, load_checkpoint
@@ -127,13 +128,18 @@ def run_evaluation(config, checkpoint, overrides=(), save_preds=None, out=None, 
         step = (ckpt.get("position") or {}).get("global_step")
         print(format_table(results, title=f"{Path(config).name}  {checkpoint}  ({which} weights, "
                                           f"step {step}, protocol {cfg['eval']['protocol']})"))
+        if "mIoU_hidden" in results:
+            print(format_hidden(results))
         print(f"{results['num_samples']} samples in {results['num_scenes']} scenes: "
               f"{results['samples_per_s']:.2f} samples/s (model), "
               f"{results['samples_per_s_end_to_end']:.2f} samples/s end to end, {ctx.world_size} rank(s)")
         out = Path(out) if out else results_path(checkpoint)
         out.parent.mkdir(parents=True, exist_ok=True)
+        import torch
+
         results = {**results, "config": str(config), "checkpoint": str(checkpoint), "weights": which,
-                   "global_step": step}
+                   "global_step": step, "overrides": list(overrides or ()), "command": " ".join(sys.argv),
+                   "torch_threads": torch.get_num_threads()}
         out.write_text(json.dumps(results, indent=2, default=str))
         print(f"results: {out}")
         if save_preds:
