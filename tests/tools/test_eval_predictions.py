@@ -184,3 +184,96 @@ def test_missing_and_corrupt_predictions_name_the_file(tmp_path):
         evaluate_predictions("occ3d_waymo", root, preds, "test")
     with pytest.raises(DatasetError, match="prediction folder"):
         evaluate_predictions("occ3d_waymo", root, tmp_path / "nowhere", "validation")
+
+
+# ------------------------------------------------------- hidden voxels (--hidden)
+# One scene of 3 frames on a (4, 2, 2) grid of 1 m voxels at the origin. Frame 0 (ego at x = 0) sees
+# the voxels x = 0 and 1; the ego then moves 1 m forward (+x) and the cameras see nothing in frames 1
+# and 2. Frame 0's centres x = 1.5 land at x = 0.5 (voxels x = 0: 4 voxels hidden in frames 1 and 2,
+# ages 1 and 2); its centres x = 0.5 land at -0.5, outside the grid. gt at x = 0: road at z = 0, free
+# at z = 1. Frame 1 is predicted right; frame 2 predicts the road as building:
+# road TP 2, FN 2 -> IoU 1/2 = mIoU_hidden (building has no gt there); occupancy all right -> IoU 1.
+H_SHAPE = (4, 2, 2)
+H_GRID = {"range": [0.0, 0.0, 0.0, 4.0, 2.0, 2.0], "voxel_size": 1.0, "shape": list(H_SHAPE)}
+
+
+def write_hidden_world(tmp_path, pose_of=lambda k: {"translation": [float(min(k, 1)), 0.0, 0.0],
+                                                    "rotation": [1.0, 0.0, 0.0, 0.0]}):
+    t = OCC3D_NUSCENES
+    road, bld = t.id_of("driveable_surface"), t.id_of("manmade")
+    root, preds = tmp_path / "hid", tmp_path / "pred_hid"
+    sem = np.full(H_SHAPE, t.free_class, np.uint8)
+    sem[:, :, 0] = road
+    infos = {}
+    for k in range(3):
+        tok = f"h{k:03d}"
+        d = root / "gts" / "scene-h" / tok
+        d.mkdir(parents=True)
+        cam = np.zeros(H_SHAPE, np.uint8)
+        if k == 0:
+            cam[:2] = 1
+        np.savez_compressed(d / "labels.npz", semantics=sem, mask_lidar=np.ones(H_SHAPE, np.uint8), mask_camera=cam)
+        np.savez_compressed(d / "instances.npz", instances=np.zeros(H_SHAPE, np.uint16))
+        pred = sem.copy()
+        if k == 2:
+            pred[0, :, 0] = bld
+        save_prediction(preds / "scene-h" / f"{tok}.npz", pred, np.zeros(H_SHAPE, np.int32))
+        infos[tok] = {"timestamp": 1000 * k, "ego_pose": pose_of(k)}
+    ann = {"val_split": ["scene-h"], "scene_infos": {"scene-h": infos}, "grid": H_GRID}
+    (root / "annotations.json").write_text(json.dumps(ann))
+    return root, preds
+
+
+def _eval_tool():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "tools" / "eval_predictions.py"
+    spec = importlib.util.spec_from_file_location("eval_predictions_tool", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_hidden_figures_by_hand(tmp_path):
+    root, preds = write_hidden_world(tmp_path)
+    r = run_eval("occ3d_nuscenes", root, preds, "val", hidden=True)
+    assert r["num_hidden_voxels"] == 8 and r["mIoU_hidden"] == pytest.approx(0.5) and r["IoU_hidden"] == 1.0
+    assert r["mIoU_hidden_by_age"]["1-2"] == {"mIoU": 0.5, "IoU": 1.0, "num_voxels": 8}
+    assert r["config"]["hidden"] is True
+    # the visible figures are those of the run without --hidden, which has no hidden keys
+    plain = run_eval("occ3d_nuscenes", root, preds, "val")
+    assert "mIoU_hidden" not in plain and all(r[k] == v for k, v in plain.items() if k != "config")
+
+
+def test_eval_predictions_tool_prints_and_writes_the_hidden_figures(tmp_path, capsys):
+    root, preds = write_hidden_world(tmp_path)
+    out = tmp_path / "res.json"
+    tool = _eval_tool()
+    assert tool.main(["--format", "occ3d_nuscenes", "--root", str(root), "--split", "val", "--pred-dir", str(preds),
+                      "--hidden", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "hidden voxels (seen earlier, not now): mIoU 50.00, IoU 100.00, 8 voxels" in printed
+    assert "last seen 1-2 frames ago" in printed
+    written = json.loads(out.read_text())
+    assert written["mIoU_hidden"] == 0.5 and written["mIoU_hidden_by_age"]["6+"]["num_voxels"] == 0
+    assert tool.main(["--format", "occ3d_nuscenes", "--root", str(root), "--split", "val",
+                      "--pred-dir", str(preds)]) == 0
+    assert "hidden voxels" not in capsys.readouterr().out
+
+
+def test_hidden_needs_finite_poses_named_by_file_and_sample(tmp_path):
+    def nan_pose(k):
+        return {"translation": [float("nan") if k == 1 else 0.0, 0.0, 0.0], "rotation": [1.0, 0.0, 0.0, 0.0]}
+
+    root, preds = write_hidden_world(tmp_path / "nan", nan_pose)
+    with pytest.raises(DatasetError, match=r"annotations.json: scene_infos\['scene-h'\]\['h001'\].*finite"):
+        evaluate_predictions("occ3d_nuscenes", root, preds, "val", hidden=True)
+    evaluate_predictions("occ3d_nuscenes", root, preds, "val")   # the poses are read only for --hidden
+    root, preds = write_nuscenes(tmp_path)                          # annotations.json without ego poses
+    with pytest.raises(DatasetError, match=r"annotations.json: scene_infos\['scene-b'\]\['b001'\]\['ego_pose'\] "
+                                           "is missing"):
+        evaluate_predictions("occ3d_nuscenes", root, preds, "val", hidden=True)
+    wroot, wpreds = write_waymo(tmp_path)
+    with pytest.raises(DatasetError, match="carry none"):
+        evaluate_predictions("occ3d_waymo", wroot, wpreds, "validation", hidden=True)

@@ -65,6 +65,40 @@ def test_train_then_test_with_the_double(tmp_path, capsys):
     assert len(list(preds.glob("val-*/tok*.npz"))) == 8
 
 
+def test_hidden_figures_reach_the_results_file(tmp_path, capsys):
+    """eval.hidden (tools/test.py --hidden) puts the hidden-voxel figures in the printout and the results json;
+    without it they are absent. The double's cameras see every voxel, so no voxel is hidden."""
+    cfg = tmp_path / "double.yaml"
+    cfg.write_text(DOUBLE_CONFIG)
+    work = tmp_path / "work"
+    assert run_training(cfg, work_dir=work, ti_arch="cpu", components=d.COMPONENTS) == 0
+    res = tmp_path / "res.json"
+    assert run_evaluation(cfg, work / "model_final.pth", ["eval.hidden=true"], out=res, ti_arch="cpu",
+                          components=d.COMPONENTS) == 0
+    assert "hidden voxels (seen earlier, not now)" in capsys.readouterr().out
+    results = json.loads(res.read_text())
+    assert results["num_hidden_voxels"] == 0 and results["mIoU_hidden"] == 0.0
+    assert set(results["mIoU_hidden_by_age"]) == {"1-2", "3-5", "6+"}
+    assert results["overrides"] == ["eval.hidden=true"] and results["torch_threads"] >= 1
+    plain = tmp_path / "plain.json"
+    assert run_evaluation(cfg, work / "model_final.pth", out=plain, ti_arch="cpu", components=d.COMPONENTS) == 0
+    assert "mIoU_hidden" not in json.loads(plain.read_text())
+    assert "hidden voxels" not in capsys.readouterr().out
+
+
+def test_test_tool_hidden_flag_is_the_override(monkeypatch):
+    import sgetaichi.training.run as run_mod
+
+    spec = importlib.util.spec_from_file_location("test_tool", ROOT / "tools" / "test.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    seen = []
+    monkeypatch.setattr(run_mod, "run_evaluation", lambda *a: seen.append(a) or 0)
+    assert tool.main(["c.yaml", "m.pth", "eval.max_scenes=1", "--hidden"]) == 0
+    assert tool.main(["c.yaml", "m.pth"]) == 0
+    assert seen[0][2] == ["eval.max_scenes=1", "eval.hidden=true"] and seen[1][2] == []
+
+
 def test_bad_files_are_named(tmp_path):
     cfg = tmp_path / "double.yaml"
     cfg.write_text(DOUBLE_CONFIG)
@@ -162,6 +196,10 @@ def test_train_then_test_on_the_test_preset(test_world, tmp_path, capsys):
     for key in ("STQ", "AQ", "STQ_1", "AQ_1", "mIoU", "IoU", "samples_per_s"):
         assert 0.0 <= results[key] and (key == "samples_per_s" or results[key] <= 1.0), key
     assert results["num_samples"] == 4 and results["num_scenes"] == 1
+    # cpu_tiny.yaml asks for the hidden-voxel figures (eval.hidden): the synthetic ego drives, so
+    # voxels seen in one frame are out of view in a later one
+    assert results["num_hidden_voxels"] > 0 and 0.0 <= results["mIoU_hidden"] <= 1.0
+    assert sum(b["num_voxels"] for b in results["mIoU_hidden_by_age"].values()) == results["num_hidden_voxels"]
     from sgetaichi.metrics import load_prediction
 
     files = sorted(preds.glob("*/*.npz"))
