@@ -17,11 +17,15 @@ REPO = Path(__file__).resolve().parents[2]
 # classes from the voxel head (model.panoptic.semantics: voxel_head; the weights are unchanged):
 #   tools/test.py configs/<name>.yaml checkpoints/<name>.pth data.root=SLICE, with torch on one
 #   thread as tests/models/conftest.py sets it (SGE's score moves in the 4th digit on 2 threads:
-#   sums whose last bits depend on the thread count feed its sampling and pruning)
+#   sums whose last bits depend on the thread count feed its sampling and pruning).
+# SGE re-measured (weights unchanged) when the state's eligibility went back to the paper's OR rule
+# (rho >= tau_rho or alpha >= tau_alpha; docs/engine_state.md): under the AND rule it scored
+# mIoU 0.29982780797054376, IoU 0.8374376039933444, STQ 0.04768476551827291, AQ 0.007583809113383037,
+# mIoU_things 0.03352391401700325 here
 PINNED = {"cpu_tiny": {"mIoU": 0.2920458219065292, "IoU": 0.7803797790561523, "STQ": 0.0550582553235217,
                        "AQ": 0.010379917300239018, "mIoU_things": 0.03403336264514438},
-          "cpu_tiny_sge": {"mIoU": 0.29982780797054376, "IoU": 0.8374376039933444, "STQ": 0.04768476551827291,
-                           "AQ": 0.007583809113383037, "mIoU_things": 0.03352391401700325}}
+          "cpu_tiny_sge": {"mIoU": 0.3006596626098211, "IoU": 0.8418910631655238, "STQ": 0.04832973433639714,
+                           "AQ": 0.007768794791930385, "mIoU_things": 0.035347911524681745}}
 
 
 @pytest.fixture(scope="module")
