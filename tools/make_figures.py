@@ -43,6 +43,8 @@ def parse_args(argv=None):
     p.add_argument("--strip-frames", help="comma-separated frames of the occlusion strip")
     p.add_argument("--strip-len", type=int, default=4, help="frames in an automatic strip (default 4)")
     p.add_argument("--strip-step", type=int, default=1, help="frames between those of an automatic strip")
+    p.add_argument("--strip-zoom", type=float, help="the strip's square view in metres (default: half the "
+                   "grid, around the most hidden occupied voxels; 0: the whole grid)")
     p.add_argument("--baseline", nargs=2, metavar=("CONFIG", "CHECKPOINT"), help="the per-frame model")
     p.add_argument("--rerun", metavar="FILE.rrd", help="also write a rerun recording of the scene")
     p.add_argument("--trajectories", type=int, default=300, help="slots drawn in trajectories.png")
@@ -72,7 +74,7 @@ def main(argv=None) -> int:
     summary = make_figures(args.config, args.checkpoint, args.out, root=args.root, scene=args.scene,
                            split=args.split, overrides=args.overrides, frames=frames, every=args.every,
                            num_frames=args.num_frames, strip=strip, strip_len=args.strip_len,
-                           strip_step=args.strip_step, baseline=args.baseline, rerun=args.rerun,
+                           strip_step=args.strip_step, strip_zoom=args.strip_zoom, baseline=args.baseline, rerun=args.rerun,
                            num_tracks=args.trajectories, seed=args.seed, device=ctx.device,
                            threads=args.threads)
     for key, path in summary["files"].items():

@@ -22,22 +22,32 @@ import numpy as np
 from sgetaichi.data.visualize import bev_semantics
 
 PANEL_IN = 3.1     # panel size, inches
-DPI = 100
+DPI = 110
 HIDDEN_COLOR = "#00e5ff"
+THING_COLOR = "#ff1f1f"
 
 
 # --------------------------------------------------------------------------- helpers
 def _figure(rows: int, cols: int, width: float = PANEL_IN, height: float = PANEL_IN, extra_h: float = 0.5):
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(cols * width, rows * height + extra_h), dpi=DPI)
+    fig = Figure(figsize=(cols * width, rows * height + extra_h), dpi=DPI, layout="constrained")
     axes = fig.subplots(rows, cols, squeeze=False)
     return fig, axes
 
 
 def _save(fig, path) -> str:
+    """Write the figure as a PNG of at most 256 colours (a quarter of the bytes of full RGB)."""
+    import io
+
+    from PIL import Image
+
     os.makedirs(os.path.dirname(os.path.abspath(path)) or ".", exist_ok=True)
-    fig.savefig(path, dpi=DPI, bbox_inches="tight", pad_inches=0.08)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=DPI, bbox_inches="tight", pad_inches=0.08)
+    buf.seek(0)
+    img = Image.open(buf).convert("RGB")
+    img.quantize(colors=256, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE).save(path, optimize=True)
     return str(path)
 
 
@@ -80,15 +90,26 @@ def _centres(rng, shape):
 
 
 def _outline(ax, mask2d: np.ndarray, rng, color, lw=1.0, zorder=4):
-    """Outline the True cells of an (X, Y) mask (a contour at 0.5 between cell centres)."""
-    if not mask2d.any():
+    """Outline the True cells of an (X, Y) mask along the cell edges (one segment per edge between
+    a True cell and a False one or the grid's border)."""
+    from matplotlib.collections import LineCollection
+
+    m = np.pad(np.asarray(mask2d, bool), 1)
+    if not m.any():
         return
-    xs, ys = _centres(rng, mask2d.shape)
-    pad = np.pad(mask2d.astype(np.float32), 1)
-    dx, dy = xs[1] - xs[0] if len(xs) > 1 else 1.0, ys[1] - ys[0] if len(ys) > 1 else 1.0
-    xs = np.concatenate([[xs[0] - dx], xs, [xs[-1] + dx]])
-    ys = np.concatenate([[ys[0] - dy], ys, [ys[-1] + dy]])
-    ax.contour(ys, xs, pad, levels=[0.5], colors=[color], linewidths=lw, zorder=zorder)
+    x0, y0, _, x1, y1, _ = (float(v) for v in rng)
+    dx, dy = (x1 - x0) / mask2d.shape[0], (y1 - y0) / mask2d.shape[1]
+    segs = []
+    # edges between rows i-1 and i (constant x = x0 + i dx), over column j: y in [y0 + j dy, y0 + (j+1) dy]
+    ii, jj = np.nonzero(m[1:, 1:-1] != m[:-1, 1:-1])
+    for i, j in zip(ii.tolist(), jj.tolist()):
+        x = x0 + i * dx
+        segs.append([(y0 + j * dy, x), (y0 + (j + 1) * dy, x)])
+    ii, jj = np.nonzero(m[1:-1, 1:] != m[1:-1, :-1])
+    for i, j in zip(ii.tolist(), jj.tolist()):
+        y = y0 + j * dy
+        segs.append([(y, x0 + i * dx), (y, x0 + (i + 1) * dx)])
+    ax.add_collection(LineCollection(segs, colors=[color], linewidths=lw, zorder=zorder))
 
 
 def _faded(img: np.ndarray, amount: float) -> np.ndarray:
@@ -124,8 +145,9 @@ def fit_pca(records, frames):
 def gaussian_pca_figure(records, frames, pca, table, grid_range, path, title: str = "") -> str:
     """A row of BEV panels: the Gaussians' centres coloured by the PCA of their query features.
 
-    The ground truth's semantics, faded, lie underneath; points are drawn low to high
-    (the top one of a column wins) and sized by the Gaussian's horizontal scale.
+    The ground truth's semantics, faded, lie underneath; points are drawn from the least
+    to the most opaque (the opaque ones, which make the surfaces, end on top) and sized by
+    the Gaussian's horizontal scale.
     """
     recs = _pick(records, frames)
     fig, axes = _figure(1, len(recs))
@@ -133,9 +155,9 @@ def gaussian_pca_figure(records, frames, pca, table, grid_range, path, title: st
         under = bev_semantics(r.semantics, table.colors, table.free_class)
         ax.imshow(_faded(under, 0.8), extent=_extent(grid_range), interpolation="nearest", zorder=0)
         g = r.gaussians
-        order = np.argsort(g.means[:, 2])
+        order = np.argsort(g.opacities, kind="stable")
         rgb = pca.colors(g.feats)[order]
-        size = np.clip(np.mean(g.scales[order, :2], axis=1) * 14.0, 2.0, 30.0)
+        size = np.clip(np.mean(g.scales[order, :2], axis=1) * 8.0, 1.5, 16.0)
         ax.scatter(g.means[order, 1], g.means[order, 0], c=rgb, s=size, linewidths=0, zorder=2)
         _ego(ax)
         _bev_axes(ax, grid_range, title=f"frame {r.frame_index}  ({len(g.means)} Gaussians)")
@@ -145,32 +167,47 @@ def gaussian_pca_figure(records, frames, pca, table, grid_range, path, title: st
 
 
 # --------------------------------------------------------------------------- (b)
-def opacity_figure(records, frames, table, grid_range, path, title: str = "") -> str:
-    """Two rows of BEV panels: the splatted opacity (max over z), and the centres coloured by opacity.
+def ground_level(semantics: np.ndarray, free_class: int) -> int:
+    """The z level most often occupied in the ground truth (the road / terrain layer)."""
+    return int(np.argmax((semantics != free_class).reshape(-1, semantics.shape[2]).mean(axis=0)))
 
+
+def opacity_figure(records, frames, table, grid_range, path, title: str = "") -> str:
+    """Two rows of BEV panels: the splatted opacity above the ground (max over z), and the fine
+    Gaussians' centres coloured by opacity.
+
+    The splat is the model's occupancy volume (every Gaussian) over the z levels above
+    :func:`ground_level` (the ground layer is opaque everywhere and would hide the rest).
     The ground truth's thing columns are outlined (cyan): behind them, out of the cameras'
-    sight, the Gaussians have low opacity.
+    sight, the opacity falls.
     """
     from matplotlib import colormaps
 
     recs = _pick(records, frames)
-    fig, axes = _figure(2, len(recs), extra_h=0.7)
+    fig, axes = _figure(2, len(recs), height=PANEL_IN * 0.9, extra_h=0.4)
     cmap = colormaps["magma"]
     im = None
     for c, r in enumerate(recs):
         things = thing_columns(r.semantics, table)
         top, bottom = axes[0, c], axes[1, c]
-        im = top.imshow(_orient(r.occupancy_bev), extent=_extent(grid_range), cmap=cmap, vmin=0.0, vmax=1.0,
+        z0 = ground_level(r.semantics, table.free_class) + 1
+        occ = r.occupancy[..., z0:].astype(np.float32)
+        bev = occ.max(axis=2) if occ.shape[2] else np.zeros(occ.shape[:2], np.float32)
+        im = top.imshow(_orient(bev), extent=_extent(grid_range), cmap=cmap, vmin=0.0, vmax=1.0,
                         interpolation="nearest")
         g = r.gaussians
-        order = np.argsort(g.opacities)
+        order = np.argsort(g.opacities, kind="stable")
         bottom.set_facecolor("black")
         bottom.scatter(g.means[order, 1], g.means[order, 0], c=g.opacities[order], cmap=cmap, vmin=0.0, vmax=1.0,
                        s=5, linewidths=0)
-        for ax, name in ((top, "splatted opacity, max over z"), (bottom, "centres by opacity")):
+        for ax in (top, bottom):
             _outline(ax, things, grid_range, HIDDEN_COLOR, lw=0.8)
             _ego(ax, color="w")
-            _bev_axes(ax, grid_range, title=f"frame {r.frame_index}: {name}")
+        _bev_axes(top, grid_range, title=f"frame {r.frame_index}")
+        _bev_axes(bottom, grid_range)
+        if c == 0:
+            top.set_ylabel(f"splatted opacity, max over\nz levels above {z0 - 1} (ground)", fontsize=7)
+            bottom.set_ylabel("fine Gaussians' centres\nby opacity", fontsize=7)
     if im is not None:
         cb = fig.colorbar(im, ax=axes.ravel().tolist(), fraction=0.015, pad=0.01)
         cb.ax.tick_params(labelsize=6)
@@ -194,6 +231,14 @@ def slot_tracks(records, first: int, last: int) -> dict:
         for sid, xyz, rho, cls in zip(g.slot_id.tolist(), p, g.rho.tolist(), g.classes.tolist()):
             tracks.setdefault(int(sid), []).append((r.frame_index, xyz, float(rho), int(cls)))
     return tracks
+
+
+def step_lengths(tracks: dict) -> np.ndarray:
+    """Horizontal distances (m) a slot's centre moves between consecutive frames, over all slots
+    (in the common frame, so a slot that stays on a static surface moves ~0)."""
+    steps = [np.hypot(*(b[1][:2] - a[1][:2])) for t in tracks.values() for a, b in zip(t[:-1], t[1:])
+             if b[0] == a[0] + 1]
+    return np.asarray(steps, np.float64)
 
 
 def sample_tracks(tracks: dict, n: int, min_frames: int = 2, seed: int = 0) -> list[int]:
@@ -243,8 +288,10 @@ def trajectory_figure(records, first: int, last: int, table, grid_range, path, n
     ego = np.array([(to_first @ r.ego_to_global)[:3, 3] for r in recs])
     ax.plot(ego[:, 1], ego[:, 0], "k--", lw=1.0, zorder=4)
     _ego(ax, pose=to_first @ recs[-1].ego_to_global)
+    steps = step_lengths(tracks)
+    med = f", median step {np.median(steps):.2f} m/frame" if len(steps) else ""
     _bev_axes(ax, grid_range, title=f"frames {first}-{last}: {len(chosen)} of {len(tracks)} slots "
-                                    f"(width: confidence rho)")
+                                    f"(width: confidence rho){med}")
     fig.suptitle(title or "Slot trajectories in the first frame's ego frame", fontsize=9)
     return _save(fig, path)
 
@@ -261,66 +308,77 @@ def hidden_scores(pred_sem: np.ndarray, gt_sem: np.ndarray, hidden: np.ndarray, 
             "accuracy": float((pred_sem[g_occ] == gt_sem[g_occ]).mean()) if n_occ else float("nan")}
 
 
-def strip_view(hidden_cols, grid_range, margin: float = 6.0, min_size: float = 24.0):
-    """(x0, y0, x1, y1) metres around the hidden columns of the strip's frames (the whole grid if none)."""
+def strip_view(counts2d, grid_range, side: float | None = None):
+    """(x0, y0, x1, y1) metres: the square of ``side`` metres (default half the grid's x extent)
+    holding the most of ``counts2d`` (X, Y), e.g. the hidden occupied voxels of the strip's
+    frames; the whole grid when there are none or ``side`` covers it."""
     x0, y0, _, x1, y1, _ = (float(v) for v in grid_range)
-    m = np.any(np.asarray(hidden_cols), axis=0)
-    if not m.any():
+    c = np.asarray(counts2d, np.float64)
+    side = (x1 - x0) / 2 if side is None else float(side)
+    nx = min(c.shape[0], max(1, int(round(side / (x1 - x0) * c.shape[0]))))
+    ny = min(c.shape[1], max(1, int(round(side / (y1 - y0) * c.shape[1]))))
+    if not c.any() or (nx == c.shape[0] and ny == c.shape[1]):
         return (x0, y0, x1, y1)
-    xs, ys = _centres(grid_range, m.shape)
-    ix, iy = np.nonzero(m)
-    lo = np.array([xs[ix].min(), ys[iy].min()]) - margin
-    hi = np.array([xs[ix].max(), ys[iy].max()]) + margin
-    grow = np.maximum(min_size - (hi - lo), 0.0) / 2
-    lo, hi = lo - grow, hi + grow
-    side = max(hi - lo)          # square panels
-    mid = (lo + hi) / 2
-    lo, hi = mid - side / 2, mid + side / 2
-    lo = np.maximum(lo, [x0, y0])
-    hi = np.minimum(hi, [x1, y1])
-    return (lo[0], lo[1], hi[0], hi[1])
+    integ = np.pad(c.cumsum(0).cumsum(1), ((1, 0), (1, 0)))
+    sums = integ[nx:, ny:] - integ[:-nx, ny:] - integ[nx:, :-ny] + integ[:-nx, :-ny]
+    i, j = np.unravel_index(int(np.argmax(sums)), sums.shape)
+    dx, dy = (x1 - x0) / c.shape[0], (y1 - y0) / c.shape[1]
+    return (x0 + i * dx, y0 + j * dy, x0 + (i + nx) * dx, y0 + (j + ny) * dy)
 
 
 def occlusion_strip_figure(sge_records, frames, hidden, table, grid_range, path, baseline_records=None,
-                           sge_name: str = "SGE", baseline_name: str = "per-frame", zoom: bool = True,
+                           sge_name: str = "SGE", baseline_name: str = "per-frame", zoom: float | None = None,
                            title: str = "") -> str:
     """Rows GT | per-frame model (when given) | SGE over ``frames``, the hidden voxels outlined.
 
-    ``hidden`` maps a frame index to its (X, Y, Z) hidden-voxel mask; a column is outlined
-    when any of its voxels is hidden. Columns neither seen now nor hidden (never observed)
-    are shaded. Each model panel's title gives the occupancy IoU and the class accuracy on
-    the hidden voxels.
+    ``hidden`` maps a frame index to its (X, Y, Z) hidden-voxel mask. A column is outlined
+    (cyan) when one of its hidden voxels is occupied in the ground truth (hidden free space,
+    most of the air behind buildings, has nothing to show from above), and in red when one
+    holds a thing class (a hidden object); columns neither seen now nor hidden (never
+    observed) are faded. Each model panel gives the occupancy IoU and the
+    class accuracy (on GT-occupied voxels) over all the frame's hidden voxels. The panels show
+    the ``zoom`` metres square (default half the grid) holding the most hidden occupied voxels,
+    a hidden thing voxel counting 20 (:func:`strip_view`; ``zoom=0``: the whole grid).
     """
     sge = _pick(sge_records, frames)
     rows = [("ground truth", None)]
     if baseline_records is not None:
         rows.append((baseline_name, _pick(baseline_records, frames)))
     rows.append((sge_name, sge))
-    hid_cols = [hidden[f].any(axis=2) for f in frames]
-    view = strip_view(hid_cols, grid_range) if zoom else None
-    fig, axes = _figure(len(rows), len(frames), extra_h=0.6)
+    hid_vox = [hidden[f] & (r.semantics != table.free_class) for f, r in zip(frames, sge)]
+    hid_thing = [hidden[f] & np.isin(r.semantics, table.thing_classes) for f, r in zip(frames, sge)]
+    hid_occ = [h.any(axis=2) for h in hid_vox]
+    weight = sum(h.sum(axis=2) for h in hid_vox) + 20 * sum(h.sum(axis=2) for h in hid_thing)
+    view = None if zoom == 0 else strip_view(weight, grid_range, zoom)
+    fig, axes = _figure(len(rows), len(frames), extra_h=0.5)
+    box = dict(boxstyle="round,pad=0.2", fc="white", ec="none", alpha=0.85)
     for c, (f, r) in enumerate(zip(frames, sge)):
-        seen_now = r.mask_camera.any(axis=2)
-        never = ~seen_now & ~hid_cols[c]
-        for rr_, (name, recs) in enumerate(rows):
-            ax = axes[rr_, c]
+        never = ~r.mask_camera.any(axis=2) & ~hidden[f].any(axis=2)
+        for k, (name, recs) in enumerate(rows):
+            ax = axes[k, c]
             sem = r.semantics if recs is None else recs[c].pred_semantics
             img = bev_semantics(sem, table.colors, table.free_class).astype(np.float32)
             shade = _orient(never)
-            img[shade] = img[shade] * 0.45 + 60 * 0.55
+            img[shade] = img[shade] * 0.35 + 255 * 0.65
             ax.imshow(img.astype(np.uint8), extent=_extent(grid_range), interpolation="nearest")
-            _outline(ax, hid_cols[c], grid_range, HIDDEN_COLOR, lw=1.1)
+            _outline(ax, hid_occ[c], grid_range, HIDDEN_COLOR, lw=0.7)
+            _outline(ax, hid_thing[c].any(axis=2), grid_range, THING_COLOR, lw=1.6, zorder=5)
             _ego(ax)
             if recs is None:
-                label = f"{name}, frame {f}: {int(hidden[f].sum())} hidden voxels"
+                label = f"{int(hidden[f].sum())} hidden voxels"
             else:
-                s = hidden_scores(recs[c].pred_semantics, r.semantics, hidden[f], table.free_class)
-                label = f"{name}, frame {f}: hidden IoU {s['iou']:.2f}, acc {s['accuracy']:.2f}"
-            _bev_axes(ax, grid_range, view, title=label)
-    fig.suptitle(title or "A region becomes occluded: hidden voxels (seen before, not visible now) outlined in "
-                          "cyan; never-seen columns shaded", fontsize=9)
+                sc = hidden_scores(recs[c].pred_semantics, r.semantics, hidden[f], table.free_class)
+                label = f"hidden: IoU {sc['iou']:.2f}, acc {sc['accuracy']:.2f}"
+            _bev_axes(ax, grid_range, view, title=f"frame {f}" if k == 0 else "")
+            ax.text(0.02, 0.02, label, transform=ax.transAxes, fontsize=7, va="bottom", ha="left", bbox=box,
+                    zorder=6)
+            if c == 0:
+                ax.set_ylabel(name, fontsize=8)
+    fig.suptitle(title or "A region becomes occluded: columns with hidden occupied voxels (seen before, not "
+                          "visible now) outlined in cyan, hidden objects in red; never-seen columns faded",
+                 fontsize=9)
     return _save(fig, path)
 
 
 __all__ = ["gaussian_pca_figure", "opacity_figure", "trajectory_figure", "occlusion_strip_figure", "fit_pca",
-           "slot_tracks", "sample_tracks", "hidden_scores", "strip_view", "thing_columns"]
+           "slot_tracks", "sample_tracks", "step_lengths", "hidden_scores", "strip_view", "thing_columns", "ground_level"]

@@ -104,6 +104,7 @@ def _versions() -> dict:
 
 def make_figures(config, checkpoint, out, root=None, scene=None, split="val", overrides=(), frames=None,
                  every: int = 4, num_frames: int = 4, strip=None, strip_len: int = 4, strip_step: int = 1,
+                 strip_zoom: float | None = None,
                  baseline=None, rerun=None, num_tracks: int = 300, seed: int = 0, device="cpu",
                  threads=None, components=None, log=print) -> dict:
     """Run the scene and write the figures; returns the summary also written to ``out/figures.json``.
@@ -114,6 +115,7 @@ def make_figures(config, checkpoint, out, root=None, scene=None, split="val", ov
         frames: the row figures' frames (and the strip's, unless ``strip`` is given); None:
             ``every`` / ``num_frames`` for the rows, the window of ``strip_len`` frames
             ``strip_step`` apart with the most hidden voxels for the strip.
+        strip_zoom: the strip's square view in metres (None: half the grid, 0: the whole grid).
         rerun: an .rrd path: also record the whole scene there.
         threads: torch threads (None: the config's ``train.num_threads``).
     """
@@ -181,7 +183,7 @@ def make_figures(config, checkpoint, out, root=None, scene=None, split="val", ov
     written["occlusion"] = F.occlusion_strip_figure(
         recs, strip_fr, {f: hidden[f] for f in strip_fr}, table, rng, out / FIGURES["occlusion"],
         baseline_records=base_recs, sge_name=f"SGE ({sge.name})",
-        baseline_name=f"per-frame ({base.name})" if base is not None else "per-frame")
+        baseline_name=f"per-frame ({base.name})" if base is not None else "per-frame", zoom=strip_zoom)
     scores = {}
     for f in strip_fr:
         r = next(x for x in recs if x.frame_index == f)
@@ -189,6 +191,12 @@ def make_figures(config, checkpoint, out, root=None, scene=None, split="val", ov
         if base_recs is not None:
             b = next(x for x in base_recs if x.frame_index == f)
             scores[str(f)]["baseline"] = F.hidden_scores(b.pred_semantics, r.semantics, hidden[f], table.free_class)
+    traj = None
+    if recs[0].gaussians.slot_id is not None:
+        steps = F.step_lengths(F.slot_tracks(recs, rows[0], rows[-1]))
+        traj = {"frames": [rows[0], rows[-1]], "steps": int(len(steps)),
+                "median_step_m": float(np.median(steps)) if len(steps) else None,
+                "p90_step_m": float(np.percentile(steps, 90)) if len(steps) else None}
     if rerun:
         from .recording import write_recording
 
@@ -199,6 +207,7 @@ def make_figures(config, checkpoint, out, root=None, scene=None, split="val", ov
         "baseline": [str(v) for v in baseline] if baseline else None, "root": root, "split": split,
         "scene": name, "scene_frames": length, "frames": rows, "strip_frames": strip_fr,
         "hidden_voxels_per_frame": [int(c) for c in counts], "hidden_scores": scores,
+        "slot_steps": traj,
         "files": {k: os.path.relpath(v, out) if k != "rerun" else str(v) for k, v in written.items()},
         "seed": seed, "commit": _commit(), "versions": _versions(),
         "seconds": round(time.time() - t0, 1),

@@ -2,7 +2,10 @@
 
 :class:`FeaturePCA` is fitted on the features of every frame shown (stacked), then maps
 any feature to a colour: the first three principal components, each scaled to [0, 1]
-by the 2nd and 98th percentiles of the fitted data and clipped. The fit is
+by the 2nd and 98th percentiles of the fitted data and clipped. By default each feature is
+first divided by its L2 norm (``normalize``): the colours show the features' directions, not
+their magnitudes (the streaming state's carried features grow in norm from frame to frame,
+which would otherwise be all the first component shows). The fit is
 deterministic: the components come from an SVD of the centred data and each one's
 sign is fixed so that its largest-magnitude loading is positive. The same feature gets
 the same colour in every frame.
@@ -20,13 +23,15 @@ class FeaturePCA:
     ``lo`` / ``hi`` (3,) the percentile range each component is scaled by.
     """
 
-    def __init__(self, n_components: int = 3, percentiles=(2.0, 98.0), max_samples: int = 200_000):
+    def __init__(self, n_components: int = 3, percentiles=(2.0, 98.0), normalize: bool = True,
+                 max_samples: int = 200_000):
         self.n_components, self.percentiles, self.max_samples = int(n_components), percentiles, int(max_samples)
+        self.normalize = bool(normalize)
         self.mean = self.components = self.lo = self.hi = None
 
     def fit(self, features) -> "FeaturePCA":
         """Fit on (N, D) features, or a list of per-frame (N_t, D) arrays (stacked)."""
-        x = _stack(features)
+        x = self._prepare(_stack(features))
         if len(x) > self.max_samples:    # an even, deterministic thinning
             x = x[np.linspace(0, len(x) - 1, self.max_samples).astype(np.int64)]
         self.mean = x.mean(axis=0)
@@ -44,7 +49,12 @@ class FeaturePCA:
         """(N, D) -> (N, k) principal-component coordinates."""
         if self.components is None:
             raise RuntimeError("FeaturePCA.transform before fit")
-        return (np.asarray(features, np.float64) - self.mean) @ self.components.T
+        return (self._prepare(np.asarray(features, np.float64)) - self.mean) @ self.components.T
+
+    def _prepare(self, x: np.ndarray) -> np.ndarray:
+        if not self.normalize:
+            return x
+        return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
 
     def colors(self, features) -> np.ndarray:
         """(N, D) -> (N, 3) float RGB in [0, 1] (components 1, 2, 3 -> red, green, blue)."""

@@ -40,7 +40,7 @@ class FrameRecord:
     """One frame of a scene: GT, prediction, Gaussians (and the cameras when kept).
 
     semantics / instances / mask_camera: (X, Y, Z) GT; pred_semantics / pred_instances:
-    (X, Y, Z) the model's; occupancy_bev (X, Y) the splatted occupancy, max over z;
+    (X, Y, Z) the model's; occupancy (X, Y, Z) float16 the Gaussians' splatted occupancy;
     images (N, H, W, 3) uint8, intrinsics (N, 3, 3), cam_to_ego (N, 4, 4) or None.
     """
 
@@ -54,7 +54,7 @@ class FrameRecord:
     pred_semantics: np.ndarray
     pred_instances: np.ndarray
     gaussians: FrameGaussians
-    occupancy_bev: np.ndarray
+    occupancy: np.ndarray
     images: np.ndarray | None = None
     intrinsics: np.ndarray | None = None
     cam_to_ego: np.ndarray | None = None
@@ -170,7 +170,7 @@ def run_scene(model, dataset, indices, collate, device, last: int | None = None,
             pred_semantics=pred["semantics"][0].cpu().numpy().astype(np.int16),
             pred_instances=pred["instances"][0].cpu().numpy().astype(np.int32),
             gaussians=_gaussians(model, outputs, state),
-            occupancy_bev=outputs["gauss_occupancy"][0].float().amax(dim=-1).cpu().numpy())
+            occupancy=outputs["gauss_occupancy"][0].float().cpu().numpy().astype(np.float16))
         if keep_images:
             rec.images = (item["images"].permute(0, 2, 3, 1).numpy() * 255).round().astype(np.uint8)
             rec.intrinsics = item["intrinsics"].numpy().astype(np.float64)
