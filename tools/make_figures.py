@@ -58,6 +58,9 @@ def parse_args(argv=None):
 
 
 def main(argv=None) -> int:
+    import sys
+
+    command = " ".join(["tools/make_figures.py"] + list(sys.argv[1:] if argv is None else argv))
     args = parse_args(argv)
     import matplotlib
 
@@ -76,7 +79,7 @@ def main(argv=None) -> int:
                            num_frames=args.num_frames, strip=strip, strip_len=args.strip_len,
                            strip_step=args.strip_step, strip_zoom=args.strip_zoom, baseline=args.baseline, rerun=args.rerun,
                            num_tracks=args.trajectories, seed=args.seed, device=ctx.device,
-                           threads=args.threads)
+                           threads=args.threads, command=command)
     for key, path in summary["files"].items():
         print(f"wrote {key}: {path}")
     print(f"make_figures: scene {summary['scene']}, frames {summary['frames']}, strip {summary['strip_frames']}, "

@@ -106,7 +106,7 @@ def make_figures(config, checkpoint, out, root=None, scene=None, split="val", ov
                  every: int = 4, num_frames: int = 4, strip=None, strip_len: int = 4, strip_step: int = 1,
                  strip_zoom: float | None = None,
                  baseline=None, rerun=None, num_tracks: int = 300, seed: int = 0, device="cpu",
-                 threads=None, components=None, log=print) -> dict:
+                 threads=None, command: str | None = None, components=None, log=print) -> dict:
     """Run the scene and write the figures; returns the summary also written to ``out/figures.json``.
 
     Args:
@@ -118,6 +118,7 @@ def make_figures(config, checkpoint, out, root=None, scene=None, split="val", ov
         strip_zoom: the strip's square view in metres (None: half the grid, 0: the whole grid).
         rerun: an .rrd path: also record the whole scene there.
         threads: torch threads (None: the config's ``train.num_threads``).
+        command: the command line, recorded in figures.json (None: this process's).
     """
     from sgetaichi.training import Components
     from sgetaichi.training.launch import set_threads
@@ -202,7 +203,7 @@ def make_figures(config, checkpoint, out, root=None, scene=None, split="val", ov
 
         written["rerun"] = write_recording(rerun, recs, table, rng, vs, pca)
     summary = {
-        "command": " ".join([Path(sys.argv[0]).name] + sys.argv[1:]) if sys.argv and sys.argv[0] else None,
+        "command": command if command is not None else " ".join(sys.argv),
         "config": str(config), "checkpoint": str(checkpoint), "overrides": list(overrides),
         "baseline": [str(v) for v in baseline] if baseline else None, "root": root, "split": split,
         "scene": name, "scene_frames": length, "frames": rows, "strip_frames": strip_fr,
