@@ -117,6 +117,18 @@ def _faded(img: np.ndarray, amount: float) -> np.ndarray:
     return (img.astype(np.float32) * (1 - amount) + 255 * amount).astype(np.uint8)
 
 
+def _hatch(ax, mask2d: np.ndarray, rng, up: int = 4, zorder=3):
+    """Dark diagonal stripes over the True cells of an (X, Y) mask (what the colours under it keep)."""
+    m = np.repeat(np.repeat(_orient(np.asarray(mask2d, bool)), up, 0), up, 1)
+    if not m.any():
+        return
+    i, j = np.indices(m.shape)
+    stripe = m & (((i + j) % (2 * up)) < max(1, up // 2))
+    rgba = np.zeros(m.shape + (4,), np.float32)
+    rgba[stripe] = (0.1, 0.1, 0.1, 0.75)
+    ax.imshow(rgba, extent=_extent(rng), interpolation="nearest", zorder=zorder)
+
+
 def _records_by_frame(records) -> dict:
     return {int(r.frame_index): r for r in records}
 
@@ -335,7 +347,7 @@ def occlusion_strip_figure(sge_records, frames, hidden, table, grid_range, path,
     (cyan) when one of its hidden voxels is occupied in the ground truth (hidden free space,
     most of the air behind buildings, has nothing to show from above), and in red when one
     holds a thing class (a hidden object); columns neither seen now nor hidden (never
-    observed) are faded. Each model panel gives the occupancy IoU and the
+    observed) are hatched. Each model panel gives the occupancy IoU and the
     class accuracy (on GT-occupied voxels) over all the frame's hidden voxels. The panels show
     the ``zoom`` metres square (default half the grid) holding the most hidden occupied voxels,
     a hidden thing voxel counting 20 (:func:`strip_view`; ``zoom=0``: the whole grid).
@@ -357,10 +369,9 @@ def occlusion_strip_figure(sge_records, frames, hidden, table, grid_range, path,
         for k, (name, recs) in enumerate(rows):
             ax = axes[k, c]
             sem = r.semantics if recs is None else recs[c].pred_semantics
-            img = bev_semantics(sem, table.colors, table.free_class).astype(np.float32)
-            shade = _orient(never)
-            img[shade] = img[shade] * 0.35 + 255 * 0.65
-            ax.imshow(img.astype(np.uint8), extent=_extent(grid_range), interpolation="nearest")
+            img = bev_semantics(sem, table.colors, table.free_class)
+            ax.imshow(img, extent=_extent(grid_range), interpolation="nearest")
+            _hatch(ax, never, grid_range)
             _outline(ax, hid_occ[c], grid_range, HIDDEN_COLOR, lw=0.7)
             _outline(ax, hid_thing[c].any(axis=2), grid_range, THING_COLOR, lw=1.6, zorder=5)
             _ego(ax)
@@ -375,7 +386,7 @@ def occlusion_strip_figure(sge_records, frames, hidden, table, grid_range, path,
             if c == 0:
                 ax.set_ylabel(name, fontsize=8)
     fig.suptitle(title or "A region becomes occluded: columns with hidden occupied voxels (seen before, not "
-                          "visible now) outlined in cyan, hidden objects in red; never-seen columns faded",
+                          "visible now) outlined in cyan, hidden objects in red; never-seen columns hatched",
                  fontsize=9)
     return _save(fig, path)
 
