@@ -309,15 +309,19 @@ def trajectory_figure(records, first: int, last: int, table, grid_range, path, n
 
 
 # --------------------------------------------------------------------------- (d)
-def hidden_scores(pred_sem: np.ndarray, gt_sem: np.ndarray, hidden: np.ndarray, free_class: int) -> dict:
-    """On the hidden voxels: their count, occupancy IoU, and the class accuracy on GT-occupied ones."""
+def hidden_scores(pred_sem: np.ndarray, gt_sem: np.ndarray, hidden: np.ndarray, free_class: int,
+                  thing_classes=()) -> dict:
+    """On the hidden voxels: their count, the occupancy IoU, the class accuracy on the GT-occupied ones
+    and on the GT thing ones (NaN where there are none)."""
     h = hidden.astype(bool)
     g_occ, p_occ = (gt_sem != free_class) & h, (pred_sem != free_class) & h
+    g_thing = np.isin(gt_sem, list(thing_classes)) & h
     union = (g_occ | p_occ).sum()
-    n_occ = g_occ.sum()
-    return {"hidden": int(h.sum()), "gt_occupied": int(n_occ),
+    n_occ, n_thing = int(g_occ.sum()), int(g_thing.sum())
+    return {"hidden": int(h.sum()), "gt_occupied": n_occ, "gt_things": n_thing,
             "iou": float((g_occ & p_occ).sum() / union) if union else float("nan"),
-            "accuracy": float((pred_sem[g_occ] == gt_sem[g_occ]).mean()) if n_occ else float("nan")}
+            "accuracy": float((pred_sem[g_occ] == gt_sem[g_occ]).mean()) if n_occ else float("nan"),
+            "thing_accuracy": float((pred_sem[g_thing] == gt_sem[g_thing]).mean()) if n_thing else float("nan")}
 
 
 def strip_view(counts2d, grid_range, side: float | None = None):
@@ -347,8 +351,8 @@ def occlusion_strip_figure(sge_records, frames, hidden, table, grid_range, path,
     (cyan) when one of its hidden voxels is occupied in the ground truth (hidden free space,
     most of the air behind buildings, has nothing to show from above), and in red when one
     holds a thing class (a hidden object); columns neither seen now nor hidden (never
-    observed) are hatched. Each model panel gives the occupancy IoU and the
-    class accuracy (on GT-occupied voxels) over all the frame's hidden voxels. The panels show
+    observed) are hatched. Each model panel gives, over all the frame's hidden voxels, the
+    occupancy IoU and the class accuracy on the GT-occupied and on the GT thing voxels. The panels show
     the ``zoom`` metres square (default half the grid) holding the most hidden occupied voxels,
     a hidden thing voxel counting 20 (:func:`strip_view`; ``zoom=0``: the whole grid).
     """
@@ -378,8 +382,9 @@ def occlusion_strip_figure(sge_records, frames, hidden, table, grid_range, path,
             if recs is None:
                 label = f"{int(hidden[f].sum())} hidden voxels"
             else:
-                sc = hidden_scores(recs[c].pred_semantics, r.semantics, hidden[f], table.free_class)
-                label = f"hidden: IoU {sc['iou']:.2f}, acc {sc['accuracy']:.2f}"
+                sc = hidden_scores(recs[c].pred_semantics, r.semantics, hidden[f], table.free_class,
+                                   table.thing_classes)
+                label = f"hidden: IoU {sc['iou']:.2f}, acc {sc['accuracy']:.2f}, objects {sc['thing_accuracy']:.2f}"
             _bev_axes(ax, grid_range, view, title=f"frame {f}" if k == 0 else "")
             ax.text(0.02, 0.02, label, transform=ax.transAxes, fontsize=7, va="bottom", ha="left", bbox=box,
                     zorder=6)

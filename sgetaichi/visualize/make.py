@@ -188,10 +188,12 @@ def make_figures(config, checkpoint, out, root=None, scene=None, split="val", ov
     scores = {}
     for f in strip_fr:
         r = next(x for x in recs if x.frame_index == f)
-        scores[str(f)] = {"sge": F.hidden_scores(r.pred_semantics, r.semantics, hidden[f], table.free_class)}
+        scores[str(f)] = {"sge": F.hidden_scores(r.pred_semantics, r.semantics, hidden[f], table.free_class,
+                                                   table.thing_classes)}
         if base_recs is not None:
             b = next(x for x in base_recs if x.frame_index == f)
-            scores[str(f)]["baseline"] = F.hidden_scores(b.pred_semantics, r.semantics, hidden[f], table.free_class)
+            scores[str(f)]["baseline"] = F.hidden_scores(b.pred_semantics, r.semantics, hidden[f],
+                                                          table.free_class, table.thing_classes)
     traj = None
     if recs[0].gaussians.slot_id is not None:
         steps = F.step_lengths(F.slot_tracks(recs, rows[0], rows[-1]))

@@ -165,3 +165,20 @@ def test_slot_tracks_use_the_first_frame_and_a_static_slot_does_not_move():
     recs[0].gaussians.slot_id = None
     with pytest.raises(ValueError, match="streaming"):
         slot_tracks(recs, 0, 2)
+
+
+def test_hidden_scores_count_only_the_hidden_voxels():
+    from sgetaichi.visualize.figures import hidden_scores
+
+    free, car, road = 17, 4, 11
+    gt = np.full((4, 1, 1), free)
+    gt[0], gt[1], gt[2] = car, road, road          # voxel 3 free
+    pred = np.array([car, free, car, road]).reshape(4, 1, 1)
+    hidden = np.array([True, True, True, True]).reshape(4, 1, 1)
+    s = hidden_scores(pred, gt, hidden, free, [car])
+    # occupied GT {0, 1, 2}, predicted {0, 2, 3}: IoU 2 / 4; classes right on 0 only: 1 / 3; the car: 1 / 1
+    assert s == {"hidden": 4, "gt_occupied": 3, "gt_things": 1, "iou": 0.5, "accuracy": pytest.approx(1 / 3),
+                 "thing_accuracy": 1.0}
+    hidden[0] = False                               # the visible car is not scored
+    s = hidden_scores(pred, gt, hidden, free, [car])
+    assert s["gt_things"] == 0 and np.isnan(s["thing_accuracy"]) and s["iou"] == pytest.approx(1 / 3)
