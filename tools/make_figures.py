@@ -62,9 +62,16 @@ def main(argv=None) -> int:
 
     command = " ".join(["tools/make_figures.py"] + list(sys.argv[1:] if argv is None else argv))
     args = parse_args(argv)
-    import matplotlib
-
+    try:
+        import matplotlib
+    except ImportError:
+        raise cli.CommandError("make_figures.py needs matplotlib: pip install -e '.[viz]'") from None
     matplotlib.use("Agg")
+    if args.rerun:
+        try:
+            import rerun  # noqa: F401
+        except ImportError as e:
+            raise cli.CommandError(f"--rerun needs rerun-sdk (pip install -e '.[viz]'): {e}") from None
     from sgetaichi.training import launch
 
     ctx = launch.start(args.ti_arch)
