@@ -38,6 +38,8 @@ def parse_args(argv=None):
     p.add_argument("--warmup", type=int, default=3, help="untimed iterations first (Taichi compiles; default 3)")
     p.add_argument("--top-ops", type=int, default=0, help="also list this many operators by self CPU time")
     p.add_argument("--op-iters", type=int, default=2, help="iterations of the profiler pass (default 2)")
+    p.add_argument("--by-shape", action="store_true", help="split the operator list by input shapes (one row "
+                                                          "per layer size)")
     p.add_argument("--compare", action="append", default=[], metavar="OVERRIDES",
                    help="a variant to time alternately with the config as given: space-separated key=value "
                         "overrides (repeatable)")
@@ -74,7 +76,7 @@ def main(argv=None) -> int:
             trainers[name] = Trainer(cfg, f"{work}/{i}", comp, ctx)
         if len(trainers) == 1:
             res = profile_steps(trainers["as given"], args.stage, args.iters, args.warmup, args.top_ops,
-                                args.op_iters, args.cpu_clock)
+                                args.op_iters, args.cpu_clock, args.by_shape)
             text = format_profile(res)
         else:
             res = compare_steps(trainers, args.stage, args.iters, args.warmup, args.cpu_clock)

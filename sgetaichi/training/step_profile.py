@@ -184,7 +184,7 @@ def _median(xs: list[float]) -> float:
 
 
 def profile_steps(trainer, stage: str = "single", iters: int = 10, warmup: int = 3,
-                  top_ops: int = 0, op_iters: int = 2, cpu_clock: bool = False) -> dict:
+                  top_ops: int = 0, op_iters: int = 2, cpu_clock: bool = False, by_shape: bool = False) -> dict:
     """Time ``iters`` training iterations of ``stage`` after ``warmup`` untimed ones.
 
     Args:
@@ -196,11 +196,13 @@ def profile_steps(trainer, stage: str = "single", iters: int = 10, warmup: int =
             returns that many operators by self CPU time.
         cpu_clock: split the parts by process CPU time instead of wall time (steadier on a
             shared host; with one thread the two agree on an idle one).
+        by_shape: the operator rows split by input shapes (one row per layer size).
 
     Returns:
         {"stage", "iterations", "seconds_per_iteration", "cpu_seconds_per_iteration",
         "median_seconds", "median_cpu_seconds", "parts": [{part, seconds, pct}],
-        "top_ops": [{name, self_cpu_s, pct, calls}] (per iteration), "threads"}.
+        "top_ops": [{name, self_cpu_s, pct, calls, gflop (profiler's estimate, 0 where it has
+        none), shapes (with by_shape)}] (per iteration), "threads"}.
     """
     if iters < 1 or warmup < 0:
         raise ValueError(f"iters must be >= 1 and warmup >= 0, got {iters} and {warmup}")
@@ -211,7 +213,7 @@ def profile_steps(trainer, stage: str = "single", iters: int = 10, warmup: int =
     for i in range(iters):
         run.one(f"profile iteration {i}", timed=True)
     res = run.result()
-    res["top_ops"] = _top_ops(run, top_ops, op_iters) if top_ops > 0 else []
+    res["top_ops"] = _top_ops(run, top_ops, op_iters, by_shape) if top_ops > 0 else []
     return res
 
 
@@ -246,18 +248,31 @@ def compare_steps(trainers: dict, stage: str = "single", iters: int = 10, warmup
     return {"variants": res, "reference": ref, "ratios": ratios}
 
 
-def _top_ops(run: _StepRunner, top_ops: int, op_iters: int) -> list[dict]:
+def _top_ops(run: _StepRunner, top_ops: int, op_iters: int, by_shape: bool = False) -> list[dict]:
+    """The ``top_ops`` operators with the most self CPU time over ``op_iters`` more iterations.
+
+    Each row gives the profiler's FLOP estimate where it has one (convolutions and matrix
+    products), so a row's achieved GFLOP/s says how close the operator runs to the core's
+    peak; with ``by_shape`` rows are split by input shapes (one row per layer size).
+    """
     from torch.profiler import ProfilerActivity, profile
 
-    with profile(activities=[ProfilerActivity.CPU]) as prof:
+    with profile(activities=[ProfilerActivity.CPU], record_shapes=by_shape, with_flops=True) as prof:
         for i in range(op_iters):
             run.one(f"profiler iteration {i}", timed=False)
-    events = [e for e in prof.key_averages() if e.self_cpu_time_total > 0]
+    events = [e for e in prof.key_averages(group_by_input_shape=by_shape) if e.self_cpu_time_total > 0]
     events.sort(key=lambda e: e.self_cpu_time_total, reverse=True)
     all_self = sum(e.self_cpu_time_total for e in events) or 1.0
-    return [{"name": e.key, "self_cpu_s": e.self_cpu_time_total / 1e6 / op_iters,
-             "pct": 100.0 * e.self_cpu_time_total / all_self, "calls": e.count // op_iters}
-            for e in events[:top_ops]]
+    rows = []
+    for e in events[:top_ops]:
+        flops = float(getattr(e, "flops", 0) or 0) / op_iters
+        row = {"name": e.key, "self_cpu_s": e.self_cpu_time_total / 1e6 / op_iters,
+               "pct": 100.0 * e.self_cpu_time_total / all_self, "calls": e.count // op_iters,
+               "gflop": flops / 1e9}
+        if by_shape:
+            row["shapes"] = str(e.input_shapes)
+        rows.append(row)
+    return rows
 
 
 def format_profile(res: dict) -> str:
@@ -268,9 +283,14 @@ def format_profile(res: dict) -> str:
              f"{'part (' + res['clock'] + ' clock)':<40}{'s / iter':>10}{'%':>8}"]
     lines += [f"{r['part']:<40}{r['seconds']:>10.4f}{r['pct']:>8.1f}" for r in res["parts"]]
     if res["top_ops"]:
-        lines += ["", f"{'operator (self CPU, profiler on)':<56}{'s / iter':>10}{'%':>8}{'calls':>8}"]
-        lines += [f"{r['name'][:55]:<56}{r['self_cpu_s']:>10.4f}{r['pct']:>8.1f}{r['calls']:>8}"
-                  for r in res["top_ops"]]
+        lines += ["", f"{'operator (self CPU, profiler on)':<56}{'s / iter':>10}{'%':>8}{'calls':>8}"
+                      f"{'GFLOP':>8}{'GFLOP/s':>9}"]
+        for r in res["top_ops"]:
+            rate = f"{r['gflop'] / r['self_cpu_s']:>9.1f}" if r.get("gflop") else f"{'':>9}"
+            lines.append(f"{r['name'][:55]:<56}{r['self_cpu_s']:>10.4f}{r['pct']:>8.1f}{r['calls']:>8}"
+                         f"{r.get('gflop', 0):>8.2f}{rate}")
+            if "shapes" in r:
+                lines.append(f"    {r['shapes'][:150]}")
     return "\n".join(lines)
 
 
