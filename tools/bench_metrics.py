@@ -22,7 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
+os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")  # no [Taichi] start-up lines (sgetaichi.cli)
+os.environ.setdefault("TI_LOG_LEVEL", "warn")
 
+from sgetaichi import provenance  # noqa: E402
 from sgetaichi.classes import OCC3D_NUSCENES as T  # noqa: E402
 from sgetaichi.metrics import PanopticTrackingMetrics  # noqa: E402
 
@@ -153,7 +156,8 @@ def main(argv=None) -> int:
     print("(medians per frame; ratio = baseline cpu / ours cpu)")
     out = {"shape": SHAPE, "frames": args.frames, "repeats": args.repeats, "seed": args.seed, **stats,
            "load_average": os.getloadavg()[0], "cpu_count": os.cpu_count(),
-           "machine": platform.processor() or platform.machine(), "numpy": np.__version__, "rows": rows}
+           "machine": platform.processor() or platform.machine(), "numpy": np.__version__, "rows": rows,
+           "provenance": provenance.collect(argv=provenance.tool_command(__file__, argv))}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2))
     print(f"wrote {args.out}")

@@ -28,9 +28,12 @@ import resource
 import time
 
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
+os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")  # no [Taichi] start-up lines (sgetaichi.cli)
+os.environ.setdefault("TI_LOG_LEVEL", "warn")
 
 import engine  # noqa: E402  (before torch: it sets torch's OpenMP wait policy, see engine._runtime)
 import torch  # noqa: E402
+from sgetaichi import provenance  # noqa: E402
 from sgetaichi.classes import OCC3D_NUSCENES  # noqa: E402
 from sgetaichi.models import CPU_TINY, build_model, merge, DEFAULTS  # noqa: E402
 from sgetaichi.models.gaussian_encoder import FrameInputs  # noqa: E402
@@ -373,6 +376,7 @@ def main(argv=None):
     if not args.skip_paper:
         results["paper"] = bench_paper(args)
         print(table(results["paper"]), flush=True)
+    results["provenance"] = provenance.collect(argv=provenance.tool_command(__file__, argv))
     with open(args.json, "w") as f:
         json.dump(results, f, indent=1)
     print(f"wrote {args.json}")

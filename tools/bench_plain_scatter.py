@@ -21,6 +21,8 @@ import sys
 import time
 
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
+os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")  # no [Taichi] start-up lines (sgetaichi.cli)
+os.environ.setdefault("TI_LOG_LEVEL", "warn")
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # see bench_splat.py
 
 import taichi as ti  # noqa: E402
@@ -28,6 +30,7 @@ import torch  # noqa: E402
 
 import bench_splat  # noqa: E402
 import engine  # noqa: E402
+from sgetaichi import provenance  # noqa: E402
 from engine.demo import random_field  # noqa: E402
 from engine.splat import splat  # noqa: E402
 from engine.splat._prepare import precision_and_weight, reach_cubes, sym6  # noqa: E402
@@ -116,7 +119,8 @@ def main(argv=None):
     if args.out:
         with open(args.out, "w") as f:
             json.dump({"meta": {"argv": sys.argv[1:] if argv is None else list(argv), "threads": torch.get_num_threads(),
-                                "seconds": time.perf_counter() - t0}, "results": results}, f, indent=2)
+                                "seconds": time.perf_counter() - t0}, "results": results,
+                       "provenance": provenance.collect(argv=provenance.tool_command(__file__, argv))}, f, indent=2)
         print(f"wrote {args.out}")
     return results
 

@@ -25,6 +25,8 @@ import sys
 import time
 
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
+os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")  # no [Taichi] start-up lines (sgetaichi.cli)
+os.environ.setdefault("TI_LOG_LEVEL", "warn")
 # torch's OpenMP workers spin-wait after each op and take the cores from the Taichi threads that
 # run next; on 2 cores this alone made quarter-res forward+backward 2-6x slower and noisy. Must be
 # set before torch loads; --omp-active keeps the default policy.
@@ -34,6 +36,7 @@ if "--omp-active" not in sys.argv:
 import torch  # noqa: E402
 
 import engine  # noqa: E402
+from sgetaichi import provenance  # noqa: E402
 from engine import Cameras, GaussianField  # noqa: E402
 from engine.geometry import random_rotations  # noqa: E402
 from engine.raster import bin_gaussians, project_gaussians  # noqa: E402
@@ -166,7 +169,8 @@ def main(argv=None):
     result = {"benchmark": "render_depth", "arch": args.arch, "dtype": "float32", "seed": args.seed,
               "torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count(),
               "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default"),
-              "platform": platform.platform(), "rows": rows}
+              "platform": platform.platform(), "rows": rows,
+              "provenance": provenance.collect(argv=provenance.tool_command(__file__, argv))}
     with open(args.out, "w") as fh:
         json.dump(result, fh, indent=2)
     print(f"wrote {args.out}")

@@ -48,6 +48,8 @@ import sys
 import time
 
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
+os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")  # no [Taichi] start-up lines (sgetaichi.cli)
+os.environ.setdefault("TI_LOG_LEVEL", "warn")
 # Idle OpenMP workers of torch spin by default and starve Taichi's threads between the
 # GEMMs and the kernels of one splat (measured: ~1.5x CPU time); must be set before torch loads.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
@@ -57,6 +59,7 @@ os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")
 import torch  # noqa: E402
 
 import engine  # noqa: E402
+from sgetaichi import provenance  # noqa: E402
 from engine import GaussianField, VoxelGrid  # noqa: E402
 from engine.demo import random_field  # noqa: E402
 from engine.splat import splat  # noqa: E402
@@ -321,7 +324,8 @@ def main(argv=None):
             "loadavg_at_end": os.getloadavg(), "argv": sys.argv[1:] if argv is None else list(argv)}
     if args.out:
         with open(args.out, "w") as f:
-            json.dump({"meta": meta, "results": results}, f, indent=2)
+            json.dump({"meta": meta, "results": results,
+                       "provenance": provenance.collect(argv=provenance.tool_command(__file__, argv))}, f, indent=2)
         print(f"\nwrote {args.out}")
     return results
 

@@ -20,8 +20,11 @@ import statistics
 import time
 
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
+os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")  # no [Taichi] start-up lines (sgetaichi.cli)
+os.environ.setdefault("TI_LOG_LEVEL", "warn")
 
-import engine  # noqa: E402  (before torch: it sets torch's OpenMP wait policy)
+import engine  # noqa: E402
+from sgetaichi import provenance  # noqa: E402  (before torch: it sets torch's OpenMP wait policy)
 import torch  # noqa: E402
 from engine.state import (GaussianState, StateConfig, eligible, propagate, pruning_region,  # noqa: E402
                           sample_new)
@@ -130,7 +133,7 @@ def stage_functions(grid, cfg, prio, cams, state, decoded, motion, device):
     return stages, whole, int(elig.sum()), n_new
 
 
-def main():
+def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--slots", type=int, default=8192)
     ap.add_argument("--new", type=int, default=2048)
@@ -139,7 +142,7 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
     ap.add_argument("--out", default=None, help="write the results as JSON here")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
 
@@ -192,8 +195,8 @@ def main():
           f"({100 * target['largest_stage_cpu_share']:.0f} % of the refresh's cpu time)")
     if args.out:
         with open(args.out, "w") as f:
-            json.dump({"config": info, "results": rows, "glue_ms": glue, "glue_cpu_ms": glue_cpu, "target": target},
-                      f, indent=2)
+            json.dump({"config": info, "results": rows, "glue_ms": glue, "glue_cpu_ms": glue_cpu, "target": target,
+                       "provenance": provenance.collect(argv=provenance.tool_command(__file__, argv))}, f, indent=2)
         print(f"wrote {args.out}")
 
 

@@ -13,10 +13,13 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import os
 import time
 
 import numpy as np
 
+os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")  # no [Taichi] start-up lines (sgetaichi.cli)
+os.environ.setdefault("TI_LOG_LEVEL", "warn")
 
 
 def _frame_bytes(f) -> tuple[int, int]:
@@ -109,6 +112,9 @@ def main(argv=None):
         print(f"{name:<5} {r['scenes']} scenes x {r['frames_per_scene']} frames  build {r['build_s_per_scene']:.1f} s/scene  "
               f"frame {r['frame_s']:.2f} s ({r['frame_cpu_s']:.2f} CPU-s)  total {r['total_s'] / 60:.1f} min{' (extrapolated)' if r['extrapolated'] else ''}  "
               f"mem {r['mem_mb_per_frame']:.2f} MB/frame  npz {r['npz_mb_per_frame']:.2f} MB/frame")
+    from sgetaichi import provenance
+
+    out["provenance"] = provenance.collect(argv=provenance.tool_command(__file__, argv))
     with open(a.json, "w") as fh:
         json.dump(out, fh, indent=1)
 

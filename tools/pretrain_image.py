@@ -17,7 +17,7 @@ import json
 import sys
 from pathlib import Path
 
-from sgetaichi import cli
+from sgetaichi import cli, provenance
 
 
 def parse_args(argv=None):
@@ -79,7 +79,10 @@ def main(argv=None) -> int:
         print(f"val depth within one bin: {depth}\nval 2D class IoU: {iou}")
         path = Path(args.out).with_name(Path(args.out).name + ".readouts.json")
         path.write_text(json.dumps({"config": args.config, "overrides": args.overrides, "iters": args.iters,
-                                    "seed": args.seed, "every": args.val_every, **summary, **res}, indent=1))
+                                    "seed": args.seed, "every": args.val_every, **summary, **res,
+                                    "provenance": provenance.collect(args.config, args.overrides,
+                                                                     provenance.tool_command(__file__, argv))},
+                                   indent=1))
     return 0
 
 

@@ -47,6 +47,7 @@ def main(argv=None) -> int:
 
     ctx = launch.start(args.ti_arch)
     from sgetaichi import config as config_mod
+    from sgetaichi import provenance
     from sgetaichi.training import Components, Trainer
     from sgetaichi.training.step_profile import format_profile, profile_steps
 
@@ -58,6 +59,7 @@ def main(argv=None) -> int:
         res = profile_steps(trainer, args.stage, args.iters, args.warmup, args.top_ops, args.op_iters)
     res["config"] = args.config
     res["overrides"] = list(args.overrides)
+    res["provenance"] = provenance.collect(args.config, overrides, provenance.tool_command(__file__, argv))
     print(format_profile(res))
     if args.json:
         with open(args.json, "w") as f:

@@ -13,7 +13,7 @@ import argparse
 import json
 from pathlib import Path
 
-from sgetaichi import cli
+from sgetaichi import cli, provenance
 
 
 def parse_args(argv=None):
@@ -73,7 +73,10 @@ def main(argv=None) -> int:
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps({"config": args.config, "checkpoint": args.checkpoint,
-                                              "overrides": args.overrides, "every": args.every, **summary}, indent=1))
+                                              "overrides": args.overrides, "every": args.every, **summary,
+                                              "provenance": provenance.collect(
+                                                  args.config, args.overrides,
+                                                  provenance.tool_command(__file__, argv))}, indent=1))
     return 0
 
 

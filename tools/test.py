@@ -10,9 +10,10 @@ weights-only ``model_final.pth``; the EMA weights are used when it has them
 (``eval.use_ema=false`` to take the raw ones). Scenes are sharded across ranks
 and the metrics reduced. ``--save-preds`` writes ``DIR/<scene>/<sample_token>.npz``
 (the format of ``tools/eval_predictions.py``); a run that fails part-way says how
-many it wrote. The results go to ``--out`` (default ``<checkpoint stem>.results.json``
-beside the checkpoint, as the shipped ``checkpoints/cpu_tiny.results.json``; a
-results file already there is kept and ``<stem>.results.<n>.json`` written). The work is
+many it wrote. The results go to ``--out`` (default ``out/test/<checkpoint stem>.results.json``
+under the working directory, never into the checkpoint's folder; a results file already
+there is kept and ``<stem>.results.<n>.json`` written), with the run's provenance (config,
+overrides, command, commit, versions, threads: ``sgetaichi.provenance``). The work is
 done by ``sgetaichi.training.run.run_evaluation``.
 """
 from __future__ import annotations
@@ -29,7 +30,7 @@ def parse_args(argv=None):
     p.add_argument("checkpoint", help="checkpoint file (.pth)")
     p.add_argument("overrides", nargs="*", help="key=value config overrides, e.g. eval.max_scenes=1")
     p.add_argument("--save-preds", metavar="DIR", help="write per-sample predictions here")
-    p.add_argument("--out", metavar="JSON", help="results file (default: <checkpoint stem>.results.json, or .results.<n>.json if taken)")
+    p.add_argument("--out", metavar="JSON", help="results file (default: out/test/<checkpoint stem>.results.json, or .results.<n>.json if taken)")
     p.add_argument("--ti-arch", choices=("cpu", "cuda", "auto"), default="auto", help="Taichi / torch device")
     cli.add_debug_flag(p)
     return p.parse_intermixed_args(argv)

@@ -11,19 +11,23 @@ import time
 from pathlib import Path
 
 
-def results_path(checkpoint) -> Path:
-    """Where test results go by default: ``<checkpoint without .pth>.results.json`` beside it.
+DEFAULT_RESULTS_DIR = Path("out") / "test"
 
-    The one naming scheme of the shipped files (``checkpoints/cpu_tiny.pth``,
-    ``cpu_tiny.results.json``, ``cpu_tiny.log.csv``). A results file already there
-    is never overwritten (it may be the shipped one): the first free
-    ``<stem>.results.<n>.json`` is taken instead.
+
+def results_path(checkpoint, folder=DEFAULT_RESULTS_DIR) -> Path:
+    """Where test results go without ``--out``: ``out/test/<checkpoint without .pth>.results.json``.
+
+    Under ``out/`` (relative to the working directory, ignored by git), never beside
+    the checkpoint: a shipped checkpoint's folder is part of the repository. The name
+    follows the shipped files' scheme (``checkpoints/cpu_tiny.pth``,
+    ``cpu_tiny.results.json``). A results file already there is never overwritten:
+    the first free ``<stem>.results.<n>.json`` is taken instead.
     """
-    p = Path(checkpoint)
+    p, folder = Path(checkpoint), Path(folder)
     stem = p.stem if p.suffix == ".pth" else p.name
-    out, n = p.with_name(f"{stem}.results.json"), 1
+    out, n = folder / f"{stem}.results.json", 1
     while out.exists():
-        out, n = p.with_name(f"{stem}.results.{n}.json"), n + 1
+        out, n = folder / f"{stem}.results.{n}.json", n + 1
     return out
 
 
@@ -33,6 +37,7 @@ def run_training(config, overrides=(), work_dir=None, resume=False, seed=None, t
     from sgetaichi.training import launch
 
     ctx = launch.start(ti_arch)
+    from sgetaichi import provenance
     from sgetaichi.config import load_config
     from sgetaichi.training import Components, Trainer
     from sgetaichi.training import distributed as dist_mod
@@ -45,6 +50,7 @@ def run_training(config, overrides=(), work_dir=None, resume=False, seed=None, t
     components = dataclasses.replace(components, build_dataset=grid_checked(components.build_dataset, cfg["model"]))
     work_dir = Path(work_dir or Path("work_dirs") / Path(config).stem)
     trainer = Trainer(cfg, work_dir, components, ctx, resume=resume)
+    trainer.provenance = provenance.collect(config, overrides)
     if ctx.is_main and resume:
         print(f"resuming from {trainer.resumed_from} (after global step {trainer.position['global_step']})")
     if trainer.complete:
@@ -93,6 +99,7 @@ def run_evaluation(config, checkpoint, overrides=(), save_preds=None, out=None, 
     ctx = launch.start(ti_arch)
     from sgetaichi import cli
     from sgetaichi import config as config_mod
+    from sgetaichi import provenance
     from sgetaichi.metrics import format_table
     from sgetaichi.training import Components
     from sgetaichi.training import distributed as dist_mod
@@ -133,7 +140,7 @@ def run_evaluation(config, checkpoint, overrides=(), save_preds=None, out=None, 
         out = Path(out) if out else results_path(checkpoint)
         out.parent.mkdir(parents=True, exist_ok=True)
         results = {**results, "config": str(config), "checkpoint": str(checkpoint), "weights": which,
-                   "global_step": step}
+                   "global_step": step, "provenance": provenance.collect(config, overrides)}
         out.write_text(json.dumps(results, indent=2, default=str))
         print(f"results: {out}")
         if save_preds:

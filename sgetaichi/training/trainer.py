@@ -118,6 +118,9 @@ class Trainer:
                  ctx: dist_mod.DistContext | None = None, resume=False):
         self.cfg = cfg
         self.tcfg = cfg["train"]
+        # What results.json records of the run (sgetaichi.provenance); run_training fills in the
+        # config path and overrides, a trainer built in code records the command alone.
+        self.provenance: dict | None = None
         self.work_dir = Path(work_dir)
         self.comp = components or Components.default()
         self.ctx = ctx or dist_mod.DistContext()
@@ -470,6 +473,9 @@ class Trainer:
             if self.ctx.is_main:
                 import json
 
+                from sgetaichi import provenance
+
+                results = {**results, "provenance": self.provenance or provenance.collect()}
                 (self.work_dir / "results.json").write_text(json.dumps(results, indent=2, default=str))
                 self.logger.log_eval(self.position["global_step"], results)
         return history

@@ -30,6 +30,11 @@ def test_benchmark_runs_and_writes_json(tool, tmp_path):
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     data = json.loads(out.read_text())
     assert data, f"{tool} wrote an empty JSON"
+    # every benchmark JSON says how it was run: the whole command, commit, versions, threads
+    prov = data["provenance"]
+    assert prov["command"][0].endswith(f"{tool}.py") and prov["command"][-1] == str(out)
+    assert prov["versions"]["torch"] and prov["host"]["cpu_count"] >= 1 and "commit" in prov
+    assert not [line for line in r.stdout.splitlines() if line.startswith("[Taichi]")], r.stdout[:2000]
     if tool == "bench_plain_scatter":
         # The baseline is the same function as the engine's sum-mode splat, and its ratios are consistent.
         row = data["results"]["small"]

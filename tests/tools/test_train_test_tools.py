@@ -84,15 +84,38 @@ def test_bad_files_are_named(tmp_path):
 
 
 def test_results_file_naming(tmp_path):
-    assert results_path(tmp_path / "model_final.pth") == tmp_path / "model_final.results.json"
-    assert results_path(tmp_path / "weights.bin") == tmp_path / "weights.bin.results.json"
-    # the shipped model's results follow the scheme, and a new evaluation never overwrites them
-    assert (ROOT / "checkpoints" / "cpu_tiny.results.json").is_file()
-    assert results_path(ROOT / "checkpoints" / "cpu_tiny.pth").name.startswith("cpu_tiny.results.")
-    assert results_path(ROOT / "checkpoints" / "cpu_tiny.pth") != ROOT / "checkpoints" / "cpu_tiny.results.json"
-    (tmp_path / "model_final.results.json").write_text("{}")
-    (tmp_path / "model_final.results.1.json").write_text("{}")
-    assert results_path(tmp_path / "model_final.pth") == tmp_path / "model_final.results.2.json"
+    # without --out, results go under out/test/ of the working directory, never beside the checkpoint
+    assert results_path(tmp_path / "model_final.pth") == Path("out") / "test" / "model_final.results.json"
+    assert results_path(ROOT / "checkpoints" / "cpu_tiny.pth").parent == Path("out") / "test"
+    out = tmp_path / "res"
+    assert results_path(tmp_path / "model_final.pth", out) == out / "model_final.results.json"
+    assert results_path(tmp_path / "weights.bin", out) == out / "weights.bin.results.json"
+    out.mkdir()
+    (out / "model_final.results.json").write_text("{}")
+    (out / "model_final.results.1.json").write_text("{}")
+    assert results_path(tmp_path / "model_final.pth", out) == out / "model_final.results.2.json"
+
+
+def test_default_results_leave_the_checkpoint_folder_alone(tmp_path, monkeypatch):
+    """tools/test.py without --out writes out/test/<stem>.results.json (with provenance), nothing beside it."""
+    cfg = tmp_path / "double.yaml"
+    cfg.write_text(DOUBLE_CONFIG)
+    work = tmp_path / "work"
+    assert run_training(cfg, ["train.eval_at_end=true"], work_dir=work, seed=2, ti_arch="cpu",
+                        components=d.COMPONENTS) == 0
+    # train.py's results.json names its config, overrides (the --seed flag's included) and command
+    prov = json.loads((work / "results.json").read_text())["provenance"]
+    assert prov["config"] == str(cfg) and prov["overrides"] == ["train.eval_at_end=true", "train.seed=2"]
+    assert prov["command"] and prov["versions"]["torch"] and prov["host"]["torch_num_threads"] >= 1
+    run_dir = tmp_path / "cwd"
+    run_dir.mkdir()
+    monkeypatch.chdir(run_dir)
+    before = sorted(p.name for p in work.iterdir())
+    assert run_evaluation(cfg, work / "model_final.pth", ["eval.max_scenes=1"], ti_arch="cpu",
+                          components=d.COMPONENTS) == 0
+    assert sorted(p.name for p in work.iterdir()) == before
+    res = json.loads((run_dir / "out" / "test" / "model_final.results.json").read_text())
+    assert res["provenance"]["config"] == str(cfg) and res["provenance"]["overrides"] == ["eval.max_scenes=1"]
 
 
 # ------------------------------------------------------- the real model and data
