@@ -13,6 +13,10 @@ when the engine is imported:
 - ``THP_MEM_ALLOC_ENABLE=1``: torch backs large CPU tensors with huge pages (fewer
   page faults on a fresh splat output).
 
+Taichi's own switch ``ENABLE_TAICHI_HEADER_PRINT=0`` (its "[Taichi] version ..." banner at
+import) also drops the "[Taichi] Starting on arch=..." line that ``ti.init`` prints; the
+tools set it (``sgetaichi.cli``), a library user keeps Taichi's default.
+
 The last two are read when torch loads (its OpenMP runtime reads the wait policy
 once, and nothing changes it afterwards), so they take effect only where the engine
 (or ``sgetaichi``) is imported before torch or the environment sets them. Where
@@ -26,6 +30,8 @@ further compile-time options, all positional.
 """
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 import sys
 import warnings
@@ -52,6 +58,27 @@ def ti_real(dtype) -> "ti.DataType":
     import torch
 
     return ti.f64 if dtype == torch.float64 else ti.f32
+
+
+def _banner_off() -> bool:
+    return os.environ.get("ENABLE_TAICHI_HEADER_PRINT", "True").lower() in ("false", "0", "f")
+
+
+def _ti_init_quietly(**kwargs) -> None:
+    """``ti.init(**kwargs)``; without Taichi's banner (see the module docstring) the one line
+    "[Taichi] Starting on arch=..." is dropped and everything else it prints is passed on."""
+    if not _banner_off():
+        ti.init(**kwargs)
+        return
+    buf = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(buf):
+            ti.init(**kwargs)
+    finally:
+        rest = "".join(line for line in buf.getvalue().splitlines(keepends=True)
+                       if not line.startswith("[Taichi] Starting on arch="))
+        if rest:
+            sys.stdout.write(rest)
 
 
 def omp_wait_policy_late() -> bool:
@@ -106,9 +133,11 @@ def init(arch: str = "auto", **ti_kwargs) -> str:
     ti_arch = ti.cuda if resolved == "cuda" else ti.cpu
     # Compositing and cube loops keep loop-carried values on the adstack only in
     # autodiff kernels; a larger stack costs nothing for the hand-written ones.
-    opts = dict(default_fp=ti.f32, offline_cache=True, ad_stack_size=256, log_level=ti.WARN)
+    opts = dict(default_fp=ti.f32, offline_cache=True, ad_stack_size=256)
+    if "TI_LOG_LEVEL" not in os.environ:   # the environment's level wins (Taichi warns when overridden)
+        opts["log_level"] = ti.WARN
     opts.update(ti_kwargs)
-    ti.init(arch=ti_arch, **opts)
+    _ti_init_quietly(arch=ti_arch, **opts)
     got = ti.lang.impl.current_cfg().arch
     if resolved == "cuda" and got != ti.cuda:  # pragma: no cover - needs a broken CUDA setup
         raise BackendUnavailableError(

@@ -59,6 +59,22 @@ _CHECK_TYPES = (ValueError, TypeError, LookupError, OSError)
 _PACKAGE_DIRS = tuple(str(Path(__file__).resolve().parents[1] / name) + os.sep for name in ("engine", "sgetaichi"))
 _failure_notes: list = []
 
+# Taichi's start-up chatter, set before taichi is imported (every tool imports this module
+# first; a value the user gave wins): ENABLE_TAICHI_HEADER_PRINT=0 drops the "[Taichi]
+# version ..." banner at import (and engine.init then drops "[Taichi] Starting on arch=..."),
+# TI_LOG_LEVEL=warn drops info lines such as "Graphical python shell detected". Taichi's
+# warnings and errors still print.
+QUIET_TAICHI = {"ENABLE_TAICHI_HEADER_PRINT": "0", "TI_LOG_LEVEL": "warn"}
+
+
+def quiet_taichi() -> None:
+    """Set :data:`QUIET_TAICHI` in the environment where unset (before taichi is imported)."""
+    for key, value in QUIET_TAICHI.items():
+        os.environ.setdefault(key, value)
+
+
+quiet_taichi()
+
 
 class CommandError(Exception):
     """A tool's own expected failure (a bad argument, an output folder that is not empty)."""

@@ -189,14 +189,20 @@ def read_log(path) -> list[dict]:
 
 
 def memory_summary(records: list[dict], early: int = 100, window: int = 100) -> dict:
-    """RSS ``early`` frames into each process's run against its last frame, slot counts, finiteness.
+    """RSS growth over each process's run (after its first frames), slot counts, finiteness.
 
     A resumed log holds several processes' runs (the ``run`` field, 0 for logs without
     one); resident memory is only comparable within one process, so growth is per run.
-    ``rss_growth_pct`` compares two single frames, as the soak criterion is written; a
-    frame's RSS swings by a few percent with the allocator's timing, so each run also
-    gives ``rss_growth_pct_median``: the median of the ``window`` frames from ``early`` on
-    against the median of the last ``window`` frames.
+    In a run of ``n`` frames the reference frame is the one ``s = min(early, n // 2)``
+    frames in (the first frames are the allocator's warm-up; a run shorter than
+    ``2 * early`` frames is measured over its second half), and
+    ``rss_growth_pct`` compares that single frame with the last, as the soak criterion
+    is written. A frame's RSS swings by a few percent with the allocator's timing, so
+    each run also gives ``rss_growth_pct_median``: the median of the ``w`` frames from
+    the reference frame on against the median of the last ``w``, with
+    ``w = min(window, (n - s) // 2)`` so that the two windows never share a frame.
+    ``compared`` names the frames each figure reads. A run of one frame has no growth
+    (None); the summary's figures are the largest over the runs that have one.
     """
     if not records:
         raise ValueError("memory_summary: no records")
@@ -208,20 +214,37 @@ def memory_summary(records: list[dict], early: int = 100, window: int = 100) -> 
         v = sorted(values)
         return v[len(v) // 2]
 
+    def growth(a, b):
+        return 100.0 * (b - a) / a
+
     per_run = []
     for k, rs in sorted(runs.items()):
-        i = min(early, len(rs) - 1)
-        first, last = rs[i], rs[-1]
-        m0 = median(r["rss_mb"] for r in rs[i:i + window])
-        m1 = median(r["rss_mb"] for r in rs[-window:])
-        per_run.append({"run": k, "frames": [rs[0]["frame"], last["frame"]],
-                        "rss_mb_at": {str(first["frame"]): first["rss_mb"], str(last["frame"]): last["rss_mb"]},
-                        "rss_growth_pct": 100.0 * (last["rss_mb"] - first["rss_mb"]) / first["rss_mb"],
+        n, last = len(rs), rs[-1]
+        row = {"run": k, "frames": [rs[0]["frame"], last["frame"]]}
+        if n < 2:   # nothing to compare the frame with
+            per_run.append({**row, "rss_mb_at": {str(last["frame"]): last["rss_mb"]}, "rss_growth_pct": None,
+                            "rss_mb_median": None, "rss_growth_pct_median": None, "compared": None})
+            continue
+        s = min(early, n // 2)
+        w = max(1, min(window, (n - s) // 2))
+        first = rs[s]
+        m0 = median(r["rss_mb"] for r in rs[s:s + w])
+        m1 = median(r["rss_mb"] for r in rs[n - w:])
+        per_run.append({**row, "rss_mb_at": {str(first["frame"]): first["rss_mb"], str(last["frame"]): last["rss_mb"]},
+                        "rss_growth_pct": growth(first["rss_mb"], last["rss_mb"]),
                         "rss_mb_median": {"early": m0, "late": m1},
-                        "rss_growth_pct_median": 100.0 * (m1 - m0) / m0})
+                        "rss_growth_pct_median": growth(m0, m1),
+                        "compared": {"single": [first["frame"], last["frame"]],
+                                     "windows": [[rs[s]["frame"], rs[s + w - 1]["frame"]],
+                                                 [rs[n - w]["frame"], last["frame"]]]}})
+
+    def largest(key):
+        values = [r[key] for r in per_run if r[key] is not None]
+        return max(values) if values else None
+
     return {"frames": len(records), "runs": per_run,
-            "rss_growth_pct": max(r["rss_growth_pct"] for r in per_run),
-            "rss_growth_pct_median": max(r["rss_growth_pct_median"] for r in per_run),
+            "rss_growth_pct": largest("rss_growth_pct"),
+            "rss_growth_pct_median": largest("rss_growth_pct_median"),
             "slots_constant": len({r["n_slots"] for r in records}) == 1,
             "all_finite": all(r["finite"] for r in records),
             "median_ms": median(r["ms"] for r in records)}

@@ -23,6 +23,8 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
+os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")  # no [Taichi] start-up lines (sgetaichi.cli)
+os.environ.setdefault("TI_LOG_LEVEL", "warn")
 # Idle OpenMP workers of torch spin by default and starve Taichi's threads between the
 # GEMMs and the kernels of one splat (measured: ~1.5x CPU time); must be set before torch loads.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")

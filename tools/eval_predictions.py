@@ -18,8 +18,9 @@ import json
 import time
 from pathlib import Path
 
-from sgetaichi import cli
+from sgetaichi import cli, provenance
 from sgetaichi.metrics import PROTOCOLS, format_per_scene, format_table
+from sgetaichi.metrics.report import scene_sort_key
 from sgetaichi.metrics.gt_files import FORMATS, MASKS
 from sgetaichi.metrics.offline import evaluate_predictions
 
@@ -47,10 +48,12 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     results = evaluate_predictions(args.format, args.root, args.pred_dir, args.split, args.protocol, args.mask,
                                    args.order, args.class_table, args.per_scene)
+    if args.per_scene:   # listed by scene name (natural order), not in the order they were scored
+        results["per_scene"] = sorted(results["per_scene"], key=lambda r: scene_sort_key(r["scene"]))
     print(format_table(results, title=f"{args.format} {args.split or ''} ({args.mask} mask)"))
     if args.per_scene:
         print()
-        print(format_per_scene(results))
+        print(format_per_scene(results, sort_by="scene"))
     print(f"\nscored {results['num_frames']} frames in {time.perf_counter() - t0:.1f} s")
     unscored = results["config"]["unscored_prediction_scenes"]
     if unscored:
@@ -59,6 +62,7 @@ def main(argv=None) -> int:
     if args.out:
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
+        results = provenance.stamp(results, argv=provenance.tool_command(__file__, argv))
         out.write_text(json.dumps(results, indent=2, default=str))
         print(f"wrote {out}")
     return 0

@@ -9,8 +9,9 @@
 
 Writes ``DIR/stream.jsonl`` (scene, scene_frame, frame, n_slots, n_kept, n_fresh,
 mean_confidence, rss_mb, ms, finite per frame; see ``sgetaichi.streaming``) and
-``DIR/summary.json`` (memory growth from 100 frames into each process's run to its last
-frame, constant slot count, all finite; ``run`` counts the resumes).
+``DIR/summary.json`` (memory growth from 100 frames into each process's run, or from the
+middle of a shorter run, to its last frame: ``sgetaichi.streaming.memory_summary``;
+constant slot count, all finite; ``run`` counts the resumes; the run's provenance).
 ``--save-preds`` also writes ``DIR/preds/<scene>/<sample_token>.npz``. CHECKPOINT
 ``none`` streams a randomly initialised model (``--seed``).
 """
@@ -20,7 +21,7 @@ import argparse
 import json
 from pathlib import Path
 
-from sgetaichi import cli
+from sgetaichi import cli, provenance
 
 
 def parse_args(argv=None):
@@ -105,8 +106,9 @@ def main(argv=None) -> int:
                       f"{rec['ms']:.0f} ms", flush=True)
     records = streaming.read_log(out / "stream.jsonl")
     summary = streaming.memory_summary(records)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
     print(json.dumps(summary))
+    summary["provenance"] = provenance.collect(args.config, overrides, provenance.tool_command(__file__, argv))
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return 0
 
 

@@ -1,6 +1,8 @@
 """Text tables of the metrics in the layout of the paper's Table (values x 100)."""
 from __future__ import annotations
 
+import re
+
 _MAIN = (("STQ", "STQ"), ("AQ", "AQ"), ("STQ_1", "STQ1"), ("AQ_1", "AQ1"),
          ("mIoU", "mIoU"), ("mIoU_things", "things"), ("mIoU_stuff", "stuff"), ("IoU", "IoU"))
 
@@ -45,12 +47,21 @@ def format_table(results: dict, title: str | None = None) -> str:
     return "\n".join(lines)
 
 
+def scene_sort_key(name) -> list:
+    """Natural order of scene names: ``scene-2`` before ``scene-10``, ``val-0001`` before ``val-0002``."""
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", str(name))]
+
+
 def format_per_scene(results: dict, sort_by: str = "AQ") -> str:
-    """One line per scene (worst ``sort_by`` first), from ``compute()`` with ``per_scene=True``."""
+    """One line per scene, from ``compute()`` with ``per_scene=True``: worst ``sort_by`` first,
+    or ``sort_by="scene"`` in the scenes' natural name order (:func:`scene_sort_key`)."""
     rows = results.get("per_scene")
     if rows is None:
         raise ValueError("results hold no per-scene breakdown; create the metrics with per_scene=True")
-    rows = sorted(rows, key=lambda r: r[sort_by])
+    if sort_by == "scene":
+        rows = sorted(rows, key=lambda r: scene_sort_key(r["scene"]))
+    else:
+        rows = sorted(rows, key=lambda r: r[sort_by])
     width = max([len(str(r["scene"])) for r in rows] + [5])
     lines = [f"{'scene':<{width}}  frames  tracks     STQ      AQ    STQ1     AQ1    mIoU"]
     for r in rows:

@@ -119,3 +119,38 @@ def test_require_at_least_names_the_first_option_below_its_bound():
     cli.require_at_least(args, 0, "iters", "batch_size", "frames")   # None: an unset optional passes
     with pytest.raises(cli.CommandError, match=r"^--batch-size must be >= 1, got 0$"):
         cli.require_at_least(args, 1, "iters", "batch_size", "save_every")
+
+
+def _python(code, env_extra=None, drop=()):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = {k: v for k, v in os.environ.items() if k not in drop + ("ENABLE_TAICHI_HEADER_PRINT", "TI_LOG_LEVEL")}
+    env.update(env_extra or {})
+    root = Path(__file__).resolve().parents[2]
+    env["PYTHONPATH"] = str(root)
+    return subprocess.run([sys.executable, "-c", code], cwd=root, env=env, capture_output=True, text=True,
+                          timeout=300)
+
+
+def test_tools_start_taichi_without_its_start_up_lines_but_keep_its_warnings():
+    # a tool imports sgetaichi.cli first: no "[Taichi] version" banner, no "Starting on arch" line
+    # (stdout wrapped, as in a notebook or under a capturing runner: Taichi then logs "Graphical
+    # python shell detected" at info level)
+    r = _python("import io, sys\nsys.stdout = io.TextIOWrapper(sys.__stdout__.buffer, line_buffering=True)\n"
+                "from sgetaichi import cli\nimport engine\nengine.init('cpu')\n"
+                "import taichi as ti\nti._logging.warn('a real warning')\nprint('done')")
+    assert r.returncode == 0, r.stderr
+    assert [line for line in r.stdout.splitlines() if "[Taichi]" in line] == [], r.stdout
+    assert r.stdout.strip().endswith("done")
+    assert "Graphical python shell" not in r.stdout + r.stderr and "overridden" not in r.stdout + r.stderr
+    assert "a real warning" in r.stdout + r.stderr            # Taichi's warnings still print
+    # the library alone keeps Taichi's defaults, and a user's setting wins over the tools' quiet one
+    for extra in ({}, {"ENABLE_TAICHI_HEADER_PRINT": "1"}):
+        code = ("import engine\nengine.init('cpu')" if not extra else
+                "from sgetaichi import cli\nimport engine\nengine.init('cpu')")
+        r = _python(code, extra)
+        assert r.returncode == 0, r.stderr
+        assert "[Taichi] version" in r.stdout and "[Taichi] Starting on arch=" in r.stdout, r.stdout

@@ -184,3 +184,29 @@ def test_missing_and_corrupt_predictions_name_the_file(tmp_path):
         evaluate_predictions("occ3d_waymo", root, preds, "test")
     with pytest.raises(DatasetError, match="prediction folder"):
         evaluate_predictions("occ3d_waymo", root, tmp_path / "nowhere", "validation")
+
+
+def test_the_tool_lists_scenes_by_name_with_per_scene(tmp_path, capsys):
+    """eval_predictions.py --per-scene: the table and the JSON list scenes in name order (the split
+    lists scene-b first, and scene-b's AQ is the lower), and the JSON carries its provenance."""
+    import importlib.util
+    from pathlib import Path
+
+    from sgetaichi.metrics.report import scene_sort_key
+
+    spec = importlib.util.spec_from_file_location(
+        "eval_predictions_tool", Path(__file__).resolve().parents[2] / "tools" / "eval_predictions.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    root, preds = write_nuscenes(tmp_path)
+    out = tmp_path / "res.json"
+    assert tool.main(["--format", "occ3d_nuscenes", "--root", str(root), "--split", "val", "--pred-dir", str(preds),
+                      "--per-scene", "--out", str(out)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    head = next(i for i, line in enumerate(lines) if line.startswith("scene ") and "frames" in line)
+    assert [line.split()[0] for line in lines[head + 1:head + 3]] == ["scene-a", "scene-b"]
+    res = json.loads(out.read_text())
+    assert [s["scene"] for s in res["per_scene"]] == ["scene-a", "scene-b"]
+    assert res["provenance"]["command"][:2] == ["tools/eval_predictions.py", "--format"]
+    names = ["scene-10", "scene-2", "scene-1", "val-0002", "val-0001"]
+    assert sorted(names, key=scene_sort_key) == ["scene-1", "scene-2", "scene-10", "val-0001", "val-0002"]

@@ -55,7 +55,10 @@ def records(out):
 def test_stream_loops_with_a_constant_budget_and_resets_at_scene_start(setup):
     base, world, cfg = setup
     out = base / "clean"
-    stream(cfg, world, out, "--frames", "7", "--loop")
+    r = stream(cfg, world, out, "--frames", "7", "--loop")
+    # no Taichi start-up lines ("[Taichi] version ...", "Starting on arch") in a tool's output
+    assert not [line for line in r.stdout.splitlines() if line.startswith("[Taichi]")], r.stdout[:2000]
+    assert "Graphical python shell" not in r.stdout + r.stderr
     recs = records(out)
     assert [r["frame"] for r in recs] == list(range(7))
     # the test world has one val scene of 4 frames: the loop restarts it, and the state with it
@@ -69,6 +72,9 @@ def test_stream_loops_with_a_constant_budget_and_resets_at_scene_start(setup):
     assert strip[4:7] == strip[0:3]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frames"] == 7 and summary["slots_constant"] and summary["all_finite"]
+    # 7 frames: growth from frame 3 to 6, not frame 6 against itself; and where the run came from
+    assert summary["runs"][0]["compared"]["single"] == [3, 6]
+    assert summary["provenance"]["config"] == str(cfg) and summary["provenance"]["overrides"][-1] == f"data.root={world}"
     # an existing log is not overwritten without --resume
     r = stream(cfg, world, out, "--frames", "7", "--loop", check=False)
     assert r.returncode == 2 and "--resume" in r.stderr and "Traceback" not in r.stderr
@@ -141,5 +147,27 @@ def test_memory_summary_compares_single_frames_and_window_medians_per_run():
     assert r0["rss_growth_pct_median"] == pytest.approx(100 * 0.1 * 100 / 299, abs=0.3)
     assert r1["rss_growth_pct"] == r1["rss_growth_pct_median"] == 0.0
     assert s["rss_growth_pct_median"] == r0["rss_growth_pct_median"] and s["median_ms"] == 1.0
+    assert r0["compared"] == {"single": [100, 299], "windows": [[100, 199], [200, 299]]}
+    # run 1 (150 frames, under 2 x 100): its second half, in two windows that share no frame
+    assert r1["compared"] == {"single": [375, 449], "windows": [[375, 411], [413, 449]]}
     with pytest.raises(ValueError, match="no records"):
         memory_summary([])
+
+
+def test_a_short_run_reports_its_growth_not_a_frame_against_itself():
+    """An 80-frame stream (the tiny val split) is shorter than the 100 frames of warm-up: the figures
+    compare its middle with its end, and the single-frame and window figures agree on a steady climb."""
+    from sgetaichi.streaming import memory_summary
+
+    recs = [{"frame": i, "rss_mb": 500.0 + i, "n_slots": 8, "finite": True, "ms": 1.0} for i in range(80)]
+    s = memory_summary(recs)
+    (r,) = s["runs"]
+    assert r["compared"] == {"single": [40, 79], "windows": [[40, 59], [60, 79]]}
+    assert s["rss_growth_pct"] == pytest.approx(100 * 39 / 540)
+    assert s["rss_growth_pct_median"] == pytest.approx(100 * 20 / 550)
+    assert s["rss_growth_pct"] > 0 and s["rss_growth_pct_median"] > 0
+    # flat memory is no growth by either figure; a single frame has none to report
+    flat = memory_summary([{**x, "rss_mb": 500.0} for x in recs])
+    assert flat["rss_growth_pct"] == flat["rss_growth_pct_median"] == 0.0
+    one = memory_summary(recs[:1])
+    assert one["rss_growth_pct"] is None and one["rss_growth_pct_median"] is None and one["runs"][0]["compared"] is None
