@@ -46,10 +46,10 @@ EXIT_INTERRUPTED = 130
 # module imports nothing heavy (torch, taichi) and a class whose module was never
 # imported cannot have been raised.
 EXPECTED_ERRORS = (
-    ("sgetaichi.data.errors", "DatasetError"),
-    ("sgetaichi.config", "ConfigError"),
-    ("sgetaichi.training.checkpoint", "CheckpointError"),
-    ("sgetaichi.training.checkpoint", "NonFiniteError"),   # a diverged run: its step and first bad parameter
+    ("sgetaichi.errors", "DatasetError"),
+    ("sgetaichi.errors", "ConfigError"),
+    ("sgetaichi.errors", "CheckpointError"),
+    ("sgetaichi.errors", "NonFiniteError"),   # a diverged run: its step and first bad parameter
     ("engine._runtime", "BackendUnavailableError"),
     ("sgetaichi.cli", "CommandError"),
 )

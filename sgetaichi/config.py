@@ -41,6 +41,8 @@ from pathlib import Path
 
 import yaml
 
+from sgetaichi.errors import ConfigError
+
 
 class _Loader(yaml.SafeLoader):
     """SafeLoader that also reads ``1e-4`` as a float (YAML 1.1 wants ``1.0e-4``)."""
@@ -125,8 +127,7 @@ EVAL_DEFAULTS: dict = {
 }
 
 
-class ConfigError(ValueError):
-    """A config file or override is malformed, names an unknown key or holds a value of the wrong type."""
+# ConfigError's home is sgetaichi.errors (imported at the top); `sgetaichi.config.ConfigError` stays valid.
 
 
 # ------------------------------------------------------------------- value rules

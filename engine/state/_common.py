@@ -4,10 +4,9 @@ from __future__ import annotations
 import math
 import numbers
 
-import taichi as ti
 import torch
 
-from .._runtime import check_device, ensure_init
+from .._runtime import check_device, ensure_init, ti_real  # noqa: F401  (ti_real: re-exported)
 from ..field import validate_tensor
 
 BACKENDS = ("taichi", "torch")
@@ -23,10 +22,6 @@ def check_backend(backend: str, *tensors_and_names) -> None:
         ensure_init()
         for t, name in tensors_and_names:
             check_device(t, name)
-
-
-def ti_real(dtype: torch.dtype):
-    return ti.f64 if dtype == torch.float64 else ti.f32
 
 
 def check_int_tensor(t, name: str, shape: tuple, device=None) -> torch.Tensor:

@@ -1,11 +1,6 @@
-"""The one exception type the data layer raises for bad input."""
+"""The data layer's exception type; it lives in :mod:`sgetaichi.errors` (shared with metrics)."""
 from __future__ import annotations
 
+from sgetaichi.errors import DatasetError
 
-class DatasetError(ValueError):
-    """A dataset file or record is missing, corrupt or inconsistent.
-
-    The message always names the file or the sample and the reason, so that a
-    user can find the broken item without a debugger. Subclasses ValueError so
-    that generic ``except ValueError`` handlers still see it.
-    """
+__all__ = ["DatasetError"]

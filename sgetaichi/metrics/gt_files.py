@@ -37,7 +37,7 @@ from typing import Iterator
 
 import numpy as np
 
-from sgetaichi.data.errors import DatasetError
+from sgetaichi.errors import DatasetError
 
 FORMATS = ("occ3d_nuscenes", "occ3d_waymo")
 MASKS = ("camera", "lidar", "none")

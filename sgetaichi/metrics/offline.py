@@ -13,7 +13,7 @@ import json
 from pathlib import Path
 
 from sgetaichi.classes import get_table
-from sgetaichi.data.errors import DatasetError
+from sgetaichi.errors import DatasetError
 from .gt_files import list_samples, nuscenes_splits, read_sample
 from .panoptic_tracking import PanopticTrackingMetrics
 from .predictions import load_prediction, prediction_path

@@ -36,6 +36,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from sgetaichi import seeding
+
 MASK_FILL = 0
 # Per-pixel / per-camera arrays: valid as they are after the scene moves (see above).
 IMAGE_KEYS = frozenset({"images", "intrinsics", "lidar_depth", "cam_to_ego", "ego_to_global", "ego_motion"})
@@ -162,7 +164,7 @@ class SceneAugment(Dataset):
 
     def draw(self, index: int) -> tuple[bool, float]:
         """(flip, angle in radians) of item ``index`` in the current epoch."""
-        g = torch.Generator().manual_seed((self.seed * 7919 + self.epoch) * 1_000_003 + int(index))
+        g = seeding.generator(seeding.stream_seed(self.seed, self.epoch, 7919), index)
         u = torch.rand(2, generator=g, dtype=torch.float64)
         return bool(u[0] < self.flip_prob), float((2 * u[1] - 1) * self.max_rotation)
 

@@ -35,6 +35,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from sgetaichi.errors import CheckpointError, NonFiniteError  # their home; re-exported from here
+
 FORMAT = "sgetaichi-checkpoint"
 VERSION = 1
 NAME_RE = re.compile(r"^iter_(\d+)\.pth$")
@@ -42,16 +44,8 @@ HASH_KEY = "sha256"
 TEMP_RE = re.compile(r"^\..+\.tmp-\d+$")   # atomic_save's temporary names
 
 
-class CheckpointError(RuntimeError):
-    """A checkpoint file is missing, unreadable, damaged, or not a sgetaichi checkpoint."""
-
-
 class CheckpointWarning(UserWarning):
     """A checkpoint was loaded without verification (it carries no content hash)."""
-
-
-class NonFiniteError(FloatingPointError):
-    """A tensor about to be saved (or just trained) holds NaN or infinity."""
 
 
 def checkpoint_dir(work_dir) -> Path:

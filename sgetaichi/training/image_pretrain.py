@@ -16,6 +16,7 @@ from pathlib import Path
 import torch
 
 from sgetaichi import config as config_mod
+from sgetaichi import seeding
 from sgetaichi.models.image_pretrained import IMAGE_PARTS, image_part_state
 from sgetaichi.models.image_semantics import image_semantic_loss, pixel_class_targets, thing_cell_weight
 from sgetaichi.models.lifting import depth_loss
@@ -60,7 +61,7 @@ def _order(n: int, it: int, batch_size: int, seed: int) -> list[int]:
     out = []
     for k in range(first, first + batch_size):
         epoch, pos = divmod(k, n)
-        perm = torch.randperm(n, generator=torch.Generator().manual_seed(seed * 100_003 + epoch))
+        perm = torch.randperm(n, generator=seeding.generator(seed, epoch, 100_003))
         out.append(int(perm[pos]))
     return out
 

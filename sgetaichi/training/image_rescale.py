@@ -23,6 +23,8 @@ from __future__ import annotations
 import torch
 from torch.utils.data import Dataset
 
+from sgetaichi import seeding
+
 
 class ImageRescale(Dataset):
     """Wraps a dataset whose ``load(index, image_scale=s)`` applies the rescale (sgetaichi.data's
@@ -55,7 +57,7 @@ class ImageRescale(Dataset):
     def draw(self, index: int) -> float:
         """The factor of item ``index`` in the current epoch."""
         # a stream apart from SceneAugment's (another multiplier), so the two draws are independent
-        g = torch.Generator().manual_seed((self.seed * 6007 + self.epoch) * 1_000_033 + int(index) + 17)
+        g = seeding.generator(seeding.stream_seed(self.seed, self.epoch, 6007), int(index) + 17, 1_000_033)
         u = float(torch.rand(1, generator=g, dtype=torch.float64))
         return self.lo + (self.hi - self.lo) * u
 

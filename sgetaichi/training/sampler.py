@@ -9,12 +9,14 @@ from __future__ import annotations
 import torch
 from torch.utils.data import Sampler
 
+from sgetaichi import seeding
+
 
 def epoch_order(n: int, seed: int, epoch: int, shuffle: bool = True) -> list[int]:
     """Permutation of range(n) for ``epoch`` (the same on every rank)."""
     if not shuffle:
         return list(range(n))
-    g = torch.Generator().manual_seed(int(seed) * 1_000_003 + int(epoch))
+    g = seeding.generator(seed, epoch)
     return torch.randperm(n, generator=g).tolist()
 
 
