@@ -7,20 +7,19 @@
 data:
   format: nuscenes
   root: data/synthetic_tiny
-  image_size: null            # the stored 384x168 (mean val mIoU of 3 seeds 22.5 -> 23.8 against 256x112; README)
+  image_size: null            # the stored 384x168 (against 256x112: docs/results_levers.md, "A larger image")
   val: {split: val}
 model:
   grid: {pc_range: [-40.0, -40.0, -1.0, 40.0, 40.0, 5.4], voxel_size: 0.8}
   # the image part (backbone, neck, depth / context head, 2D head) pre-trained on the training
-  # images alone (val mIoU 21.3 -> 22.5, IoU 63.4 -> 76.1 at seed 0; see the README), made by
+  # images alone (its runs: docs/recipe_history.md and docs/results_levers.md), made by
   #   python tools/pretrain_image.py configs/cpu_tiny.yaml --iters 2000 --out checkpoints/cpu_tiny_image.pth
   # (a path relative to the working directory, as data.root; evaluating a checkpoint does not read it).
   # The shipped file was pre-trained on the 256x112 render of the same world, before the tiny preset
   # moved to 384x168; every recipe run since loads that file (its convolutions take any image size)
   image_pretrained: checkpoints/cpu_tiny_image.pth
   backbone: {type: resnet_tiny, widths: [16, 32, 64, 128]}
-  # stride 8 (C3 + C4 + C5): a 48x21 map per camera instead of 24x11 (measured at 256x112, 32x14 against
-  # 16x7: val mIoU 11.4 -> 19.0 at 400 iterations)
+  # stride 8 (C3 + C4 + C5): a 48x21 map per camera instead of 24x11 (measured: docs/results_levers.md)
   neck: {channels: 64, stride: 8}
   lifting: {depth_bins: 32, depth_min: 1.0, depth_max: 45.0, context_channels: 32, mid_channels: 64}
   pyramid: {blocks: [1, 1, 1], channels: [16, 32, 48], strides: [1, 2, 2], out_channels: 48}
@@ -33,18 +32,18 @@ model:
   fusion: {channels: 64, mid_channels: 16}
   decoder: {layers: 2, dim: 64, heads: 4, instance_queries: 48, semantic_queries: 16, deform_points: 4,
             ffn_ratio: 2.0}
-  # voxel_semantic_weight: dense CE on the fused volume (mIoU 17.9 -> 20.1, one run each);
-  # thing_weight: thing voxels x5 in the dense losses (mIoU 11.4 -> 15.8 at 400 iterations);
-  # image_semantic_weight: a 2D class loss on LiDAR-projected voxel labels (11.4 -> 14.3 at 400)
+  # voxel_semantic_weight: dense CE on the fused volume; thing_weight: thing voxels x5 in the dense
+  # losses; image_semantic_weight: a 2D class loss on LiDAR-projected voxel labels (each measured on
+  # its own: docs/results_levers.md)
   loss: {num_points: 4096, voxel_semantic_weight: 5.0, thing_weight: 5.0, image_semantic_weight: 1.0}
-  # classes and occupancy from that voxel head, ids from the instance queries (a test-time choice:
-  # the same 4 trained seeds score mIoU 25.0 / things 5.3 / STQ 2.6 / AQ 0.28 against 24.0 / 3.7 /
-  # 1.6 / 0.11 with LaGS' mask fusion, every seed up on all four; the paper-scale configs keep "queries")
+  # classes and occupancy from that voxel head, ids from the instance queries (a test-time choice,
+  # against LaGS' mask fusion: docs/results_levers.md, "Classes from the voxel head"; the paper-scale
+  # configs keep "queries")
   panoptic: {semantics: voxel_head}
 train:
   batch_size: 1
-  num_workers: 0              # loading a frame costs ~0.03 s CPU: no worker process
-  num_threads: 2              # both cores (1.3x faster than one on a quiet box; set 1 when sharing them)
+  num_workers: 0              # no worker process (why: docs/recipe_history.md, "Training time")
+  num_threads: 2              # both cores (set 1 when sharing them; docs/recipe_history.md)
   optimizer: {lr: 2.0e-3, backbone_lr: 2.0e-3, weight_decay: 0.01}   # a from-scratch backbone: one rate
   schedule: {warmup_iters: 20, warmup_ratio: 0.01, min_lr_ratio: 0.01}
   ema: {enabled: false}

@@ -99,9 +99,8 @@ DEFAULTS = {
         # assignment supervises all) (LaGS: focal 2 / mask 1 / Dice 1 / box 0.25, per layer)
         "matcher": {"class": 2.0, "mask": 5.0, "dice": 5.0, "class_cost": "prob", "box": 0.0, "per_layer": False},
         "num_points": 12544, "occupied_point_fraction": 0.5,
-        # of the occupied points, the share drawn segment-balanced (an ablation: 0.5 on
-        # configs/cpu_tiny.yaml gave val mIoU 12.8 / IoU 42.4 against 17.9 / 67.0 at 0:
-        # over-sampled positives make every mask too wide)
+        # of the occupied points, the share drawn segment-balanced (an ablation, off: over-sampled
+        # positives make every mask too wide; docs/results_levers.md, "Earlier single changes")
         "balanced_point_fraction": 0.0,
         "gaussian_semantic_weight": 10.0, "free_weight": 0.25,
         # weight of thing-class voxels in the dense losses (gauss_sem, voxel_sem); 1 = unweighted, as LaGS

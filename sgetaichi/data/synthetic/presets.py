@@ -46,7 +46,7 @@ PRESETS = {
                    grid_range=(-16.0, -16.0, -1.0, 16.0, 16.0, 5.4), voxel_size=0.8,
                    lidar_azimuths=360, town_blocks=3),
     # minutes on 2 cores: a CPU training run with a held-out split; 384x168 rather than 256x112
-    # (the CPU recipe's mean val mIoU over 3 seeds 22.5 -> 23.8; the same labels; see the README)
+    # (the same labels; the measurement: docs/results_levers.md, "A larger image")
     "tiny": Preset("tiny", num_train=8, num_val=2, frames=40, image_size=(384, 168),
                    voxel_size=0.8, lidar_azimuths=720),
     # nuScenes-sized images and the full Occ3D grid
