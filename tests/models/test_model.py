@@ -44,13 +44,40 @@ def test_forward_losses_predict_end_to_end(model):
     assert bool((pred["instances"][~things] == 0).all())
 
 
-def test_taichi_splat_backend_runs_the_model(model):
-    m = build_model(tiny_cfg(splat={"backend": "taichi"}), TABLE)
-    m.load_state_dict(model.state_dict())
-    batch = make_batch(1)
+def _outputs_and_grads(m, batch):
+    torch.manual_seed(0)   # any draw inside the step (dropout, point sampling) the same in both
+    m.train()
+    m.zero_grad()
     out, state = m(batch)
-    m.losses(out, batch, state)[0]["loss"].backward()
-    assert out["gauss_occupancy"].shape == (1, 16, 16, 4)
+    losses, _ = m.losses(out, batch, state)
+    losses["loss"].backward()
+    grads = {n: p.grad.clone() for n, p in m.named_parameters() if p.grad is not None}
+    return out, {k: float(v) for k, v in losses.items()}, grads
+
+
+def test_taichi_and_torch_splat_backends_give_the_same_model_outputs_losses_and_gradients(model):
+    """The model with the Taichi splat (the default) and with its torch reference: the same weights and
+    batch give the same volumes, logits, losses and parameter gradients (float32 sums in another order)."""
+    batch = make_batch(1)
+    runs = {}
+    for backend in ("taichi", "torch"):
+        m = build_model(tiny_cfg(splat={"backend": backend}), TABLE)
+        m.load_state_dict(model.state_dict())
+        runs[backend] = _outputs_and_grads(m, batch)
+    (out_t, loss_t, grad_t), (out_r, loss_r, grad_r) = runs["taichi"], runs["torch"]
+    assert out_t["gauss_occupancy"].shape == (1, 16, 16, 4)
+    compared = 0
+    for k, v in out_t.items():
+        if isinstance(v, torch.Tensor) and v.is_floating_point():
+            torch.testing.assert_close(v, out_r[k], rtol=1e-3, atol=1e-4, msg=lambda m, k=k: f"output {k}: {m}")
+            compared += 1
+    assert compared >= 3 and "gauss_occupancy" in out_t
+    assert loss_t.keys() == loss_r.keys()
+    for k in loss_t:
+        assert loss_t[k] == pytest.approx(loss_r[k], rel=1e-3, abs=1e-5), k
+    assert grad_t.keys() == grad_r.keys()
+    for n in grad_t:
+        torch.testing.assert_close(grad_t[n], grad_r[n], rtol=1e-2, atol=1e-4, msg=lambda m, n=n: f"grad {n}: {m}")
 
 
 def test_state_carries_tracked_queries_and_resets_on_first_frame(model):
