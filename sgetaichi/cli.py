@@ -46,10 +46,10 @@ EXIT_INTERRUPTED = 130
 # module imports nothing heavy (torch, taichi) and a class whose module was never
 # imported cannot have been raised.
 EXPECTED_ERRORS = (
-    ("sgetaichi.data.errors", "DatasetError"),
-    ("sgetaichi.config", "ConfigError"),
-    ("sgetaichi.training.checkpoint", "CheckpointError"),
-    ("sgetaichi.training.checkpoint", "NonFiniteError"),   # a diverged run: its step and first bad parameter
+    ("sgetaichi.errors", "DatasetError"),
+    ("sgetaichi.errors", "ConfigError"),
+    ("sgetaichi.errors", "CheckpointError"),
+    ("sgetaichi.errors", "NonFiniteError"),   # a diverged run: its step and first bad parameter
     ("engine._runtime", "BackendUnavailableError"),
     ("sgetaichi.cli", "CommandError"),
 )
@@ -58,6 +58,22 @@ EXPECTED_ERRORS = (
 _CHECK_TYPES = (ValueError, TypeError, LookupError, OSError)
 _PACKAGE_DIRS = tuple(str(Path(__file__).resolve().parents[1] / name) + os.sep for name in ("engine", "sgetaichi"))
 _failure_notes: list = []
+
+# Taichi's start-up chatter, set before taichi is imported (every tool imports this module
+# first; a value the user gave wins): ENABLE_TAICHI_HEADER_PRINT=0 drops the "[Taichi]
+# version ..." banner at import (and engine.init then drops "[Taichi] Starting on arch=..."),
+# TI_LOG_LEVEL=warn drops info lines such as "Graphical python shell detected". Taichi's
+# warnings and errors still print.
+QUIET_TAICHI = {"ENABLE_TAICHI_HEADER_PRINT": "0", "TI_LOG_LEVEL": "warn"}
+
+
+def quiet_taichi() -> None:
+    """Set :data:`QUIET_TAICHI` in the environment where unset (before taichi is imported)."""
+    for key, value in QUIET_TAICHI.items():
+        os.environ.setdefault(key, value)
+
+
+quiet_taichi()
 
 
 class CommandError(Exception):

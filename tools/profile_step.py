@@ -61,6 +61,7 @@ def main(argv=None) -> int:
 
     ctx = launch.start(args.ti_arch)
     from sgetaichi import config as config_mod
+    from sgetaichi import provenance
     from sgetaichi.training import Components, Trainer
     from sgetaichi.training.step_profile import compare_steps, format_comparison, format_profile, profile_steps
 
@@ -84,6 +85,7 @@ def main(argv=None) -> int:
     res["config"] = args.config
     res["overrides"] = list(args.overrides)
     res["compare"] = list(args.compare)
+    res["provenance"] = provenance.collect(args.config, overrides, provenance.tool_command(__file__, argv))
     print(text)
     if args.json:
         with open(args.json, "w") as f:

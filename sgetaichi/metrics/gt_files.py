@@ -43,7 +43,7 @@ from typing import Iterator
 
 import numpy as np
 
-from sgetaichi.data.errors import DatasetError
+from sgetaichi.errors import DatasetError
 from sgetaichi.data.occ3d_nuscenes import OCC3D_GRID
 from sgetaichi.data.poses import check_quaternion, check_rigid, make_transform
 
