@@ -138,7 +138,8 @@ class Rule:
     item: the kind of a list's items (None: the default's items' type).
     nullable: null is allowed although the default is not null.
     min / above / max: ``min <= v``, ``above < v``, ``v <= max`` (for a list: every item).
-    choices: the allowed values. length: a list's length.
+    choices: the allowed values (for a list: of every item). length: a list's length.
+    min_length: a list's least length. unique: a list's items are distinct.
     """
 
     kind: str | None = None
@@ -149,6 +150,8 @@ class Rule:
     max: float | None = None
     choices: tuple | None = None
     length: int | None = None
+    min_length: int | None = None
+    unique: bool = False
 
 
 COUNT = Rule(kind="int", min=1)             # a positive count
@@ -217,6 +220,10 @@ RULES: dict = {
     "model.*.point_transformer.layers": COUNT,
     "model.*.point_transformer.decode_layer": Rule(kind="int"),
     "model.encoder.fine.source_level": Rule(kind="int", min=0, nullable=True),
+    # the fine stream is always decoded (the model says so at build time); coarse optional
+    "model.encoder.decode_streams": Rule(kind="list", item="str", choices=("coarse", "fine"), min_length=1,
+                                         unique=True),
+    "model.fusion.volume": Rule(kind="bool"),
     "model.*.heads": COUNT,
     "model.decoder.layers": COUNT,
     "model.decoder.instance_queries": COUNT,
@@ -224,6 +231,7 @@ RULES: dict = {
     "model.lifting.depth_min": RATE,
     "model.lifting.depth_max": RATE,
     "model.loss.num_points": COUNT,
+    "model.loss.region": Rule(kind="str", choices=("camera", "observed", "all")),
     "model.loss.*weight": WEIGHT,
     "model.loss.*_fraction": FRACTION,
 }
@@ -270,7 +278,12 @@ def _describe(kind: str, rule: Rule, item: str | None) -> str:
     if bounds:
         text += (" (each " if kind == "list" else " ") + " and ".join(bounds) + (")" if kind == "list" else "")
     if rule.choices:
-        text = "one of " + ", ".join(repr(c) for c in rule.choices)
+        one_of = "one of " + ", ".join(repr(c) for c in rule.choices)
+        if kind == "list":
+            n = f"{rule.min_length} or more " if rule.min_length else ""
+            text = f"a list of {n}{'distinct ' if rule.unique else ''}items, each {one_of}"
+        else:
+            text = one_of
     if rule.nullable:
         text += " or null"
     return text
@@ -314,6 +327,9 @@ def check_value(path: str, value, default):
     if kind == "list":
         bad = not isinstance(value, (list, tuple)) or (rule.length is not None and len(value) != rule.length)
         bad = bad or (item is not None and not all(_scalar_ok(item, x) and _in_range(rule, x) for x in value))
+        bad = bad or (rule.choices is not None and not all(x in rule.choices for x in value))
+        bad = bad or (rule.min_length is not None and len(value) < rule.min_length)
+        bad = bad or (rule.unique and len(set(map(repr, value))) != len(value))
     else:
         bad = not _scalar_ok(kind, value) or not _in_range(rule, value)
         bad = bad or (rule.choices is not None and value not in rule.choices)

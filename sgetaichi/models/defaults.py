@@ -43,6 +43,10 @@ DEFAULTS = {
         # source_level: the volume the fine queries are sampled from: null = the UNet's full-resolution
         # output (the earlier behaviour), i = pyramid stage i's output (0 = L0, the finest; LaGS: 0)
         "fine": {"num_queries": 8192, "scale_range": [0.1, 1.5], "source_level": None},
+        # the streams decoded into Gaussians and splatted: ["coarse", "fine"] (LaGS, the earlier
+        # behaviour) or ["fine"] (the authors' SGE configs: the coarse queries still run through the
+        # point transformer beside the fine ones, but are not decoded, splatted or rendered)
+        "decode_streams": ["coarse", "fine"],
         # attention: "blocks" (consecutive windows of `window` serialised tokens) | "sliding"
         # (each token sees |i - j| <= window / 2, LaGS); decode_layer: the layer whose output the
         # Gaussian heads read (-1 = the last, the earlier behaviour; LaGS: -2; later layers are not run)
@@ -65,7 +69,10 @@ DEFAULTS = {
     },
     "splat": {"mode": "probabilistic", "scale_multiplier": 3.0, "min_radius": 1, "backend": "taichi",
               "embed_dim": 256},
-    "fusion": {"channels": 256, "mid_channels": 64},
+    # volume: the decoder and the voxel head read the splatted Gaussians beside this frame's dense UNet
+    # volume (True: LaGS, the earlier behaviour) or the splatted Gaussians alone (False: SGE's overview,
+    # the Gaussians "converted into a dense 3D feature volume ... which serves as input to the decoder")
+    "fusion": {"channels": 256, "mid_channels": 64, "volume": True},
     # box_head: a 10-d box per instance query and layer, box-driven reference points (mask_decoder.py);
     # class_prior: initial class probability of a sigmoid (focal) class head, null = default init;
     # streams: "joint" (one self-attention over all queries) | "separate" (per stream + cross-attention
@@ -116,6 +123,11 @@ DEFAULTS = {
         # weighted by free_weight): 0 = off, as LaGS
         "voxel_semantic_weight": 0.0,
         "use_camera_mask": True,  # count only voxels the dataset's mask_camera marks visible
+        # the voxels the dense and decoder losses count (loss_region.py): "camera" (this frame's
+        # mask_camera, or every voxel with use_camera_mask false: the earlier behaviour) | "observed"
+        # (the union of the clip's camera masks up to this frame, warm-up frames included, each moved
+        # into this frame's ego frame) | "all" (every voxel). Evaluation always scores eval.mask.
+        "region": "camera",
         # the streaming encoder's own losses (the per-frame encoder has none): depth splatting
         # against LiDAR (trains opacity to mean visibility), FoV, consistency (an ablation),
         # the accuracy head of the M(r_acc) policy

@@ -6,10 +6,12 @@ The interface every encoder implements::
     losses = encoder.losses(out.aux, batch, weights, targets)  # -> {name: unweighted scalar}
     state = encoder.observe(state, occupancy)             # after the splat (default: unchanged)
 
-``out.gaussians`` is a :class:`Gaussians` (B, K, ...), ``out.query_feats`` the (B, K, D)
-refined query features in the same order, ``out.state`` what the encoder carries to the
-next frame (None for the per-frame encoder; a state with ``detach()`` and
-``reset(mask)`` otherwise), ``out.aux`` whatever its own losses need. Two encoders:
+``out.gaussians`` is a :class:`Gaussians` (B, K, ...) of the decoded streams
+(``model.encoder.decode_streams``: coarse then fine, or fine alone), ``out.query_feats``
+the (B, K, D) refined query features in the same order, ``out.state`` what the encoder
+carries to the next frame (None for the per-frame encoder; a state with ``detach()`` and
+``reset(mask)`` otherwise), ``out.aux`` whatever its own losses need, ``out.keypoints``
+the coarse stream as the decoder's keypoints. Two encoders:
 ``per_frame`` (LaGS: fresh queries every frame) and ``streaming`` (SGE,
 :mod:`.streaming_encoder`).
 """
@@ -22,6 +24,7 @@ from torch import nn
 
 from .gaussian_head import Gaussians, GaussianHead
 from .point_transformer import ImageContext, PointTransformer
+from .position_encoding import denormalise_points
 from .query_sampling import feature_priority, gather_voxels, sample_voxels, thin_priority
 
 
@@ -54,6 +57,9 @@ class EncoderOutput:
     query_feats: torch.Tensor
     state: object = None
     aux: dict = field(default_factory=dict)
+    #: (features (B, Kc, D), points (B, Kc, 3) metres) of the coarse stream: the decoded coarse
+    #: centres, or the coarse queries' sampled voxel centres where the coarse stream is not decoded
+    keypoints: tuple | None = None
 
 
 class GaussianEncoder(nn.Module):
@@ -64,6 +70,8 @@ class GaussianEncoder(nn.Module):
 
     #: whether :meth:`observe` reads the splatted occupancy (warm-up frames then splat too)
     needs_occupancy = False
+    #: whether ``out.state`` carries anything to the next frame (warm-up frames are skipped otherwise)
+    carries_state = False
 
     def losses(self, aux: dict, batch: dict, weights: dict, targets: dict | None = None) -> dict:
         """The encoder's own losses, unweighted, for the names whose weight is non-zero.
@@ -111,11 +119,26 @@ def fine_source_channels(encoder_cfg: dict, pyramid_cfg: dict) -> int:
     return int(chans[level])
 
 
+DECODE_STREAMS = ("coarse", "fine")
+
+
+def decode_streams(cfg: dict) -> tuple:
+    """``model.encoder.decode_streams`` checked: ("coarse", "fine") or ("fine",) (always in that order)."""
+    given = list(cfg.get("decode_streams", DECODE_STREAMS))
+    if "fine" not in given or len(set(given)) != len(given) or not set(given) <= set(DECODE_STREAMS):
+        raise ValueError("model.encoder.decode_streams must be [coarse, fine] or [fine] (the fine stream is "
+                         f"always decoded: it is the one the streaming encoder carries), got {given!r}")
+    return tuple(s for s in DECODE_STREAMS if s in given)
+
+
 class PerFrameGaussianEncoder(GaussianEncoder):
     """LaGS-style encoder: fresh coarse and fine queries every frame, refined by the point transformer.
 
     The coarse queries come from the coarsest pyramid level; the fine ones from the volume
-    ``model.encoder.fine.source_level`` names (:meth:`fine_volume`).
+    ``model.encoder.fine.source_level`` names (:meth:`fine_volume`). ``decode_streams``
+    names the streams decoded into Gaussians; without "coarse" the coarse queries still
+    take part in the point transformer (they inform the fine ones) but have no head, so
+    nothing of them is splatted.
     """
 
     def __init__(self, cfg: dict, coarse_ch: int, fine_ch: int, num_classes: int, embed_dim: int, grid):
@@ -128,8 +151,11 @@ class PerFrameGaussianEncoder(GaussianEncoder):
         self.coarse = QueryStream(coarse_ch, d, cfg["coarse"]["num_queries"], cfg["sampling_backend"])
         self.fine = QueryStream(fine_ch, d, cfg["fine"]["num_queries"], cfg["sampling_backend"])
         self.transformer = PointTransformer(cfg["point_transformer"], grid)
-        self.coarse_head = GaussianHead(d, num_classes, embed_dim, cfg["coarse"]["scale_range"], grid)
+        self.decode_streams = decode_streams(cfg)
+        self.coarse_head = (GaussianHead(d, num_classes, embed_dim, cfg["coarse"]["scale_range"], grid)
+                            if "coarse" in self.decode_streams else None)
         self.fine_head = GaussianHead(d, num_classes, embed_dim, cfg["fine"]["scale_range"], grid)
+        self.grid = grid
 
     def _generator(self, device) -> torch.Generator:
         # training draws differ per call but repeat from the seed; evaluation draws are fixed
@@ -148,13 +174,20 @@ class PerFrameGaussianEncoder(GaussianEncoder):
                              f"{len(levels)} levels (0..{len(levels) - 1})")
         return levels[self.fine_level]
 
+    def decode(self, c_feat, c01, f_feat, fine: Gaussians):
+        """(Gaussians of the decoded streams, their query features, the decoder's keypoints)."""
+        if self.coarse_head is None:
+            return fine, f_feat, (c_feat, denormalise_points(c01, self.grid))
+        coarse = self.coarse_head(c_feat, c01)
+        return Gaussians.cat([coarse, fine]), torch.cat([c_feat, f_feat], dim=1), (c_feat, coarse.means)
+
     def forward(self, frame_inputs: FrameInputs, state=None) -> EncoderOutput:
         gen = self._generator(frame_inputs.volume.device)
         c_feat, c01 = self.coarse(frame_inputs.levels[-1], gen)
         f_feat, f01 = self.fine(self.fine_volume(frame_inputs), gen)
         c_feat, f_feat = self.transformer(c_feat, f_feat, c01, f01, frame_inputs.image)
-        gaussians = Gaussians.cat([self.coarse_head(c_feat, c01), self.fine_head(f_feat, f01)])
-        return EncoderOutput(gaussians, torch.cat([c_feat, f_feat], dim=1), None, {})
+        gaussians, feats, keypoints = self.decode(c_feat, c01, f_feat, self.fine_head(f_feat, f01))
+        return EncoderOutput(gaussians, feats, None, {}, keypoints)
 
 
 ENCODERS = ("per_frame", "streaming")

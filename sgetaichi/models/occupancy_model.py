@@ -4,7 +4,9 @@
 ``model.losses(outputs, batch, state)`` computes the training losses (and moves the
 training-time query tracking forward); ``model.predict(outputs, state)`` gives
 per-voxel semantics and track ids; ``model.warmup(batch, state)`` runs only the
-encoder (SGE's warm-up frames). The state is a :class:`~.model_state.ModelState`.
+encoder (SGE's warm-up frames; an encoder that carries nothing skips them). The state
+is a :class:`~.model_state.ModelState`. The decoder reads the splatted Gaussians, beside
+this frame's UNet volume unless ``model.fusion.volume`` is false.
 The Gaussian encoder is swappable (``gaussian_encoder.build_encoder``): ``per_frame``
 (LaGS) or ``streaming`` (SGE).
 """
@@ -24,6 +26,7 @@ from .image_semantics import image_semantic_loss, pixel_class_targets, thing_cel
 from .image_pretrained import freeze_image_part, frozen_image_modules, load_image_part
 from .lifting import Lifting, depth_loss
 from .criterion import assigned_slots, decoder_losses
+from .loss_region import REGIONS, loss_region
 from .losses import gaussian_semantic_loss, voxel_semantic_loss
 from .mask_decoder import MaskDecoder
 from .matching import batch_box_targets, build_segments, sample_points
@@ -96,8 +99,15 @@ class OccupancyModel(nn.Module):
                              "slots on the grid's voxels and needs a stride-1 source (null, or a level at stride 1)")
         self.encoder = build_encoder(cfg["encoder"], cfg["pyramid"]["channels"][-1], fine_ch,
                                      self.labels.num_nonfree, cfg["splat"]["embed_dim"], self.grid, dynamic)
-        self.fusion = SplatFusion(cfg["pyramid"]["out_channels"], cfg["splat"]["embed_dim"], cfg["fusion"]["channels"],
-                                  cfg["fusion"]["mid_channels"])
+        # model.fusion.volume false: the splatted Gaussians alone (no UNet volume input channels)
+        self.fusion = SplatFusion(cfg["pyramid"]["out_channels"] if cfg["fusion"]["volume"] else 0,
+                                  cfg["splat"]["embed_dim"], cfg["fusion"]["channels"], cfg["fusion"]["mid_channels"])
+        region = cfg["loss"]["region"]
+        if region not in REGIONS:
+            raise ValueError(f"model.loss.region must be one of {REGIONS}, got {region!r}")
+        if region == "observed" and not cfg["loss"]["use_camera_mask"]:
+            raise ValueError("model.loss.region = observed is a union of camera masks, but model.loss.use_camera_mask "
+                             "= false counts every voxel: set model.loss.region = all instead")
         dd = cfg["decoder"]["dim"]
         self.decoder_tokens = ImageTokens(nc, dd)
         self.decoder = MaskDecoder(cfg["decoder"], cfg["fusion"]["channels"], self.labels.num_nonfree, self.grid,
@@ -190,7 +200,16 @@ class OccupancyModel(nn.Module):
 
     @torch.no_grad()
     def warmup(self, batch: dict, state: ModelState | None = None) -> ModelState:
-        """A warm-up frame: the encoder only (no decoder, no loss), to build SGE's state."""
+        """A warm-up frame: the encoder only (no decoder, no loss), to build SGE's state.
+
+        An encoder that carries nothing (the per-frame one) skips it: the state only sees the
+        frame's scene start, so a config with warm-up frames runs for both encoders alike.
+        """
+        if not self.encoder.carries_state:
+            self._check_batch(batch)
+            if state is None:
+                state = self.init_state(batch["images"].shape[0], batch["images"].device)
+            return state.reset(batch["is_first"])
         state, _, frame, _, _ = self._frame_inputs(batch, state)
         enc = self.encoder(frame, state.encoder)
         enc_state = enc.state
@@ -207,16 +226,14 @@ class OccupancyModel(nn.Module):
         enc = self.encoder(frame, state.encoder)
         gaussians = enc.gaussians
         embed, class_probs, occupancy = splat_gaussians(gaussians, self.grid, self.cfg["splat"])
-        vox = self.fusion(full, embed, occupancy)
+        vox = self.fusion(full if self.fusion.reads_volume else None, embed, occupancy)
         dec_img = self.decoder_tokens(feats, intr, c2e, hw, self.stride, self.grid)
         init_q = self.decoder.initial_instance_queries(b)
         inst_q = torch.where(state.carry[..., None], state.queries.to(init_q.dtype), init_q)
         ref = None  # tracked slots start from their last box, moved (box head only)
         if self.decoder.box_head is not None and state.boxes is not None:
             ref = self.decoder.tracked_reference(state.boxes, frame.ego_motion)
-        kc = self.cfg["encoder"]["coarse"]["num_queries"]  # keypoints: the coarse Gaussians (listed first)
-        dec = self.decoder(vox, dec_img, inst_q, ref, state.carry,
-                           (enc.query_feats[:, :kc], gaussians.means[:, :kc]))
+        dec = self.decoder(vox, dec_img, inst_q, ref, state.carry, enc.keypoints)  # keypoints: the coarse stream
         outputs = dict(dec)
         outputs.update({"depth_logits": depth_logits, "gaussians": gaussians, "query_feats": enc.query_feats,
                         "gauss_class_probs": class_probs, "gauss_occupancy": occupancy,
@@ -232,11 +249,15 @@ class OccupancyModel(nn.Module):
 
     # ----------------------------------------------------------------- losses
     def losses(self, outputs: dict, batch: dict, state: ModelState):
-        """Weighted losses (dict of scalars, "loss" = total) and the state with this frame's query tracking."""
+        """Weighted losses (dict of scalars, "loss" = total) and the state with this frame's query tracking.
+
+        The dense and decoder losses count the voxels of ``model.loss.region``
+        (:mod:`.loss_region`; "observed" reads ``batch["clip_history"]``, the clip so far).
+        """
         lc = self.cfg["loss"]
         sem, inst = batch["semantics"], batch["instances"]
         b = sem.shape[0]
-        valid = batch["mask_camera"].bool() if lc["use_camera_mask"] and "mask_camera" in batch else None
+        valid = self.loss_region(batch)
         pts, seg_pts, segments = [], [], []
         gen = torch.Generator().manual_seed(int(lc["seed"]) * 1_000_003 + int(self.loss_calls))
         self.loss_calls += 1
@@ -286,6 +307,11 @@ class OccupancyModel(nn.Module):
         # training carries the queries matched to objects (inference: those holding a track)
         return out, state.replace(slot_gt=new_slot_gt, carry=new_slot_gt >= 0, queries=outputs["query_out"],
                                   gt_centres=new_centres if new_centres is not None else state.gt_centres)
+
+    def loss_region(self, batch: dict):
+        """(B, X, Y, Z) bool: the voxels this frame's losses count (``model.loss.region``), or None: all."""
+        lc = self.cfg["loss"]
+        return loss_region(lc["region"], batch, lc["use_camera_mask"], self.grid.origin, self.grid.voxel_size)
 
     def _encoder_losses(self, outputs: dict, batch: dict, sem_index, valid) -> dict:
         """The encoder's own losses (SGE: depth splatting, FoV, consistency, accuracy), weighted."""

@@ -1,4 +1,4 @@
-"""Splat both streams' Gaussians into the voxel grid and fuse the result with the UNet volume."""
+"""Splat the decoded Gaussians into the voxel grid and fuse the result (with the UNet volume, or alone)."""
 from __future__ import annotations
 
 import torch
@@ -33,18 +33,30 @@ def splat_gaussians(g: Gaussians, grid, cfg: dict):
 
 
 class SplatFusion(nn.Module):
-    """``forward(volume (B, C, X, Y, Z), embed (B, E, ...), occupancy (B, ...)) -> (B, out, X, Y, Z)``.
+    """``forward(volume (B, C, X, Y, Z) or None, embed (B, E, ...), occupancy (B, ...)) -> (B, out, X, Y, Z)``.
 
     Concatenation, a 1x1 projection and a residual bottleneck of 3x3x3 convolutions.
+    ``vol_ch`` 0 (``model.fusion.volume: false``): the splatted Gaussians alone, the volume
+    is not an input (pass None); otherwise the volume sits beside them (LaGS).
     """
 
     def __init__(self, vol_ch: int, embed_ch: int, out_ch: int, mid_ch: int):
         super().__init__()
-        self.proj = nn.Sequential(nn.Conv3d(vol_ch + embed_ch + 1, out_ch, 1, bias=False), nn.BatchNorm3d(out_ch),
-                                  nn.ReLU(inplace=True))
+        self.vol_ch = int(vol_ch)
+        self.proj = nn.Sequential(nn.Conv3d(self.vol_ch + embed_ch + 1, out_ch, 1, bias=False),
+                                  nn.BatchNorm3d(out_ch), nn.ReLU(inplace=True))
         self.refine = nn.Sequential(conv_bn_relu3d(out_ch, mid_ch, 1), conv_bn_relu3d(mid_ch, mid_ch, 3),
                                     nn.Conv3d(mid_ch, out_ch, 1))
 
+    @property
+    def reads_volume(self) -> bool:
+        return self.vol_ch > 0
+
     def forward(self, volume, embed, occupancy):
-        x = self.proj(torch.cat([volume, embed, occupancy[:, None]], dim=1))
+        if (volume is not None) != self.reads_volume:
+            raise ValueError("SplatFusion built " + ("with" if self.reads_volume else "without") +
+                             f" a volume input (model.fusion.volume = {self.reads_volume}) got "
+                             + ("none" if volume is None else "one"))
+        parts = ([volume] if volume is not None else []) + [embed, occupancy[:, None]]
+        x = self.proj(torch.cat(parts, dim=1))
         return x + self.refine(x)

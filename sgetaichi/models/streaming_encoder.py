@@ -13,7 +13,8 @@ frame to frame. Per frame and sample::
     decode:   the Gaussian heads, then the confidence update from this frame's decoded
               opacity and cameras (read by the next frame's pruning)
 
-Only the fine stream persists; the coarse stream is sampled per frame as in LaGS.
+Only the fine stream persists; the coarse stream is sampled per frame as in LaGS (and,
+with ``model.encoder.decode_streams: [fine]``, not decoded into Gaussians at all).
 The budget mechanics (geometry and numbers) live in :mod:`engine.state`; this module
 composes them with features.
 """
@@ -29,7 +30,6 @@ from engine.state import GaussianState, StateConfig, propagate_rotations
 
 from .encoder_losses import accuracy_target, consistency_loss, depth_splatting_loss, fov_loss
 from .gaussian_encoder import EncoderOutput, FrameInputs, PerFrameGaussianEncoder
-from .gaussian_head import Gaussians
 from .motion_compensation import EMC_MODES, FeatureAwareEMC, identity_motion
 from .position_encoding import normalise_points
 from .query_sampling import feature_priority, gather_voxels, thin_priority
@@ -181,7 +181,7 @@ class StreamingGaussianEncoder(PerFrameGaussianEncoder):
         f_feat, f01 = torch.stack(feats), torch.stack(coords)
         c_feat, f_feat = self.transformer(c_feat, f_feat, c01, f01, frame.image)
         fine = self.fine_head(f_feat, f01)
-        gaussians = Gaussians.cat([self.coarse_head(c_feat, c01), fine])
+        gaussians, query_feats, keypoints = self.decode(c_feat, c01, f_feat, fine)
         acc_logits = self.acc_head(f_feat)[..., 0] if self.acc_head is not None else None
 
         classes = fine.class_logits.detach().argmax(-1)
@@ -198,7 +198,9 @@ class StreamingGaussianEncoder(PerFrameGaussianEncoder):
                                 tuple(stats))
         aux = {"fine": fine, "fresh": torch.stack(fresh_masks), "cameras": frame.cameras, "prev": prevs,
                "acc_logits": acc_logits, "fov": torch.stack([st.fov for st in decoded_slots])}
-        return EncoderOutput(gaussians, torch.cat([c_feat, f_feat], dim=1), new_state, aux)
+        return EncoderOutput(gaussians, query_feats, new_state, aux, keypoints)
+
+    carries_state = True
 
     @property
     def needs_occupancy(self) -> bool:

@@ -12,9 +12,13 @@ of W + S consecutive frames (S = 1 supervised frame in stage single,
 ``clip_len`` in stage multi; so f1p7 is W=7 + S=1 and f3p5 is W=5 + S=3). The W
 warm-up frames only build the state, ``state = model.warmup(frame, state)``
 under ``torch.no_grad()`` (encoder only: no decoder, no loss, no gradient), then
-the S supervised frames run as above. A clip's augmentation is one draw for all
-its frames (``train.<stage>.augment``; off in stage multi by default), and so is
-the train-time image rescale (``augment.image_rescale``, :mod:`.image_rescale`).
+the S supervised frames run as above. The per-frame model's ``warmup`` returns at
+once (its encoder carries nothing), so both encoders train on the same clips. Each
+supervised frame carries the clip's camera masks, ego poses and scene starts up to
+it, warm-up frames included (``clip_history``, read by ``model.loss.region:
+observed``). A clip's augmentation is one draw for all its frames
+(``train.<stage>.augment``; off in stage multi by default), and so is the
+train-time image rescale (``augment.image_rescale``, :mod:`.image_rescale`).
 
 Each stage has its own AdamW and one-cycle cosine schedule (warm-up then decay
 to ``min_lr_ratio``), like LaGS' separate pre-training and tracking runs. The
@@ -59,6 +63,8 @@ from .sampler import ResumableSampler
 from .schedule import build_optimizer, build_scheduler
 
 STAGES = ("single", "multi")
+#: what a supervised frame of a clip sees of the clip so far (batch["clip_history"])
+HISTORY_KEYS = ("mask_camera", "ego_to_global", "is_first")
 
 
 def grid_geometry(dataset) -> tuple[tuple[float, float, float], float]:
@@ -309,7 +315,12 @@ class Trainer:
         return self._param_names.get(id(p), f"<parameter of shape {tuple(p.shape)}>")
 
     def _split_clip(self, batch: dict, stage: str) -> tuple[list, list]:
-        """(warm-up frames, supervised frames) of a batch: W and S frame batches (B, ...)."""
+        """(warm-up frames, supervised frames) of a batch: W and S frame batches (B, ...).
+
+        Each supervised frame t also gets ``clip_history``: the clip's frames 0..t (warm-up
+        frames included) of ``HISTORY_KEYS``, (B, t + 1, ...) views, for losses that count
+        what the clip has seen so far (``model.loss.region: observed``).
+        """
         if self.clip_frames(stage) is None:
             return [], [batch]
         T, W = clip_length(batch), self.warmup_frames(stage)
@@ -317,6 +328,10 @@ class Trainer:
             word = "shorter than" if T < W + self.supervised_frames(stage) else "longer than"
             raise ValueError(f"stage {stage}: a clip of {T} frames is {word} {self._clip_keys(stage)}")
         frames = [frame_of(batch, t, T) for t in range(T)]
+        keys = [k for k in HISTORY_KEYS if isinstance(batch.get(k), torch.Tensor)]
+        for t in range(W, T):
+            if keys:
+                frames[t]["clip_history"] = {k: batch[k][:, :t + 1] for k in keys}
         return frames[:W], frames[W:]
 
     def _step(self, batch: dict, stage: str, where: str) -> dict:
