@@ -197,3 +197,42 @@ def test_null_default_without_a_rule_takes_anything():
     assert check_value("model.some_new_key", "x", None) == "x"
     with pytest.raises(ConfigError, match="'train.num_threads' must be an integer >= 1 or null"):
         check_value("train.num_threads", 1.5, None)   # null default, but a declared type
+
+
+SGE_TINY = __import__("pathlib").Path(__file__).resolve().parents[2] / "configs" / "cpu_tiny_sge.yaml"
+
+
+@pytest.mark.parametrize("override, value", [
+    ("model.fusion.volume=false", False), ("model.loss.region=observed", "observed"), ("model.loss.region=all", "all"),
+    ("model.encoder.decode_streams=[fine]", ["fine"]), ("train.single.warmup_frames=7", 7),
+    ("train.multi.warmup_frames=5", 5), ("train.multi.clip_len=3", 3)])
+def test_the_sge_ablation_keys_take_their_values(override, value):
+    cfg = load_config(SGE_TINY, [override])
+    node = cfg
+    for part in override.split("=")[0].split("."):
+        node = node[part]
+    assert node == value
+
+
+def test_the_sge_ablation_keys_default_to_the_earlier_behaviour():
+    cfg = load_config(SGE_TINY)
+    m = cfg["model"]
+    assert m["fusion"]["volume"] is True and m["loss"]["region"] == "camera"
+    assert m["encoder"]["decode_streams"] == ["coarse", "fine"] and cfg["train"]["single"]["warmup_frames"] == 0
+
+
+@pytest.mark.parametrize("override, message", [
+    ("model.fusion.volume=maybe", r"'model.fusion.volume' must be true or false, got the string 'maybe'"),
+    ("model.fusion.volume=1", r"'model.fusion.volume' must be true or false"),
+    ("model.loss.region=seen", r"'model.loss.region' must be one of 'camera', 'observed', 'all', got 'seen'"),
+    ("model.encoder.decode_streams=[medium]", r"'model.encoder.decode_streams' must be a list of 1 or more distinct "
+                                              r"items, each one of 'coarse', 'fine'"),
+    ("model.encoder.decode_streams=[fine, fine]", r"'model.encoder.decode_streams' must be a list"),
+    ("model.encoder.decode_streams=[]", r"'model.encoder.decode_streams' must be a list"),
+    ("model.encoder.decode_streams=fine", r"'model.encoder.decode_streams' must be a list"),
+    ("train.single.warmup_frames=-1", r"'train.single.warmup_frames' must be an integer >= 0"),
+    ("train.multi.warmup_frames=2.5", r"'train.multi.warmup_frames' must be an integer >= 0"),
+])
+def test_bad_sge_ablation_values_name_their_key(override, message):
+    with pytest.raises(ConfigError, match=message):
+        load_config(SGE_TINY, [override])

@@ -138,3 +138,117 @@ def test_multi_stage_augments_whole_clips_when_configured(tmp_path):
     assert torch.equal(item["cam_to_ego"], flip_y @ raw["cam_to_ego"])
     # Off by default: current configs keep unaugmented clips.
     assert not isinstance(clip_trainer(tmp_path / "b", W=1, S=1)._stage_data("multi")[0], SceneAugment)
+
+
+def test_supervised_frames_carry_the_clip_so_far(tmp_path):
+    """clip_history: frames 0..t of the clip (warm-up frames included) of masks, poses and scene starts."""
+    t = clip_trainer(tmp_path, W=2, S=2)
+    batch = first_batch(t)
+    warm, sup = t._split_clip(batch, "multi")
+    assert all("clip_history" not in f for f in warm)
+    for k, f in enumerate(sup):
+        hist = f["clip_history"]
+        assert set(hist) == {"mask_camera", "ego_to_global", "is_first"}
+        assert hist["mask_camera"].shape[1] == 3 + k                     # W + 1 + k frames
+        assert torch.equal(hist["mask_camera"], batch["mask_camera"][:, :3 + k])
+        assert torch.equal(hist["ego_to_global"][:, -1], f["ego_to_global"])
+    # lone frames (stage single without warm-up) carry none
+    assert "clip_history" not in t._split_clip({"images": torch.zeros(1, 2, 3, 8, 12)}, "single")[1][0]
+
+
+# ---- the real model in the single-frame stage: warm-up frames build the state it starts from
+class SyntheticClips(torch.utils.data.Dataset):
+    """Scenes of ``frames`` frames of the model tests' hand-built scene (the car moves along x)."""
+
+    def __init__(self, clip_len=None, num_scenes=2, frames=3):
+        from synthetic import TABLE, make_batch
+
+        self.table, self.clip_len = TABLE, clip_len
+        self.scenes = []
+        for s in range(num_scenes):
+            items = []
+            for f in range(frames):
+                b = make_batch(1, car_x=4 + 2 * f, frame=f, seed=10 * s + f)
+                items.append({k: (v[0] if isinstance(v, (torch.Tensor, list)) else v) for k, v in b.items()})
+            self.scenes.append(items)
+        n = clip_len or 1
+        self.index = [(s, f) for s in range(num_scenes) for f in range(frames - n + 1)]
+
+    def __len__(self):
+        return len(self.index)
+
+    def __getitem__(self, i):
+        s, f = self.index[i]
+        if not self.clip_len:
+            return self.scenes[s][f]
+        items = self.scenes[s][f:f + self.clip_len]
+        return {k: (torch.stack([it[k] for it in items]) if isinstance(items[0][k], torch.Tensor)
+                    else [it[k] for it in items]) for k in items[0]}
+
+
+def synthetic_dataset(format, root, split, image_size=None, clip_len=None):
+    return SyntheticClips(clip_len)
+
+
+def real_trainer(tmp_path, encoder, warmup_frames):
+    from sgetaichi.config import validate
+    from sgetaichi.models import DEFAULTS, build_model
+    from synthetic import tiny_cfg
+
+    enc = {"type": encoder}
+    if encoder == "streaming":
+        enc["streaming"] = {"num_new": 16}
+    raw = {"model": tiny_cfg(encoder=enc, loss={"depth_splat_weight": 0.0}),
+           "data": {"format": "nuscenes", "root": "unused"},
+           "train": {"single": {"epochs": 1, "max_iters": 1, "warmup_frames": warmup_frames,
+                                "augment": {"flip_prob": 0.0, "max_rotation_deg": 0.0}},
+                     "multi": {"enabled": False}, "schedule": {"warmup_iters": 1}, "tensorboard": False,
+                     "progress": False, "checkpoint_interval": 10},
+           "eval": {"progress": False}}
+    comp = Components(build_model, synthetic_dataset, d.collate, DEFAULTS)
+    cfg = validate(raw, DEFAULTS, synthetic_dataset)
+    return Trainer(cfg, tmp_path, comp)
+
+
+def spy_supervised_states(t):
+    """Record the state each supervised frame starts from, and what the encoder ran on."""
+    seen = {"states": [], "after": [], "encoder_calls": 0}
+    model = t.model
+
+    def forward(frame, state):
+        seen["states"].append(state)
+        out, new = model(frame, state)
+        seen["after"].append(new)
+        return out, new
+
+    t.ddp = forward
+    hook = model.encoder.register_forward_hook(lambda *a: seen.__setitem__("encoder_calls", seen["encoder_calls"] + 1))
+    return seen, hook
+
+
+@pytest.mark.parametrize("W", [0, 2])
+def test_single_stage_warmup_gives_the_streaming_encoder_a_carried_state(tmp_path, W):
+    t = real_trainer(tmp_path, "streaming", W)
+    assert t.clip_frames("single") == (W + 1 if W else None)
+    seen, hook = spy_supervised_states(t)
+    history = t.run()
+    hook.remove()
+    assert len(history) == 1 and len(seen["states"]) == 1 and seen["encoder_calls"] == W + 1
+    start, after = seen["states"][0], seen["after"][0]
+    if W:   # the supervised frame starts from the warm-up frames' slots and carries some of them
+        assert start is not None and all(s is not None for s in start.encoder.slots)
+        assert after.encoder.stats[0]["kept"] > 0
+    else:   # a fresh state: every slot new
+        assert start is None
+        assert after.encoder.stats[0]["kept"] == 0 and after.encoder.stats[0]["fresh"] == 64
+
+
+def test_single_stage_warmup_runs_for_the_per_frame_encoder_and_skips_its_warmup_frames(tmp_path):
+    t = real_trainer(tmp_path, "per_frame", 2)
+    assert t.clip_frames("single") == 3        # the same clips as the streaming encoder's recipe
+    seen, hook = spy_supervised_states(t)
+    history = t.run()
+    hook.remove()
+    assert len(history) == 1 and bool(torch.isfinite(torch.tensor(history[0]["loss"])))
+    assert seen["encoder_calls"] == 1          # only the supervised frame: nothing to carry, nothing run
+    assert seen["states"][0] is not None and seen["states"][0].encoder is None
