@@ -121,8 +121,10 @@ def profile_steps(trainer, stage: str = "single", iters: int = 10, warmup: int =
             returns that many operators by self CPU time.
 
     Returns:
-        {"stage", "iterations", "seconds_per_iteration", "parts": [{part, seconds, pct}],
-        "top_ops": [{name, self_cpu_s, pct, calls}] (per iteration)}.
+        {"stage", "iterations", "seconds_per_iteration", "cpu_seconds_per_iteration" (the
+        process's CPU time, all its threads: on a shared host it moves less than the wall
+        clock), "parts": [{part, seconds, pct}], "top_ops": [{name, self_cpu_s, pct, calls}]
+        (per iteration)}.
     """
     if stage not in trainer.stages:
         raise ValueError(f"stage {stage!r} is not enabled in this config (enabled: {trainer.stages})")
@@ -158,10 +160,10 @@ def profile_steps(trainer, stage: str = "single", iters: int = 10, warmup: int =
         for i in range(warmup):
             one(f"profile warm-up {i}")
         clock.on = True
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for i in range(iters):
             one(f"profile iteration {i}")
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         clock.on = False
         ops = []
         if top_ops > 0:
@@ -179,14 +181,16 @@ def profile_steps(trainer, stage: str = "single", iters: int = 10, warmup: int =
     finally:
         clock.remove()
     return {"stage": stage, "iterations": iters, "seconds_per_iteration": wall / iters,
+            "cpu_seconds_per_iteration": cpu / iters,
             "parts": _table(dict(clock.seconds), iters, wall), "top_ops": ops,
             "threads": torch.get_num_threads()}
 
 
 def format_profile(res: dict) -> str:
     """The profile as a text table."""
+    cpu = f" ({res['cpu_seconds_per_iteration']:.3f} s CPU)" if "cpu_seconds_per_iteration" in res else ""
     lines = [f"stage {res['stage']}: {res['seconds_per_iteration']:.3f} s per iteration over "
-             f"{res['iterations']} iterations, {res['threads']} torch thread(s)",
+             f"{res['iterations']} iterations{cpu}, {res['threads']} torch thread(s)",
              f"{'part':<40}{'s / iter':>10}{'%':>8}"]
     lines += [f"{r['part']:<40}{r['seconds']:>10.4f}{r['pct']:>8.1f}" for r in res["parts"]]
     if res["top_ops"]:

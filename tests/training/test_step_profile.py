@@ -33,6 +33,7 @@ def test_profile_runs_real_optimiser_steps_and_its_parts_add_up(tmp_path):
     assert top == pytest.approx(res["seconds_per_iteration"], rel=0.05, abs=2e-3)
     assert res["iterations"] == 3 and res["stage"] == "single"
     assert "s per iteration over 3 iterations" in format_profile(res)
+    assert 0 < res["cpu_seconds_per_iteration"] and "s CPU)" in format_profile(res)
 
 
 def test_profile_leaves_nothing_patched(tmp_path):

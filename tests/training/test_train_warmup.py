@@ -169,6 +169,8 @@ class SyntheticClips(torch.utils.data.Dataset):
             items = []
             for f in range(frames):
                 b = make_batch(1, car_x=4 + 2 * f, frame=f, seed=10 * s + f)
+                b["mask_camera"] = torch.zeros_like(b["mask_camera"])
+                b["mask_camera"][:, 4 * f:4 * f + 6] = True      # each frame sees a band further along x
                 items.append({k: (v[0] if isinstance(v, (torch.Tensor, list)) else v) for k, v in b.items()})
             self.scenes.append(items)
         n = clip_len or 1
@@ -190,7 +192,7 @@ def synthetic_dataset(format, root, split, image_size=None, clip_len=None):
     return SyntheticClips(clip_len)
 
 
-def real_trainer(tmp_path, encoder, warmup_frames):
+def real_trainer(tmp_path, encoder, warmup_frames, region="camera"):
     from sgetaichi.config import validate
     from sgetaichi.models import DEFAULTS, build_model
     from synthetic import tiny_cfg
@@ -198,7 +200,7 @@ def real_trainer(tmp_path, encoder, warmup_frames):
     enc = {"type": encoder}
     if encoder == "streaming":
         enc["streaming"] = {"num_new": 16}
-    raw = {"model": tiny_cfg(encoder=enc, loss={"depth_splat_weight": 0.0}),
+    raw = {"model": tiny_cfg(encoder=enc, loss={"depth_splat_weight": 0.0, "region": region}),
            "data": {"format": "nuscenes", "root": "unused"},
            "train": {"single": {"epochs": 1, "max_iters": 1, "warmup_frames": warmup_frames,
                                 "augment": {"flip_prob": 0.0, "max_rotation_deg": 0.0}},
@@ -252,3 +254,17 @@ def test_single_stage_warmup_runs_for_the_per_frame_encoder_and_skips_its_warmup
     assert len(history) == 1 and bool(torch.isfinite(torch.tensor(history[0]["loss"])))
     assert seen["encoder_calls"] == 1          # only the supervised frame: nothing to carry, nothing run
     assert seen["states"][0] is not None and seen["states"][0].encoder is None
+
+
+@pytest.mark.parametrize("region", ["camera", "observed", "all"])
+def test_the_losses_count_the_region_of_the_clip_so_far(tmp_path, region):
+    """Single stage, 2 warm-up frames: the supervised frame 2 counts its band, the three bands, or all."""
+    t = real_trainer(tmp_path, "streaming", 2, region)
+    got = []
+    real = t.model.loss_region
+    t.model.loss_region = lambda batch: (got.append(real(batch)), got[-1])[1]
+    t.run()
+    assert len(got) == 1
+    x_seen = None if got[0] is None else torch.nonzero(got[0][0].any(-1).any(-1)).flatten().tolist()
+    want = {"camera": list(range(8, 14)), "observed": list(range(0, 14)), "all": None}[region]
+    assert x_seen == want
