@@ -233,6 +233,7 @@ RULES: dict = {
     "model.encoder.decode_streams": Rule(kind="list", item="str", choices=("coarse", "fine"), min_length=1,
                                          unique=True),
     "model.fusion.volume": Rule(kind="bool"),
+    "model.encoder.streaming.carry_norm": Rule(kind="bool"),
     "model.*.heads": COUNT,
     "model.decoder.layers": COUNT,
     "model.decoder.instance_queries": COUNT,

@@ -65,6 +65,10 @@ DEFAULTS = {
             "region_margin": [1.0, 1.0],  # [xy, z] m: Occ3D's V_p = [-41, -41, -2, 41, 41, 6.4]
             "beta": 0.0,               # density-aware sampling ||f|| exp(-beta d) (the paper tries 2 and 5)
             "state_backend": "taichi",  # engine.state backend: "taichi" | "torch"
+            # a LayerNorm on each carried feature before it re-enters the point transformer (not in
+            # the paper: the carried feature is the transformer's residual stream, whose norm grows
+            # with every frame a slot survives; docs/sge.md, "Carried features"). False: as before.
+            "carry_norm": False,
         },
     },
     "splat": {"mode": "probabilistic", "scale_multiplier": 3.0, "min_radius": 1, "backend": "taichi",

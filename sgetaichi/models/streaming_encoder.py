@@ -129,6 +129,8 @@ class StreamingGaussianEncoder(PerFrameGaussianEncoder):
         self.dynamic = tuple(int(c) for c in dynamic_classes)
         self.emc = FeatureAwareEMC(cfg["dim"]) if self.emc_mode == "feature_aware" else None
         self.acc_head = nn.Linear(cfg["dim"], 1) if s["policy"] == "multinomial_acc" else None
+        # built only when enabled, so checkpoints without it load strictly
+        self.carry_norm = nn.LayerNorm(cfg["dim"]) if s.get("carry_norm") else None
 
     # ------------------------------------------------------------ one frame
     def _carry(self, b: int, prev: GaussianState, state: StreamState, frame: FrameInputs, prio, gen):
@@ -144,6 +146,8 @@ class StreamingGaussianEncoder(PerFrameGaussianEncoder):
         carried = state.feats[b][keep]
         if self.emc is not None:
             carried = self.emc(carried, info.displacement[keep], motion)
+        if self.carry_norm is not None:
+            carried = self.carry_norm(carried)
         prev_dec = {"opacities": prev.opacities[keep], "means": st.ref_positions[: keep.shape[0]],
                     "scales": state.decoded["scales"][b][keep], "class_logits": state.decoded["class_logits"][b][keep],
                     "rotations": propagate_rotations(state.decoded["rotations"][b][keep], motion)}

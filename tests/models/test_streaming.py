@@ -199,3 +199,35 @@ def test_checkpoints_do_not_cross_encoder_types():
         per_frame.load_state_dict(sge.state_dict())
     with pytest.raises(RuntimeError, match="encoder.emc"):
         sge.load_state_dict(per_frame.state_dict())
+
+
+def _transformer_inputs(model):
+    """Run frames 0 and 1 (training mode); the fine features the point transformer got in frame 1,
+    and how many of them were carried."""
+    seen = []
+    hook = model.encoder.transformer.register_forward_pre_hook(lambda m, args: seen.append(args[1].detach()))
+    model.train()
+    out, state = model(frame(0))
+    _, state = model.losses(out, frame(0), state)
+    out, state = model(frame(1, motion(0.1, (1.0, 0.0, 0.0))), state.detach())
+    hook.remove()
+    return out, state, seen[-1][0], state.encoder.stats[0]["kept"]
+
+
+def test_carry_norm_normalises_each_carried_feature_and_trains():
+    off = build()
+    assert off.encoder.carry_norm is None and not any("carry_norm" in n for n, _ in off.named_parameters())
+    _, _, feats, kept = _transformer_inputs(off)
+    assert kept > 0
+    assert not torch.allclose(feats[:kept].std(dim=-1, unbiased=False), torch.ones(kept), atol=0.05)
+    on = build(streaming={"carry_norm": True})
+    out, state, feats, kept = _transformer_inputs(on)
+    carried, fresh = feats[:kept], feats[kept:]
+    # LayerNorm at its initial affine (weight 1, bias 0): zero mean, unit variance per carried slot
+    assert torch.allclose(carried.mean(dim=-1), torch.zeros(kept), atol=1e-5)
+    assert torch.allclose(carried.std(dim=-1, unbiased=False), torch.ones(kept), atol=1e-3)
+    assert not torch.allclose(fresh.std(dim=-1, unbiased=False), torch.ones(fresh.shape[0]), atol=0.05)
+    losses, _ = on.losses(out, frame(1), state)
+    on.zero_grad()
+    losses["loss"].backward()
+    assert float(on.encoder.carry_norm.weight.grad.abs().sum()) > 0
