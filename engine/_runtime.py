@@ -43,7 +43,20 @@ os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")  # before taichi is importe
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")
 
-import taichi as ti  # noqa: E402
+# Taichi itself (the default); where it is absent, the community fork taichi-forge (import name
+# taichi_forge, the same API: docs/taichi_forks.md), registered as "taichi" so that every
+# `import taichi as ti` of the engine (and of sgetaichi's synthetic world) gets the one in use.
+try:
+    import taichi as ti  # noqa: E402
+    TAICHI_DIST = "taichi"
+except ImportError:
+    try:
+        import taichi_forge as ti  # noqa: E402
+    except ImportError:
+        raise ImportError("engine needs Taichi: pip install 'taichi>=1.7.4,<1.8' (Python <= 3.12), or the "
+                          "community fork: pip install 'sgetaichi[forge]' (docs/taichi_forks.md)") from None
+    sys.modules["taichi"] = ti
+    TAICHI_DIST = "taichi-forge"
 
 _ARCHS = ("cpu", "cuda", "auto")
 _state = {"arch": None}

@@ -67,7 +67,9 @@ def versions() -> dict:
     """Python, torch, taichi (or the fork in use, named) and numpy versions."""
     out = {"python": platform.python_version(), "torch": _version("torch", "torch"), "taichi": None,
            "numpy": _version("numpy", "numpy")}
-    for module, dist in _TAICHI_DISTS:
+    loaded = sys.modules.get("taichi")     # engine/_runtime.py registers a fork under this name
+    names = [(loaded.__name__, dict(_TAICHI_DISTS).get(loaded.__name__, loaded.__name__))] if loaded else []
+    for module, dist in names + list(_TAICHI_DISTS):
         v = _version(module, dist)
         if v is not None:
             out["taichi"] = v if module == "taichi" else f"{dist} {v}"

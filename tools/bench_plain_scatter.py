@@ -25,11 +25,11 @@ os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")  # no [Taichi] start-up
 os.environ.setdefault("TI_LOG_LEVEL", "warn")
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # see bench_splat.py
 
-import taichi as ti  # noqa: E402
 import torch  # noqa: E402
 
 import bench_splat  # noqa: E402
 import engine  # noqa: E402
+from engine._runtime import ti  # noqa: E402  (Taichi, or the fork in use)
 from sgetaichi import provenance  # noqa: E402
 from engine.demo import random_field  # noqa: E402
 from engine.splat import splat  # noqa: E402

@@ -136,3 +136,56 @@ def test_torch_first_without_the_policy_warns_at_cpu_init_and_still_runs():
                        OMP_WAIT_POLICY="PASSIVE")
     assert "ENV PASSIVE LATE False FINITE True" in r.stdout, r.stdout + r.stderr
     assert "OMP_WAIT_POLICY unset" not in r.stderr, r.stderr
+
+
+_BLOCK = """
+import sys, importlib.abc
+class Block(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split('.')[0] in {blocked!r}:
+            raise ImportError('blocked: ' + name)
+sys.meta_path.insert(0, Block())
+"""
+
+
+def _run_without(blocked, code):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    return subprocess.run([sys.executable, "-c", _BLOCK.format(blocked=set(blocked)) + code], cwd=root, env=env,
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_without_taichi_or_its_fork_the_import_error_names_both():
+    r = _run_without({"taichi", "taichi_forge"}, "import engine")
+    assert r.returncode != 0
+    assert "taichi>=1.7.4,<1.8" in r.stderr and "sgetaichi[forge]" in r.stderr, r.stderr[-2000:]
+
+
+def test_the_fork_stands_in_where_taichi_is_absent():
+    """With taichi-forge installed and taichi hidden, the engine imports the fork, registers it as
+    ``taichi`` and runs a splat against the torch reference (docs/taichi_forks.md)."""
+    import importlib.util
+
+    if importlib.util.find_spec("taichi_forge") is None:
+        pytest.skip("taichi-forge is not installed (pip install -e '.[forge]')")
+    code = """
+import engine, sys, torch
+from engine._runtime import TAICHI_DIST
+assert TAICHI_DIST == 'taichi-forge' and sys.modules['taichi'].__name__ == 'taichi_forge'
+engine.init('cpu')
+from engine.demo import random_field
+g = torch.Generator().manual_seed(0)
+grid = engine.VoxelGrid(origin=(0.0, 0.0, 0.0), voxel_size=0.5, shape=(8, 8, 4))
+f = random_field(grid, 64, 4, g)
+a = engine.splat(f, grid)
+b = engine.splat(f, grid, backend='torch')
+assert all(torch.allclose(x, y, rtol=1e-4, atol=1e-5) for x, y in zip(a, b))
+print('ok', TAICHI_DIST)
+"""
+    r = _run_without({"taichi"}, code)
+    assert r.returncode == 0 and "ok taichi-forge" in r.stdout, r.stdout[-2000:] + r.stderr[-2000:]

@@ -8,9 +8,9 @@ Cameras and the LiDAR are thin layers over it.
 """
 
 import numpy as np
-import taichi as ti
 
 import engine
+from engine._runtime import ti  # Taichi, or the fork in use
 
 from .kinds import KIND, KIND_ALBEDO
 from .world import BOX, CYLINDER, FrameWorld

@@ -11,9 +11,9 @@ Both are Taichi kernels with numpy twins (``_voxelize_reference``,
 """
 
 import numpy as np
-import taichi as ti
 
 import engine
+from engine._runtime import ti  # Taichi, or the fork in use
 
 from .kinds import KIND
 from .world import BOX, CYLINDER, FrameWorld
