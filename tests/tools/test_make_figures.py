@@ -62,7 +62,7 @@ def figures(tmp_path_factory):
             "--strip-len", "3", "--baseline", str(base[0]), str(base[1]), "--rerun", str(rrd), "--trajectories", "40",
             "--threads", "1", "--ti-arch", "cpu"]
     assert tool.main(argv) == 0
-    return out, rrd
+    return out, rrd, world, sge, base
 
 
 def _picture(path):
@@ -76,7 +76,7 @@ def _picture(path):
 
 
 def test_pngs_are_written_and_not_blank(figures):
-    out, _ = figures
+    out = figures[0]
     for name, min_colours in (("gaussians_pca.png", 50), ("opacity.png", 30), ("trajectories.png", 10),
                               ("occlusion_strip.png", 10)):
         img = _picture(out / name)
@@ -90,7 +90,7 @@ def test_pngs_are_written_and_not_blank(figures):
 
 
 def test_figures_json_names_the_inputs_and_the_chosen_frames(figures):
-    out, rrd = figures
+    out, rrd = figures[:2]
     s = json.loads((out / "figures.json").read_text())
     assert s["frames"] == [0, 2, 4] and s["scene_frames"] == FRAMES
     assert len(s["strip_frames"]) == 3 and s["strip_frames"] == sorted(s["strip_frames"])
@@ -107,7 +107,7 @@ def test_figures_json_names_the_inputs_and_the_chosen_frames(figures):
 def test_rerun_recording_reads_back_with_its_entities_and_frames(figures):
     from sgetaichi.visualize.recording import recording_frames
 
-    _, rrd = figures
+    rrd = figures[1]
     got = recording_frames(rrd)
     per_frame = ["/world/ego", "/world/ego_path", "/world/ego/occupancy/gt", "/world/ego/occupancy/pred",
                  "/world/ego/gaussians", "/world/ego/instances/pred", "/world/ego/instances/gt"]
@@ -116,3 +116,27 @@ def test_rerun_recording_reads_back_with_its_entities_and_frames(figures):
     cams = [e for e in got if e.startswith("/world/ego/cameras/")]
     assert len(cams) == 6 and all(got[c] == list(range(FRAMES)) for c in cams)
     assert "/world" in got and got["/world"] == []          # static: view coordinates, class colours
+
+
+def test_state_stats_tool_splits_the_carried_slots_by_age(figures, tmp_path, capsys):
+    import importlib.util
+
+    _, _, world, sge, base = figures
+    spec = importlib.util.spec_from_file_location("state_stats_tool", ROOT / "tools" / "state_stats.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    out = tmp_path / "stats.json"
+    assert tool.main([str(sge[0]), str(sge[1]), "--root", str(world), "--json", str(out), "--ti-arch", "cpu"]) == 0
+    printed = capsys.readouterr().out
+    assert "feat norm" in printed and "drift (m)" in printed
+    res = json.loads(out.read_text())
+    ages = res["by_age"]
+    assert res["frames"] == FRAMES and res["provenance"]["command"][0] == "tools/state_stats.py"
+    assert ages["0"]["slots"] >= 128          # the first frame's 128 slots are all fresh, and each later frame adds some
+    assert ages["1"]["slots"] > 0 and ages["1"]["drift_m"] >= 0 and ages["1"]["feat_change"] > 0
+    # every slot of every frame is in exactly one bin
+    assert sum(a["slots"] for a in ages.values()) == FRAMES * 128
+    from sgetaichi import cli
+
+    with pytest.raises(cli.CommandError, match="not a streaming"):
+        tool.main([str(base[0]), str(base[1]), "--root", str(world), "--ti-arch", "cpu"])
