@@ -24,6 +24,8 @@ def parse_args(argv=None):
     p.add_argument("overrides", nargs="*", help="key=value config overrides")
     p.add_argument("--every", type=int, default=1, help="score every N-th frame (all are streamed)")
     p.add_argument("--out", metavar="JSON", help="also write the summary here")
+    p.add_argument("--rows", action="store_true",
+                   help="also print each thing class's confusion row per read-out (top 5 predicted classes)")
     p.add_argument("--ti-arch", choices=("cpu", "cuda", "auto"), default="auto", help="Taichi / torch device")
     cli.add_debug_flag(p)
     args = p.parse_intermixed_args(argv)
@@ -70,6 +72,9 @@ def main(argv=None) -> int:
         if "thing_voxels_called_free" in s:
             free = "  ".join(f"{k}={100 * v:.0f}%" for k, v in s["thing_voxels_called_free"].items())
             print(f"{'':11s} thing voxels called free: {free}")
+        if args.rows:
+            for cls, row in s["thing_rows"].items():
+                print(f"{'':11s} {cls} -> " + ", ".join(f"{k} {100 * v:.1f}%" for k, v in list(row.items())[:5]))
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps({"config": args.config, "checkpoint": args.checkpoint,

@@ -72,7 +72,7 @@ class ObjectStats:
         self._right_with_id = defaultdict(int)        # ... of the right class and holding an id
         self._p_true = defaultdict(list)              # per visible voxel
         self._p_free = defaultdict(list)
-        self._nonfree_right = defaultdict(int)        # visible voxels whose best non-free class is the true one
+        self._nonfree_row = {c: np.zeros(n, dtype=np.int64) for c in self.things}  # best non-free class
 
     def update(self, scene, semantics, instances, camera, pred_semantics=None, pred_instances=None,
                probs=None) -> None:
@@ -102,7 +102,7 @@ class ObjectStats:
         self.has_pred |= pred_semantics is not None
         self.has_inst |= pred_instances is not None
         self.has_probs |= probs is not None
-        free = self.table.free_class
+        free, names = self.table.free_class, self.table.names
         nonfree = np.array([c for c in range(self.table.num_classes) if c != free])
         for c in self.things:
             cls_mask = (sem == c) & (inst > 0)
@@ -141,7 +141,7 @@ class ObjectStats:
                     p = np.asarray(probs)[:, vis]          # (C, nv)
                     self._p_true[c].extend(p[c].tolist())
                     self._p_free[c].extend(p[free].tolist())
-                    self._nonfree_right[c] += int((nonfree[p[nonfree].argmax(0)] == c).sum())
+                    self._nonfree_row[c] += np.bincount(nonfree[p[nonfree].argmax(0)], minlength=len(names))
             if any_visible:
                 self._frames_with_visible[c] += 1
 
@@ -159,8 +159,9 @@ class ObjectStats:
         occurrences / tracks with at least one visible voxel predicted as the class); with
         predicted instances ``with_instance_id`` / ``true_class_with_instance_id`` (shares of the
         visible voxels); with probabilities ``p_true`` and ``p_free`` (:func:`summary` over the
-        visible voxels) and ``nonfree_argmax_true`` (share of visible voxels whose most probable
-        non-free class is the true one: what the class would score if occupancy were given).
+        visible voxels), ``nonfree_argmax`` ({class name: share of the visible voxels whose most
+        probable non-free class it is}, largest first) and ``nonfree_argmax_true`` (that share for
+        the true class: what the class would get if occupancy were given).
         """
         names = self.table.names
         out = {}
@@ -199,8 +200,11 @@ class ObjectStats:
             if self.has_probs:
                 r["p_true"] = summary(self._p_true[c])
                 r["p_free"] = summary(self._p_free[c])
-                n = len(self._p_true[c])
-                r["nonfree_argmax_true"] = self._nonfree_right[c] / n if n else None
+                row = self._nonfree_row[c]
+                n = int(row.sum())
+                r["nonfree_argmax_true"] = float(row[c] / n) if n else None
+                r["nonfree_argmax"] = {names[k]: float(row[k] / n) for k in np.argsort(-row, kind="stable")
+                                       if row[k] > 0}
             out[names[c]] = r
         return out
 
@@ -241,4 +245,10 @@ def format_object_stats(result: dict) -> str:
         lines.append("shares of the visible voxels; occ/trk hit: visible occurrences / tracks with >= 1 voxel of the "
                      "true class; id%: voxels holding a predicted instance id; p_true / p_free: mean probability; "
                      "nf-argmax%: voxels whose most probable non-free class is the true one")
+    rows = [(name, r["nonfree_argmax"]) for name, r in result.items() if r.get("nonfree_argmax")]
+    if rows:
+        lines.append("")
+        lines.append("most probable non-free class on the visible voxels (the class each would get were it occupied):")
+        for name, row in rows:
+            lines.append(f"  {name:21s} " + ", ".join(f"{k} {100 * v:.1f}" for k, v in list(row.items())[:5]))
     return "\n".join(lines)

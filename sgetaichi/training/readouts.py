@@ -126,7 +126,9 @@ def _depth_by_class(logits: torch.Tensor, lidar_depth: torch.Tensor, targets: to
 
 def summarise(confusions: dict, labels, class_names) -> dict:
     """Per read-out: per-class IoU (None where the class is absent from the ground truth), the
-    things / stuff means, and, per thing class, the share of its voxels each read-out calls free."""
+    things / stuff means, and, per thing class, the share of its voxels each read-out calls free
+    (``thing_voxels_called_free``) and its whole confusion row (``thing_rows``: {predicted class:
+    share}, largest first)."""
     index_names = [class_names[int(k)] for k in labels.index_to_class]
     is_thing = labels.index_is_thing.numpy()
     res = {}
@@ -147,6 +149,10 @@ def summarise(confusions: dict, labels, class_names) -> dict:
         entry = {"per_class_IoU": {index_names[i]: float(iou[i]) for i in classes if present[i]},
                  "things_mIoU": float(np.mean(things)) if things else None,
                  "stuff_mIoU": float(np.mean(stuff)) if stuff else None}
+        # each thing class's row: the shares of its voxels (pixels, for "image") each class gets
+        entry["thing_rows"] = {index_names[i]: {index_names[k]: float(cm[i, k] / cm[i].sum())
+                                                for k in np.argsort(-cm[i], kind="stable") if cm[i, k] > 0}
+                               for i in classes if present[i] and is_thing[i]}
         if n == len(index_names):
             entry["thing_voxels_called_free"] = {index_names[i]: float(cm[i, n - 1] / cm[i].sum())
                                                  for i in classes if present[i] and is_thing[i]}

@@ -108,6 +108,7 @@ def test_confusion_rows_and_probabilities():
     # probabilities: frame 2's seen car voxels (0.3 / 0.1 car, 0.6 / 0.5 free), its pedestrian voxel
     assert car["p_true"]["mean"] == pytest.approx(0.2) and car["p_free"]["mean"] == pytest.approx(0.55)
     assert car["nonfree_argmax_true"] == 0.5             # (0,1,0) car over road; (1,1,0) road over car
+    assert car["nonfree_argmax"] == {"car": 0.5, "driveable_surface": 0.5}
     assert ped["p_true"]["mean"] == pytest.approx(0.9) and ped["nonfree_argmax_true"] == 1.0
     assert r["truck"]["visible_voxels"] == 0 and r["truck"]["predicted_free"] is None
     text = format_object_stats(r)

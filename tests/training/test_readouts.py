@@ -50,6 +50,7 @@ def test_summary_iou_and_called_free_by_hand():
     assert np.isclose(s["per_class_IoU"]["car"], 1 / 5)       # tp 1; 4 gt + 2 predicted - 1
     assert np.isclose(s["per_class_IoU"]["driveable_surface"], 2 / 3)
     assert np.isclose(s["thing_voxels_called_free"]["car"], 0.5)
+    assert s["thing_rows"] == {"car": {"free": 0.5, "car": 0.25, "driveable_surface": 0.25}}
     assert np.isclose(s["things_mIoU"], 0.2) and np.isclose(s["stuff_mIoU"], 2 / 3)
 
 
