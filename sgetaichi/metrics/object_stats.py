@@ -28,6 +28,9 @@ from collections import defaultdict
 import numpy as np
 
 _QUANTILES = {"min": 0.0, "p10": 0.1, "median": 0.5, "p90": 0.9, "max": 1.0}
+# bins of the prediction figures by visible voxels per occurrence (inclusive) and by distance (m, [lo, hi))
+SIZE_BINS = ((1, 1), (2, 2), (3, 5), (6, 10), (11, 20), (21, 50), (51, None))
+DISTANCE_BINS = ((0.0, 10.0), (10.0, 20.0), (20.0, 30.0), (30.0, 40.0), (40.0, None))
 
 
 def summary(values) -> dict | None:
@@ -67,6 +70,7 @@ class ObjectStats:
         self._tracks_vis = defaultdict(set)
         self._tracks_hit = defaultdict(set)           # visible tracks with a right-class voxel in some frame
         self._occ_hit = defaultdict(int)              # visible occurrences with a right-class voxel
+        self._occ_pred = defaultdict(list)            # (visible voxels, right-class, free, distance or nan)
         self._confusion = {c: np.zeros(n, dtype=np.int64) for c in self.things}   # over visible voxels
         self._with_id = defaultdict(int)              # visible voxels holding a predicted instance id
         self._right_with_id = defaultdict(int)        # ... of the right class and holding an id
@@ -115,6 +119,7 @@ class ObjectStats:
                 where = cls_mask & (inst == i)
                 vis = where & cam
                 nv = int(vis.sum())
+                dist = float("nan")
                 key = (str(scene), int(i))
                 self._occ_all[c].append(int(where.sum()))
                 self._tracks[c].add(key)
@@ -125,11 +130,13 @@ class ObjectStats:
                 self._tracks_vis[c].add(key)
                 if self.voxel_size is not None and self.origin is not None:
                     centre = self.origin[:2] + (np.argwhere(vis)[:, :2].mean(0) + 0.5) * self.voxel_size
-                    self._dist[c].append(float(np.hypot(*centre)))
+                    dist = float(np.hypot(*centre))
+                    self._dist[c].append(dist)
                 if pred_semantics is not None:
                     ps = np.asarray(pred_semantics)[vis]
                     self._confusion[c] += np.bincount(ps.astype(np.int64), minlength=self.table.num_classes)[
                         : self.table.num_classes]
+                    self._occ_pred[c].append((nv, int((ps == c).sum()), int((ps == free).sum()), dist))
                     if (ps == c).any():
                         self._occ_hit[c] += 1
                         self._tracks_hit[c].add(key)
@@ -156,7 +163,10 @@ class ObjectStats:
         ``visible_voxels``, ``confusion`` ({class name: share of the visible voxels predicted as
         it}, largest first, zeros left out), ``predicted_free`` / ``predicted_true`` /
         ``predicted_other`` shares, ``occurrences_hit`` / ``tracks_hit`` (share of the visible
-        occurrences / tracks with at least one visible voxel predicted as the class); with
+        occurrences / tracks with at least one visible voxel predicted as the class),
+        ``by_visible_voxels`` (and with a grid ``by_distance_m``): the visible occurrences in bins of
+        their visible voxel count (:data:`SIZE_BINS`) or distance (:data:`DISTANCE_BINS`), each
+        {bin, occurrences, visible_voxels, predicted_true, predicted_free, occurrences_hit}; with
         predicted instances ``with_instance_id`` / ``true_class_with_instance_id`` (shares of the
         visible voxels); with probabilities ``p_true`` and ``p_free`` (:func:`summary` over the
         visible voxels), ``nonfree_argmax`` ({class name: share of the visible voxels whose most
@@ -194,6 +204,10 @@ class ObjectStats:
                 nocc, ntr = len(self._occ_vis[c]), len(self._tracks_vis[c])
                 r["occurrences_hit"] = self._occ_hit[c] / nocc if nocc else None
                 r["tracks_hit"] = len(self._tracks_hit[c]) / ntr if ntr else None
+                occ = np.asarray(self._occ_pred[c], dtype=np.float64).reshape(-1, 4)
+                r["by_visible_voxels"] = _binned(occ, occ[:, 0], SIZE_BINS, inclusive=True)
+                if self.voxel_size is not None and self.origin is not None:
+                    r["by_distance_m"] = _binned(occ, occ[:, 3], DISTANCE_BINS, inclusive=False)
                 if self.has_inst:
                     r["with_instance_id"] = self._with_id[c] / tot if tot else None
                     r["true_class_with_instance_id"] = self._right_with_id[c] / tot if tot else None
@@ -207,6 +221,27 @@ class ObjectStats:
                                        if row[k] > 0}
             out[names[c]] = r
         return out
+
+
+def _binned(occ: np.ndarray, key: np.ndarray, bins, inclusive: bool) -> list[dict]:
+    """Prediction shares of the visible occurrences ``occ`` (rows: visible voxels, right-class voxels,
+    free voxels, distance) grouped by ``key`` into ``bins`` ((lo, hi), hi None = open; ``inclusive``:
+    lo <= key <= hi, else lo <= key < hi); empty bins are left out."""
+    out = []
+    for lo, hi in bins:
+        sel = key >= lo
+        if hi is not None:
+            sel &= (key <= hi) if inclusive else (key < hi)
+        if not sel.any():
+            continue
+        o = occ[sel]
+        tot = o[:, 0].sum()
+        name = f"{lo:g}+" if hi is None else (f"{lo:g}" if inclusive and lo == hi else
+                                              f"{lo:g}-{hi:g}")
+        out.append({"bin": name, "occurrences": int(sel.sum()), "visible_voxels": int(tot),
+                    "predicted_true": float(o[:, 1].sum() / tot), "predicted_free": float(o[:, 2].sum() / tot),
+                    "occurrences_hit": float((o[:, 1] > 0).mean())})
+    return out
 
 
 def format_object_stats(result: dict) -> str:
@@ -245,6 +280,15 @@ def format_object_stats(result: dict) -> str:
         lines.append("shares of the visible voxels; occ/trk hit: visible occurrences / tracks with >= 1 voxel of the "
                      "true class; id%: voxels holding a predicted instance id; p_true / p_free: mean probability; "
                      "nf-argmax%: voxels whose most probable non-free class is the true one")
+    for key, what in (("by_visible_voxels", "visible voxels per occurrence"), ("by_distance_m", "distance (m)")):
+        rows = [(name, r[key]) for name, r in result.items() if r.get(key)]
+        if rows:
+            lines.append("")
+            lines.append(f"by {what}: bin occurrences true% / free% / hit%")
+            for name, bins in rows:
+                lines.append(f"  {name:21s} " + "  ".join(
+                    f"{b['bin']}: {b['occurrences']} {100 * b['predicted_true']:.0f}/{100 * b['predicted_free']:.0f}/"
+                    f"{100 * b['occurrences_hit']:.0f}" for b in bins))
     rows = [(name, r["nonfree_argmax"]) for name, r in result.items() if r.get("nonfree_argmax")]
     if rows:
         lines.append("")

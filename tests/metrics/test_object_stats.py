@@ -104,6 +104,12 @@ def test_confusion_rows_and_probabilities():
     assert car["predicted_other"] == pytest.approx(0.4)
     assert car["occurrences_hit"] == pytest.approx(2 / 3) and car["tracks_hit"] == 1.0
     assert car["with_instance_id"] == 0.2 and car["true_class_with_instance_id"] == 0.2
+    # car occurrences: 2 seen voxels (1 right, 1 free), 2 (both road), 1 (right)
+    assert car["by_visible_voxels"] == [
+        {"bin": "1", "occurrences": 1, "visible_voxels": 1, "predicted_true": 1.0, "predicted_free": 0.0,
+         "occurrences_hit": 1.0},
+        {"bin": "2", "occurrences": 2, "visible_voxels": 4, "predicted_true": 0.25, "predicted_free": 0.25,
+         "occurrences_hit": 0.5}]
     assert ped["confusion"] == {"pedestrian": 1.0} and ped["occurrences_hit"] == 1.0 and ped["tracks_hit"] == 1.0
     # probabilities: frame 2's seen car voxels (0.3 / 0.1 car, 0.6 / 0.5 free), its pedestrian voxel
     assert car["p_true"]["mean"] == pytest.approx(0.2) and car["p_free"]["mean"] == pytest.approx(0.55)
@@ -158,3 +164,5 @@ def test_tool_on_files(tmp_path):
     car, ped = res["classes"]["car"], res["classes"]["pedestrian"]
     assert car["tracks"] == 2 and car["confusion"] == {"car": 0.4, "driveable_surface": 0.4, "free": 0.2}
     assert ped["distance_m"]["median"] == pytest.approx(math.hypot(1.5, 1.5))
+    assert [b["bin"] for b in ped["by_distance_m"]] == ["0-10"] and ped["by_distance_m"][0]["occurrences_hit"] == 1.0
+    assert "by_distance_m" in car and "by_visible_voxels" in car
