@@ -55,9 +55,10 @@ def _from_files(args):
     from sgetaichi.metrics.predictions import load_prediction, prediction_path
 
     table = get_table(DEFAULT_TABLES[args.format])
-    grid = grid_of(args.format, args.root) if args.format == "occ3d_nuscenes" else None
+    samples = list_samples(args.format, args.root, args.split)
+    grid = grid_of(args.format, args.root, "the distance figures") if args.format == "occ3d_nuscenes" else None
     stats = ObjectStats(table, *(_grid_args(grid)))
-    for s in list_samples(args.format, args.root, args.split):
+    for s in samples:
         gt = read_sample(args.format, s, "camera")
         pred = load_prediction(prediction_path(args.pred_dir, s.scene, s.token)) if args.pred_dir else (None, None)
         stats.update(s.scene, gt.semantics, gt.instances, gt.camera, pred[0], pred[1])

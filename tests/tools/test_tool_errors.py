@@ -45,6 +45,7 @@ CASES = {
     "prepare_nuscenes.py": lambda t: ([t], [str(t / "annotations.json")]),
     "prepare_waymo.py": lambda t: ([t / "infos.pkl", "--data-root", t, "--occ-root", t, "--split", "train",
                                     "--out", t / "o.json"], [str(t / "infos.pkl")]),
+    "object_stats.py": lambda t: (["--root", t / "nowhere", "--split", "val"], [str(t / "nowhere")]),
     "quickstart.py": lambda t: (["--preset", "test", "--data", t, "--out", t / "qs"], [f"{t} exists but holds"]),
 }
 
