@@ -46,6 +46,10 @@ CASES = {
     "prepare_waymo.py": lambda t: ([t / "infos.pkl", "--data-root", t, "--occ-root", t, "--split", "train",
                                     "--out", t / "o.json"], [str(t / "infos.pkl")]),
     "object_stats.py": lambda t: (["--root", t / "nowhere", "--split", "val"], [str(t / "nowhere")]),
+    "make_figures.py": lambda t: (["configs/cpu_tiny_sge.yaml", t / "nope.pth", "--out", t / "f", "--ti-arch", "cpu"],
+                                  [str(t / "nope.pth")]),
+    "state_stats.py": lambda t: (["configs/cpu_tiny_sge.yaml", t / "nope.pth", "--ti-arch", "cpu"],
+                                 [str(t / "nope.pth")]),
     "quickstart.py": lambda t: (["--preset", "test", "--data", t, "--out", t / "qs"], [f"{t} exists but holds"]),
 }
 
