@@ -36,7 +36,7 @@ import torch  # noqa: E402
 from sgetaichi import provenance  # noqa: E402
 from sgetaichi.classes import OCC3D_NUSCENES  # noqa: E402
 from sgetaichi.models import CPU_TINY, build_model, merge, DEFAULTS  # noqa: E402
-from sgetaichi.models.gaussian_encoder import FrameInputs  # noqa: E402
+from sgetaichi.models.encoders import FrameInputs  # noqa: E402
 from sgetaichi.models.occupancy_model import frame_cameras  # noqa: E402
 from sgetaichi.models.splat_fusion import splat_gaussians  # noqa: E402
 from sgetaichi.data.synthetic import get_preset  # noqa: E402
@@ -253,7 +253,7 @@ def bench_sge(args) -> dict:
     # training only: the depth render + loss of the fine Gaussians (DS) and the FoV loss
     sge.train()
     out, st = sge(frames[-1], states["streaming"])
-    g = out["encoder_aux"]["fine"]
+    g = out["encoder_aux"].fine
     sge.encoder.losses(out["encoder_aux"], frames[-1], {"depth_splat": 1.0, "fov": 1.0})  # compiles the raster
     t0 = time.perf_counter()
     ds = sge.encoder.losses(out["encoder_aux"], frames[-1], {"depth_splat": 1.0, "fov": 1.0})

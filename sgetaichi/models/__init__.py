@@ -8,12 +8,12 @@ Interface the trainer relies on:
   ``pred, state = model.predict(outputs, state)``; ``model.detach_state(state)``;
   ``model.param_groups(lr, backbone_lr, weight_decay)``.
 - The Gaussian encoder is chosen by ``model_cfg["encoder"]["type"]`` and implements
-  :class:`GaussianEncoder` ``(frame_inputs, state=None) -> (gaussians, query_feats, new_state)``.
+  :class:`GaussianEncoder` ``(frame_inputs, state=None) -> EncoderOutput`` (:mod:`.encoders`, a registry).
 """
 from __future__ import annotations
 
 from .defaults import DEFAULTS, merge
-from .gaussian_encoder import ENCODERS, FrameInputs, GaussianEncoder, build_encoder
+from .encoders import ENCODERS, FrameInputs, GaussianEncoder, build_encoder
 from .gaussian_head import Gaussians
 from .occupancy_model import OccupancyModel
 from .presets import CPU_TINY, PRESETS

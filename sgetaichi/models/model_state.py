@@ -2,7 +2,7 @@
 
 :class:`ModelState` holds the decoder's tracked instance queries and the tracker's
 identities, and the Gaussian encoder's own state (``None`` for the per-frame encoder,
-a :class:`~sgetaichi.models.streaming_encoder.StreamState` for SGE). Every part follows
+a :class:`~sgetaichi.models.encoders.StreamState` for SGE). Every part follows
 one protocol:
 
 - ``detach()``: the same state without autograd history (frames of a clip are

@@ -7,7 +7,7 @@ per-voxel semantics and track ids; ``model.warmup(batch, state)`` runs only the
 encoder (SGE's warm-up frames; an encoder that carries nothing skips them). The state
 is a :class:`~.model_state.ModelState`. The decoder reads the splatted Gaussians, beside
 this frame's UNet volume unless ``model.fusion.volume`` is false.
-The Gaussian encoder is swappable (``gaussian_encoder.build_encoder``): ``per_frame``
+The Gaussian encoder is swappable (``encoders.build_encoder``): ``per_frame``
 (LaGS) or ``streaming`` (SGE).
 """
 from __future__ import annotations
@@ -18,9 +18,10 @@ import torch
 from torch import nn
 
 import engine
+from sgetaichi import seeding
 
 from .backbones import build_backbone
-from .gaussian_encoder import FrameInputs, build_encoder, fine_source_channels
+from .encoders import FrameInputs, build_encoder, fine_source_channels
 from .labels import LabelSpace
 from .image_semantics import image_semantic_loss, pixel_class_targets, thing_cell_weight
 from .image_pretrained import freeze_image_part, frozen_image_modules, load_image_part
@@ -259,7 +260,7 @@ class OccupancyModel(nn.Module):
         b = sem.shape[0]
         valid = self.loss_region(batch)
         pts, seg_pts, segments = [], [], []
-        gen = torch.Generator().manual_seed(int(lc["seed"]) * 1_000_003 + int(self.loss_calls))
+        gen = seeding.generator(lc["seed"], self.loss_calls)
         self.loss_calls += 1
         for i in range(b):
             segs = build_segments(sem[i], inst[i], self.labels, None if valid is None else valid[i])

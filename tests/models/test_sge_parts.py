@@ -8,7 +8,7 @@ import torch
 import engine
 from sgetaichi.models.encoder_losses import (accuracy_target, consistency_loss, fov_loss, min_pool_depth)
 from sgetaichi.models.motion_compensation import FeatureAwareEMC, motion_magnitudes
-from sgetaichi.models.streaming_encoder import pruning_region, warp_volume
+from sgetaichi.models.encoders.streaming import warp_volume
 
 
 def _yaw(theta, t=(0.0, 0.0, 0.0)):
@@ -127,4 +127,5 @@ def test_warp_volume_moves_a_voxel_by_the_ego_motion():
 
 
 def test_pruning_region_is_the_papers_box_for_the_occ3d_grid():
-    assert pruning_region(engine.VoxelGrid.occ3d(), [1.0, 1.0]) == pytest.approx([-41, -41, -2, 41, 41, 6.4])
+    box = engine.state.pruning_region(engine.VoxelGrid.occ3d(), 1.0, 1.0)
+    assert box.flatten().tolist() == pytest.approx([-41, -41, -2, 41, 41, 6.4])

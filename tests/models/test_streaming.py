@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from sgetaichi.models import build_model
-from sgetaichi.models.streaming_encoder import StreamState
+from sgetaichi.models.encoders import StreamState
 
 from synthetic import TABLE, make_batch, tiny_cfg
 
