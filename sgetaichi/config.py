@@ -28,6 +28,9 @@ default a list of the same item type. A key whose default is null takes anything
 unless :data:`RULES` declares its type. :data:`RULES` adds what a type cannot
 say: null allowed, ranges (counts >= 1, rates > 0, ...), choices, list lengths.
 Every violation is a ConfigError naming the key and what it must be.
+The rules that tie model keys together (a streaming encoder's fine source at stride 1, the
+voxel head that ``panoptic.semantics: voxel_head`` reads, ...) are
+:mod:`sgetaichi.models.config_rules`, checked once when the model is built.
 """
 from __future__ import annotations
 

@@ -69,10 +69,16 @@ def observed_region(masks: torch.Tensor, ego_to_global: torch.Tensor, origin, vo
     return out
 
 
-def loss_region(region: str, batch: dict, use_camera_mask: bool, origin, voxel_size: float):
-    """(B, X, Y, Z) bool voxels the losses count, or None for every voxel (see the module docstring)."""
+def check_region(region) -> str:
+    """``region`` if it is one of :data:`REGIONS` (the config rule and this module's argument check)."""
     if region not in REGIONS:
         raise ValueError(f"model.loss.region must be one of {REGIONS}, got {region!r}")
+    return region
+
+
+def loss_region(region: str, batch: dict, use_camera_mask: bool, origin, voxel_size: float):
+    """(B, X, Y, Z) bool voxels the losses count, or None for every voxel (see the module docstring)."""
+    check_region(region)
     if region == "all" or (region == "camera" and not use_camera_mask):
         return None
     if "mask_camera" not in batch:
@@ -86,4 +92,4 @@ def loss_region(region: str, batch: dict, use_camera_mask: bool, origin, voxel_s
     return observed_region(hist["mask_camera"], hist["ego_to_global"], origin, voxel_size, hist.get("is_first"))
 
 
-__all__ = ["REGIONS", "observed_region", "loss_region"]
+__all__ = ["REGIONS", "check_region", "observed_region", "loss_region"]

@@ -12,8 +12,6 @@ The Gaussian encoder is swappable (``encoders.build_encoder``): ``per_frame``
 """
 from __future__ import annotations
 
-import math
-
 import torch
 from torch import nn
 
@@ -26,14 +24,15 @@ from .labels import LabelSpace
 from .image_semantics import image_semantic_loss, pixel_class_targets, thing_cell_weight
 from .image_pretrained import freeze_image_part, frozen_image_modules, load_image_part
 from .lifting import Lifting, depth_loss
+from .config_rules import check_model_config
 from .criterion import assigned_slots, decoder_losses
-from .loss_region import REGIONS, loss_region
+from .loss_region import loss_region
 from .losses import gaussian_semantic_loss, voxel_semantic_loss
 from .mask_decoder import MaskDecoder
 from .matching import batch_box_targets, build_segments, sample_points
 from .model_state import ModelState
 from .neck import FPNNeck
-from .panoptic import SEMANTICS, panoptic_fusion, voxel_head_fusion
+from .panoptic import panoptic_fusion, voxel_head_fusion
 from .point_transformer import ImageContext
 from .position_encoding import CameraRayEncoder
 from .pyramid3d import Pyramid3D
@@ -70,14 +69,10 @@ class ImageTokens(nn.Module):
 class OccupancyModel(nn.Module):
     def __init__(self, cfg: dict, class_table):
         super().__init__()
+        check_model_config(cfg)   # every cross-key rule, once; the parts trust the config
         self.cfg = cfg
         self.labels = LabelSpace(class_table)
         self.grid = engine.VoxelGrid.from_range(cfg["grid"]["pc_range"], cfg["grid"]["voxel_size"])
-        if cfg["neck"]["stride"] not in (8, 16):
-            raise ValueError(f"model.neck.stride must be 8 or 16 (the neck fuses the backbone maps from that "
-                             f"stride to 32), got {cfg['neck']['stride']!r}")
-        if cfg["encoder"]["point_transformer"]["dim"] != cfg["encoder"]["dim"]:
-            raise ValueError("model.encoder.point_transformer.dim must equal model.encoder.dim")
         self.stride = int(cfg["neck"]["stride"])
         self.register_buffer("pixel_mean", torch.tensor(cfg["image"]["mean"]).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pixel_std", torch.tensor(cfg["image"]["std"]).view(1, 3, 1, 1), persistent=False)
@@ -92,33 +87,16 @@ class OccupancyModel(nn.Module):
         self.encoder_tokens = ImageTokens(nc, ed)
         dynamic = [int(self.labels.class_to_index[c]) for c in class_table.dynamic_classes]
         fine_ch = fine_source_channels(cfg["encoder"], cfg["pyramid"])
-        level = cfg["encoder"]["fine"]["source_level"]
-        if (cfg["encoder"]["type"] == "streaming" and level is not None
-                and math.prod(cfg["pyramid"]["strides"][:level + 1]) != 1):
-            raise ValueError(f"model.encoder.fine.source_level = {level} is a pyramid level at stride "
-                             f"{math.prod(cfg['pyramid']['strides'][:level + 1])}; the streaming encoder samples its "
-                             "slots on the grid's voxels and needs a stride-1 source (null, or a level at stride 1)")
         self.encoder = build_encoder(cfg["encoder"], cfg["pyramid"]["channels"][-1], fine_ch,
                                      self.labels.num_nonfree, cfg["splat"]["embed_dim"], self.grid, dynamic)
         # model.fusion.volume false: the splatted Gaussians alone (no UNet volume input channels)
         self.fusion = SplatFusion(cfg["pyramid"]["out_channels"] if cfg["fusion"]["volume"] else 0,
                                   cfg["splat"]["embed_dim"], cfg["fusion"]["channels"], cfg["fusion"]["mid_channels"])
-        region = cfg["loss"]["region"]
-        if region not in REGIONS:
-            raise ValueError(f"model.loss.region must be one of {REGIONS}, got {region!r}")
-        if region == "observed" and not cfg["loss"]["use_camera_mask"]:
-            raise ValueError("model.loss.region = observed is a union of camera masks, but model.loss.use_camera_mask "
-                             "= false counts every voxel: set model.loss.region = all instead")
         dd = cfg["decoder"]["dim"]
         self.decoder_tokens = ImageTokens(nc, dd)
         self.decoder = MaskDecoder(cfg["decoder"], cfg["fusion"]["channels"], self.labels.num_nonfree, self.grid,
                                    keypoint_ch=ed)
         self.num_instance = cfg["decoder"]["instance_queries"]
-        if cfg["panoptic"]["semantics"] not in SEMANTICS:
-            raise ValueError(f"model.panoptic.semantics must be one of {SEMANTICS}, got {cfg['panoptic']['semantics']!r}")
-        if cfg["panoptic"]["semantics"] == "voxel_head" and cfg["loss"]["voxel_semantic_weight"] <= 0:
-            raise ValueError("model.panoptic.semantics = voxel_head reads the per-voxel head, which exists only with "
-                             "model.loss.voxel_semantic_weight > 0")
         # Optional dense supervision of the volume the masks are read from (classes + free).
         self.voxel_sem_head = (nn.Conv3d(cfg["fusion"]["channels"], self.labels.num_nonfree + 1, 1)
                                if cfg["loss"]["voxel_semantic_weight"] > 0 else None)
@@ -135,9 +113,6 @@ class OccupancyModel(nn.Module):
         self._frozen_bn = ([m for m in self.backbone.modules() if isinstance(m, nn.BatchNorm2d)]
                            if cfg["backbone"].get("frozen_bn") else [])
         if cfg.get("freeze_image"):   # the image part keeps its pre-trained weights (no backward through it)
-            if self.image_sem_head is None:
-                raise ValueError("model.freeze_image needs the 2D class head of the pre-trained image part: "
-                                 "set model.loss.image_semantic_weight > 0")
             freeze_image_part(self)
             self._frozen_bn += [m for m in frozen_image_modules(self) if m not in self._frozen_bn]
 

@@ -27,3 +27,48 @@ def test_the_encoder_draws_are_the_seed_formula():
     assert torch.equal(torch.rand(50, generator=enc._generator("cpu")),
                        torch.rand(50, generator=torch.Generator().manual_seed(99)))
     assert int(enc.calls) == 3
+
+
+def _merged(**over):
+    from sgetaichi.models import DEFAULTS, merge
+
+    return merge(DEFAULTS, tiny_cfg(**over))
+
+
+STREAMING = {"type": "streaming", "streaming": {"num_new": 16}}
+
+
+@pytest.mark.parametrize("over, match", [
+    ({"neck": {"stride": 4}}, r"model.neck.stride must be 8 or 16"),
+    ({"encoder": {"point_transformer": {"dim": 8}}}, r"model.encoder.point_transformer.dim must equal"),
+    ({"encoder": {"fine": {"source_level": 3}}}, r"model.encoder.fine.source_level must be null .* 0..2"),
+    ({"encoder": {**STREAMING, "fine": {"source_level": 1}}}, r"source_level = 1 is a pyramid level at stride 2"),
+    ({"encoder": {"decode_streams": ["coarse"]}}, r"model.encoder.decode_streams must be \[coarse, fine\]"),
+    ({"encoder": {**STREAMING, "streaming": {"num_new": 0}}}, r"model.encoder.streaming.num_new \(M = 0\)"),
+    ({"encoder": {**STREAMING, "streaming": {"num_new": 16, "emc": "film"}}}, r"model.encoder.streaming.emc"),
+    ({"encoder": {**STREAMING, "streaming": {"num_new": 16, "region_margin": [-1.0, 1.0]}}},
+     r"model.encoder.streaming.region_margin"),
+    ({"encoder": {**STREAMING, "streaming": {"num_new": 16, "region": [0, 0, 0, 1, 1]}}},
+     r"model.encoder.streaming.region must be"),
+    ({"loss": {"region": "seen"}}, r"model.loss.region must be one of"),
+    ({"loss": {"region": "observed", "use_camera_mask": False}}, r"model.loss.region = observed"),
+    ({"panoptic": {"semantics": "votes"}}, r"model.panoptic.semantics must be one of"),
+    ({"panoptic": {"semantics": "voxel_head"}}, r"model.panoptic.semantics = voxel_head"),
+    ({"freeze_image": True}, r"model.freeze_image needs"),
+])
+def test_each_config_rule_names_its_key(over, match):
+    from sgetaichi.models.config_rules import check_model_config
+
+    top = {k: over.pop(k) for k in list(over) if not isinstance(over[k], dict)}
+    cfg = {**_merged(**over), **top}
+    with pytest.raises(ValueError, match=match):
+        check_model_config(cfg)
+
+
+def test_the_streaming_rules_apply_to_the_streaming_encoder_only():
+    """A per-frame config's streaming block is not read, so it is not checked (as before)."""
+    from sgetaichi.models.config_rules import check_model_config
+
+    check_model_config(_merged())
+    check_model_config(_merged(encoder={"streaming": {"num_new": 0, "emc": "film"}}))
+    check_model_config(_merged(encoder={"fine": {"source_level": 1}}))   # a strided source serves per_frame

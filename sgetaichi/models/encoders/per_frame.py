@@ -12,27 +12,20 @@ from .base import EncoderOutput, FrameInputs, GaussianEncoder, QueryStream
 
 
 def fine_source_channels(encoder_cfg: dict, pyramid_cfg: dict) -> int:
-    """Channels of the volume the fine queries are sampled from (``model.encoder.fine.source_level``):
-    the UNet output's ``out_channels`` (null) or pyramid stage i's ``channels[i]``."""
+    """Channels of the volume the fine queries are sampled from (``model.encoder.fine.source_level``,
+    checked by :mod:`..config_rules`): the UNet output's ``out_channels`` (null) or pyramid stage i's
+    ``channels[i]``."""
     level = encoder_cfg["fine"].get("source_level")
-    chans = list(pyramid_cfg["channels"])
-    if level is None:
-        return int(pyramid_cfg["out_channels"])
-    if isinstance(level, bool) or not isinstance(level, int) or not 0 <= level < len(chans):
-        raise ValueError(f"model.encoder.fine.source_level must be null (the UNet's full-resolution volume) or "
-                         f"a pyramid level 0..{len(chans) - 1} (0 = L0, the finest), got {level!r}")
-    return int(chans[level])
+    return int(pyramid_cfg["out_channels"] if level is None else pyramid_cfg["channels"][level])
 
 
 DECODE_STREAMS = ("coarse", "fine")
 
 
 def decode_streams(cfg: dict) -> tuple:
-    """``model.encoder.decode_streams`` checked: ("coarse", "fine") or ("fine",) (always in that order)."""
+    """``model.encoder.decode_streams`` (checked by :mod:`..config_rules`) in stream order:
+    ("coarse", "fine") or ("fine",)."""
     given = list(cfg.get("decode_streams", DECODE_STREAMS))
-    if "fine" not in given or len(set(given)) != len(given) or not set(given) <= set(DECODE_STREAMS):
-        raise ValueError("model.encoder.decode_streams must be [coarse, fine] or [fine] (the fine stream is "
-                         f"always decoded: it is the one the streaming encoder carries), got {given!r}")
     return tuple(s for s in DECODE_STREAMS if s in given)
 
 
@@ -75,11 +68,7 @@ class PerFrameGaussianEncoder(GaussianEncoder):
         """(B, C, X_l, Y_l, Z_l): the UNet volume (``source_level`` null) or pyramid level ``source_level``."""
         if self.fine_level is None:
             return frame_inputs.volume
-        levels = frame_inputs.levels
-        if not 0 <= self.fine_level < len(levels):
-            raise ValueError(f"model.encoder.fine.source_level = {self.fine_level}, but the pyramid has "
-                             f"{len(levels)} levels (0..{len(levels) - 1})")
-        return levels[self.fine_level]
+        return frame_inputs.levels[self.fine_level]
 
     def decode(self, c_feat, c01, f_feat, fine: Gaussians):
         """(Gaussians of the decoded streams, their query features, the decoder's keypoints)."""

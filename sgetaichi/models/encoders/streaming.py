@@ -30,7 +30,7 @@ from engine.state import GaussianState, StateConfig, propagate_rotations, prunin
 
 from ..encoder_losses import accuracy_target, consistency_loss, depth_splatting_loss, fov_loss
 from ..gaussian_head import Gaussians
-from ..motion_compensation import EMC_MODES, FeatureAwareEMC, identity_motion
+from ..motion_compensation import FeatureAwareEMC, identity_motion
 from ..position_encoding import normalise_points
 from ..query_sampling import feature_priority, gather_voxels, thin_priority
 from .base import EncoderOutput, FrameInputs
@@ -82,18 +82,14 @@ def warp_volume(volume: torch.Tensor, ego_motion: torch.Tensor, grid) -> torch.T
     return out[0, 0]
 
 
-def _region(region, margin, grid):
-    """The configured pruning region: six floats, or the grid grown by ``margin`` = [xy, z] metres
-    (:func:`engine.state.pruning_region`, a (2, 3) [lo, hi] tensor; errors name the config key)."""
+def survivor_region(region, margin, grid):
+    """The survivors' box of ``model.encoder.streaming`` (checked by :mod:`..config_rules`): ``region``
+    as six floats [x0, y0, z0, x1, y1, z1] metres or, where it is None, the grid grown by ``margin``
+    = [xy, z] metres (:func:`engine.state.pruning_region`, a float64 (2, 3) [lo, hi] tensor; the
+    paper's V_p for 1 m, 1 m)."""
     if region is None:
-        if len(margin) != 2 or not all(float(m) >= 0 for m in margin):
-            raise ValueError(f"model.encoder.streaming.region_margin must be [xy, z] metres >= 0, got {margin!r}")
         return pruning_region(grid, float(margin[0]), float(margin[1]))
-    box = [float(v) for v in region]
-    if len(box) != 6 or not all(box[i] < box[i + 3] for i in range(3)):
-        raise ValueError(f"model.encoder.streaming.region must be [x0, y0, z0, x1, y1, z1] with x0 < x1, "
-                         f"y0 < y1, z0 < z1 (metres), got {region!r}")
-    return box
+    return [float(v) for v in region]
 
 
 @dataclasses.dataclass
@@ -129,13 +125,8 @@ class StreamingGaussianEncoder(PerFrameGaussianEncoder):
     def __init__(self, cfg: dict, coarse_ch: int, fine_ch: int, num_classes: int, embed_dim: int, grid,
                  dynamic_classes=()):
         super().__init__(cfg, coarse_ch, fine_ch, num_classes, embed_dim, grid)
-        s = cfg["streaming"]
+        s = cfg["streaming"]   # checked by config_rules; the state constants by StateConfig
         k, m = int(cfg["fine"]["num_queries"]), int(s["num_new"])
-        if not 0 < m <= k:
-            raise ValueError(f"model.encoder.streaming.num_new (M = {m}) must lie in 1..K where "
-                             f"K = model.encoder.fine.num_queries = {k}")
-        if s["emc"] not in EMC_MODES:
-            raise ValueError(f"model.encoder.streaming.emc must be one of {EMC_MODES}, got {s['emc']!r}")
         try:
             self.state_cfg = StateConfig(num_slots=k, num_new=m, lam=float(s["lam"]), lam_dist=float(s["lam_dist"]),
                                          lam_dyn=float(s["lam_dyn"]), tau_rho=float(s["tau_rho"]),
@@ -143,7 +134,7 @@ class StreamingGaussianEncoder(PerFrameGaussianEncoder):
         except ValueError as e:
             raise ValueError(f"model.encoder.streaming: {e}") from None
         self.grid, self.emc_mode, self.backend = grid, s["emc"], s["state_backend"]
-        self.region = _region(s["region"], s["region_margin"], grid)
+        self.region = survivor_region(s["region"], s["region_margin"], grid)
         self.dynamic = tuple(int(c) for c in dynamic_classes)
         self.emc = FeatureAwareEMC(cfg["dim"]) if self.emc_mode == "feature_aware" else None
         self.acc_head = nn.Linear(cfg["dim"], 1) if s["policy"] == "multinomial_acc" else None
@@ -172,11 +163,8 @@ class StreamingGaussianEncoder(PerFrameGaussianEncoder):
         return st, info, carried, prev_dec
 
     def forward(self, frame: FrameInputs, state: StreamState | None = None) -> EncoderOutput:
-        vol = self.fine_volume(frame)   # fresh queries' features and priority (the state's voxels: the grid's)
-        if tuple(vol.shape[-3:]) != tuple(self.grid.shape):
-            raise ValueError(f"model.encoder.fine.source_level = {self.fine_level} gives a {tuple(vol.shape[-3:])} "
-                             f"volume; SGE samples its slots on the grid's voxels {tuple(self.grid.shape)}, so its "
-                             "fine queries need a full-resolution source (null, or a level at stride 1)")
+        # fresh queries' features and priority: a stride-1 source (config_rules), so its voxels are the grid's
+        vol = self.fine_volume(frame)
         b_n, dev = vol.shape[0], vol.device
         gen = self._generator(dev)
         c_feat, c01 = self.coarse(frame.levels[-1], gen)
