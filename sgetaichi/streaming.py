@@ -72,9 +72,10 @@ def state_stats(state, num_slots: int) -> dict:
             "mean_confidence": round(st["mean_confidence"], 6)}
 
 
-def _finite(outputs: dict, pred: dict) -> bool:
-    g = outputs["gaussians"]
-    tensors = [g.means, g.scales, g.opacities, outputs["class_logits"][-1], outputs["mask_feats"]]
+def _finite(outputs, pred: dict) -> bool:
+    """Whether the frame's Gaussians, last class logits, mask features and prediction are all finite."""
+    g, dec = outputs.gaussians, outputs.decoder
+    tensors = [g.means, g.scales, g.opacities, dec.class_logits[-1], dec.mask_feats]
     return all(bool(torch.isfinite(t).all()) for t in tensors) and \
         all(bool(torch.isfinite(v.float()).all()) for v in pred.values())
 

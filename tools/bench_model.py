@@ -253,10 +253,10 @@ def bench_sge(args) -> dict:
     # training only: the depth render + loss of the fine Gaussians (DS) and the FoV loss
     sge.train()
     out, st = sge(frames[-1], states["streaming"])
-    g = out["encoder_aux"].fine
-    sge.encoder.losses(out["encoder_aux"], frames[-1], {"depth_splat": 1.0, "fov": 1.0})  # compiles the raster
+    g = out.encoder_aux.fine
+    sge.encoder.losses(out.encoder_aux, frames[-1], {"depth_splat": 1.0, "fov": 1.0})  # compiles the raster
     t0 = time.perf_counter()
-    ds = sge.encoder.losses(out["encoder_aux"], frames[-1], {"depth_splat": 1.0, "fov": 1.0})
+    ds = sge.encoder.losses(out.encoder_aux, frames[-1], {"depth_splat": 1.0, "fov": 1.0})
     t1 = time.perf_counter()
     sum(ds.values()).backward(inputs=[g.means, g.opacities] if g.means.requires_grad else None)
     t2 = time.perf_counter()

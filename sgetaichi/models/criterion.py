@@ -14,6 +14,7 @@ import torch
 from .losses import box_l1_loss, class_loss, dice_loss, mask_bce
 from .mask_decoder import mask_logits
 from .matching import box_costs, match_queries
+from .outputs import DecoderOutput
 
 
 def stream_weights(lc: dict) -> dict:
@@ -41,14 +42,14 @@ def _assign(class_logits, point_logits, seg_pts, segments, slot_gt, num_instance
     return out
 
 
-def decoder_losses(outputs: dict, segments: list, pts: torch.Tensor, seg_pts: list, slot_gt: torch.Tensor,
+def decoder_losses(outputs: DecoderOutput, segments: list, pts: torch.Tensor, seg_pts: list, slot_gt: torch.Tensor,
                    num_instance: int, lc: dict, box_t: list | None = None, box_w: list | None = None):
     """Weighted decoder losses summed over layers, and the last layer's assignment.
 
     Args:
-        outputs: the decoder's ``class_logits`` / ``mask_embed`` lists per layer of
-            (B, Q, C+1) / (B, Q, D), ``mask_feats`` (B, D, X, Y, Z) and, with the box head,
-            ``boxes``: list per layer of (B, Q_i, 10).
+        outputs: the decoder's :class:`DecoderOutput`: ``class_logits`` / ``mask_embed`` lists
+            per layer of (B, Q, C+1) / (B, Q, D), ``mask_feats`` (B, D, X, Y, Z) and, with the
+            box head, ``boxes``: list per layer of (B, Q_i, 10).
         segments: list per sample of :class:`Segments`; pts: (B, P) sampled flat voxels;
         seg_pts: list per sample of (S_b, P) targets at the points; slot_gt: (B, Q_i) GT
         instance id each slot tracked last frame (-1 none).
@@ -60,8 +61,7 @@ def decoder_losses(outputs: dict, segments: list, pts: torch.Tensor, seg_pts: li
         ({"loss_cls", "loss_mask", "loss_dice"[, "loss_box"]} weighted scalars,
          list per sample of (S_b,) int64 query index per segment, from the last layer).
     """
-    cls_l, emb_l, feats = outputs["class_logits"], outputs["mask_embed"], outputs["mask_feats"]
-    boxes_l = outputs.get("boxes")
+    cls_l, emb_l, feats, boxes_l = outputs.class_logits, outputs.mask_embed, outputs.mask_feats, outputs.boxes
     if boxes_l is not None and box_t is None:
         raise ValueError("decoder_losses: the decoder predicts boxes but no box targets were given")
     mc = lc["matcher"]

@@ -25,6 +25,7 @@ from torch import nn
 
 from .attention import FFN, DeformableSampler, MultiHeadAttention
 from .matching import BOX_DIM
+from .outputs import DecoderOutput
 from .point_transformer import ImageContext
 from .position_encoding import PositionEncoder3D, denormalise_points, normalise_points
 
@@ -116,16 +117,15 @@ class DecoderLayer(nn.Module):
 
 
 class MaskDecoder(nn.Module):
-    """``forward(vox (B, C_v, X, Y, Z), img, instance_queries (B, Q_i, D)) -> dict``.
+    """``forward(vox (B, C_v, X, Y, Z), img, instance_queries (B, Q_i, D)) -> DecoderOutput``.
 
     ``instance_queries`` is the content of the instance queries this frame (learned
-    embeddings, with tracked slots replaced by their previous outputs). Output keys:
-    ``class_logits`` and ``mask_embed`` (lists per layer of (B, Q, C+1) and (B, Q, D),
-    Q = Q_i + Q_s, instance queries first), ``mask_feats`` (B, D, X, Y, Z),
-    ``query_out`` (B, Q_i, D) the last layer's instance query outputs, ``reference``
-    (B, Q, 3) the first layer's reference points in [0, 1] and, with ``box_head``,
-    ``boxes``: list per layer of (B, Q_i, 10) [cx, cy, cz (m, ego), log dx, log dy,
-    log dz (log m), sin yaw, cos yaw, vx, vy (m per frame)].
+    embeddings, with tracked slots replaced by their previous outputs). The output's
+    fields (:class:`~.outputs.DecoderOutput`): ``class_logits`` and ``mask_embed`` (lists
+    per layer of (B, Q, C+1) and (B, Q, D), Q = Q_i + Q_s, instance queries first),
+    ``mask_feats`` (B, D, X, Y, Z), ``query_out`` (B, Q_i, D) the last layer's instance
+    query outputs, ``reference`` (B, Q, 3) the first layer's reference points in [0, 1]
+    and, with ``box_head``, ``boxes``: list per layer of (B, Q_i, 10) (None without it).
     """
 
     def __init__(self, cfg: dict, vox_ch: int, num_classes: int, grid, keypoint_ch: int | None = None):
@@ -212,8 +212,5 @@ class MaskDecoder(nn.Module):
                 # the next layer looks around the refined centre (no gradient through the chain, as DETR3D)
                 ref01 = torch.cat([c01.detach(), ref01[:, qi:]], dim=1)
                 pos = self.pos(ref01)
-        out = {"class_logits": classes, "mask_embed": embeds, "mask_feats": feats,
-               "query_out": q[:, :qi], "reference": first_ref}
-        if self.box_head is not None:
-            out["boxes"] = boxes
-        return out
+        return DecoderOutput(classes, embeds, feats, q[:, :qi], first_ref,
+                             boxes if self.box_head is not None else None)

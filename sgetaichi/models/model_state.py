@@ -19,7 +19,7 @@ from typing import Any
 
 import torch
 
-from .tracker import init_tracks, reset_tracks
+from .tracker import Tracks, init_tracks, reset_tracks
 
 
 def detach_tree(value):
@@ -45,7 +45,7 @@ class ModelState:
             (training: matched to a ground-truth object; inference: holding a live track).
         slot_gt: int64 (B, Q): the ground-truth instance id a slot was matched to (-1 none);
             training keeps a matched object on its slot.
-        tracks: the tracker's state (track ids per slot, missed frames, next id).
+        tracks: the tracker's :class:`~.tracker.Tracks` (track ids per slot, missed frames, next id).
         encoder: the Gaussian encoder's state, or None (per-frame encoder, or nothing seen yet).
         boxes: (B, Q, 10) the box head's last boxes (None without a box head): where tracked
             slots start their next frame; read only for carried slots.
@@ -56,7 +56,7 @@ class ModelState:
     queries: torch.Tensor
     carry: torch.Tensor
     slot_gt: torch.Tensor
-    tracks: dict
+    tracks: Tracks
     encoder: Any = None
     boxes: torch.Tensor | None = None
     gt_centres: Any = None
@@ -77,7 +77,8 @@ class ModelState:
         return dataclasses.replace(self, **changes)
 
     def detach(self) -> "ModelState":
-        return dataclasses.replace(self, queries=self.queries.detach(), tracks=detach_tree(self.tracks),
+        # the tracks are int64 ids and counts: nothing to detach
+        return dataclasses.replace(self, queries=self.queries.detach(),
                                    encoder=None if self.encoder is None else self.encoder.detach(),
                                    boxes=detach_tree(self.boxes), gt_centres=detach_tree(self.gt_centres))
 

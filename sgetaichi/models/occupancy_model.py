@@ -32,6 +32,7 @@ from .mask_decoder import MaskDecoder
 from .matching import batch_box_targets, build_segments, sample_points
 from .model_state import ModelState
 from .neck import FPNNeck
+from .outputs import ModelOutputs
 from .panoptic import panoptic_fusion, voxel_head_fusion
 from .point_transformer import ImageContext
 from .position_encoding import CameraRayEncoder
@@ -210,21 +211,18 @@ class OccupancyModel(nn.Module):
         if self.decoder.box_head is not None and state.boxes is not None:
             ref = self.decoder.tracked_reference(state.boxes, frame.ego_motion)
         dec = self.decoder(vox, dec_img, inst_q, ref, state.carry, enc.keypoints)  # keypoints: the coarse stream
-        outputs = dict(dec)
-        outputs.update({"depth_logits": depth_logits, "gaussians": gaussians, "query_feats": enc.query_feats,
-                        "gauss_class_probs": class_probs, "gauss_occupancy": occupancy,
-                        "encoder_aux": enc.aux, "image_feats": feats})
-        if self.voxel_sem_head is not None:
-            outputs["voxel_sem_logits"] = self.voxel_sem_head(vox)
+        voxel_sem = self.voxel_sem_head(vox) if self.voxel_sem_head is not None else None
+        image_sem = None
         if self.image_sem_head is not None and self.training and self.image_sem_head.weight.requires_grad:
-            outputs["image_sem_logits"] = self.image_sem_head(feats.flatten(0, 1)).reshape(
-                b, feats.shape[1], -1, *feats.shape[-2:])
+            image_sem = self.image_sem_head(feats.flatten(0, 1)).reshape(b, feats.shape[1], -1, *feats.shape[-2:])
+        outputs = ModelOutputs(dec, gaussians, enc.query_feats, class_probs, occupancy, enc.aux, depth_logits, feats,
+                               voxel_sem, image_sem)
         enc_state = self.encoder.observe(enc.state, occupancy) if enc.state is not None else None
-        boxes = dec["boxes"][-1].detach() if "boxes" in dec else state.boxes
+        boxes = dec.boxes[-1].detach() if dec.boxes is not None else state.boxes
         return outputs, state.replace(encoder=enc_state, boxes=boxes)
 
     # ----------------------------------------------------------------- losses
-    def losses(self, outputs: dict, batch: dict, state: ModelState):
+    def losses(self, outputs: ModelOutputs, batch: dict, state: ModelState):
         """Weighted losses (dict of scalars, "loss" = total) and the state with this frame's query tracking.
 
         The dense and decoder losses count the voxels of ``model.loss.region``
@@ -246,10 +244,10 @@ class OccupancyModel(nn.Module):
             segments.append(segs)
         pts = torch.stack(pts)
         box_t = box_w = None
-        if "boxes" in outputs:  # box head: targets from the instance voxels (velocity from the carried slots)
+        if outputs.decoder.boxes is not None:  # box head: targets from the instance voxels (velocity from the carried slots)
             box_t, box_w = batch_box_targets(segments, inst, self.grid, state.slot_gt, state.gt_centres,
                                              batch.get("ego_motion"))
-        out, assign = decoder_losses(outputs, segments, pts, seg_pts, state.slot_gt, self.num_instance, lc,
+        out, assign = decoder_losses(outputs.decoder, segments, pts, seg_pts, state.slot_gt, self.num_instance, lc,
                                      box_t, box_w)
         new_slot_gt, new_centres = assigned_slots(assign, segments, state.slot_gt,
                                                   None if box_t is None else [t[:, :3] for t in box_t])
@@ -258,30 +256,30 @@ class OccupancyModel(nn.Module):
         if lc["thing_weight"] != 1.0:  # thing voxels weighted up in the dense losses
             cw = torch.where(self.labels.index_is_thing, float(lc["thing_weight"]), 1.0)
         out["loss_gauss_sem"] = lc["gaussian_semantic_weight"] * gaussian_semantic_loss(
-            outputs["gauss_class_probs"], outputs["gauss_occupancy"], sem_index, valid, lc["free_weight"], cw)
-        if "voxel_sem_logits" in outputs:
+            outputs.gauss_class_probs, outputs.gauss_occupancy, sem_index, valid, lc["free_weight"], cw)
+        if outputs.voxel_sem_logits is not None:
             out["loss_voxel_sem"] = lc["voxel_semantic_weight"] * voxel_semantic_loss(
-                outputs["voxel_sem_logits"], sem_index, valid, lc["free_weight"], cw)
+                outputs.voxel_sem_logits, sem_index, valid, lc["free_weight"], cw)
         targets = None
-        if "image_sem_logits" in outputs or lc["depth_thing_weight"] != 1.0:
+        if outputs.image_sem_logits is not None or lc["depth_thing_weight"] != 1.0:
             if "lidar_depth" not in batch:
                 raise KeyError("model.loss.image_semantic_weight > 0 and depth_thing_weight != 1 need "
                                "batch['lidar_depth'] (LiDAR returns looked up in the voxel labels)")
             targets = pixel_class_targets(batch["lidar_depth"], sem_index, batch["intrinsics"], batch["cam_to_ego"],
                                           self.grid, self.labels.num_nonfree, self.stride)
-        if "image_sem_logits" in outputs:
+        if outputs.image_sem_logits is not None:
             out["loss_image_sem"] = lc["image_semantic_weight"] * image_semantic_loss(
-                outputs["image_sem_logits"], targets, cw)
+                outputs.image_sem_logits, targets, cw)
         if "lidar_depth" in batch and lc["depth_weight"] > 0:
             cell_w = None
             if lc["depth_thing_weight"] != 1.0:  # cells whose return lies on an object weighted up
                 cell_w = thing_cell_weight(targets, self.labels.index_is_thing, lc["depth_thing_weight"])
-            out["loss_depth"] = lc["depth_weight"] * depth_loss(outputs["depth_logits"], batch["lidar_depth"],
+            out["loss_depth"] = lc["depth_weight"] * depth_loss(outputs.depth_logits, batch["lidar_depth"],
                                                                 self.cfg["lifting"], self.stride, cell_w)
         out.update(self._encoder_losses(outputs, batch, sem_index, valid))
         out["loss"] = sum(out.values())
         # training carries the queries matched to objects (inference: those holding a track)
-        return out, state.replace(slot_gt=new_slot_gt, carry=new_slot_gt >= 0, queries=outputs["query_out"],
+        return out, state.replace(slot_gt=new_slot_gt, carry=new_slot_gt >= 0, queries=outputs.decoder.query_out,
                                   gt_centres=new_centres if new_centres is not None else state.gt_centres)
 
     def loss_region(self, batch: dict):
@@ -289,30 +287,30 @@ class OccupancyModel(nn.Module):
         lc = self.cfg["loss"]
         return loss_region(lc["region"], batch, lc["use_camera_mask"], self.grid.origin, self.grid.voxel_size)
 
-    def _encoder_losses(self, outputs: dict, batch: dict, sem_index, valid) -> dict:
+    def _encoder_losses(self, outputs: ModelOutputs, batch: dict, sem_index, valid) -> dict:
         """The encoder's own losses (SGE: depth splatting, FoV, consistency, accuracy), weighted."""
         lc = self.cfg["loss"]
         weights = {name: float(lc[f"{name}_weight"]) for name in ENCODER_LOSSES}
         targets = {"sem_index": sem_index, "valid": valid, "free_index": self.labels.num_nonfree}
-        raw = self.encoder.losses(outputs["encoder_aux"], batch, weights, targets)
+        raw = self.encoder.losses(outputs.encoder_aux, batch, weights, targets)
         return {f"loss_{k}": weights[k] * v for k, v in raw.items()}
 
     # ---------------------------------------------------------------- predict
     @torch.no_grad()
-    def predict(self, outputs: dict, state: ModelState):
+    def predict(self, outputs: ModelOutputs, state: ModelState):
         """{"semantics": (B, X, Y, Z) class ids, "instances": (B, X, Y, Z) track ids (0 = stuff/free)}."""
-        pc = self.cfg["panoptic"]
+        pc, dec = self.cfg["panoptic"], outputs.decoder
         if pc["semantics"] == "voxel_head":
             sem, slot, detected, scores = voxel_head_fusion(
-                outputs["voxel_sem_logits"], outputs["class_logits"][-1], outputs["mask_embed"][-1],
-                outputs["mask_feats"], self.labels, self.num_instance, pc)
+                outputs.voxel_sem_logits, dec.class_logits[-1], dec.mask_embed[-1], dec.mask_feats, self.labels,
+                self.num_instance, pc)
         else:
-            sem, slot, detected, scores = panoptic_fusion(outputs["class_logits"][-1], outputs["mask_embed"][-1],
-                                                          outputs["mask_feats"], self.labels, self.num_instance, pc)
+            sem, slot, detected, scores = panoptic_fusion(dec.class_logits[-1], dec.mask_embed[-1], dec.mask_feats,
+                                                          self.labels, self.num_instance, pc)
         tracks, shown = step_tracks(state.tracks, torch.where(detected, scores, 0.0), self.cfg["tracker"])
         inst = slots_to_instances(slot, shown)
         # inference carries the queries that hold a track (training: losses() carries the matched ones)
-        new_state = state.replace(tracks=tracks, carry=tracks["track_ids"] > 0, queries=outputs["query_out"])
+        new_state = state.replace(tracks=tracks, carry=tracks.track_ids > 0, queries=dec.query_out)
         return {"semantics": sem, "instances": inst}, new_state
 
     # ------------------------------------------------------------- optimiser

@@ -20,30 +20,44 @@ the plain "detected or not" one (every detection starts, refreshes and shows a t
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
 
-def init_tracks(batch: int, slots: int, device=None) -> dict:
-    """Fresh tracking state: ``track_ids`` (B, S) (0 = no track), ``missed`` (B, S), ``next_id`` (B,)."""
-    return {"track_ids": torch.zeros(batch, slots, dtype=torch.long, device=device),
-            "missed": torch.zeros(batch, slots, dtype=torch.long, device=device),
-            "next_id": torch.ones(batch, dtype=torch.long, device=device)}
+@dataclass(frozen=True)
+class Tracks:
+    """The tracker's state for B sequences of S slots (int64 tensors).
+
+    track_ids: (B, S) the track each slot holds (0 = none); missed: (B, S) consecutive frames
+    the slot's live track went unseen; next_id: (B,) the id the sequence's next track gets.
+    """
+
+    track_ids: torch.Tensor
+    missed: torch.Tensor
+    next_id: torch.Tensor
 
 
-def reset_tracks(tracks: dict, reset: torch.Tensor) -> dict:
+def init_tracks(batch: int, slots: int, device=None) -> Tracks:
+    """Fresh tracking state: no track on any slot, ids counting from 1."""
+    return Tracks(torch.zeros(batch, slots, dtype=torch.long, device=device),
+                  torch.zeros(batch, slots, dtype=torch.long, device=device),
+                  torch.ones(batch, dtype=torch.long, device=device))
+
+
+def reset_tracks(tracks: Tracks, reset: torch.Tensor) -> Tracks:
     """Fresh state for the sequences where ``reset`` (B,) is True."""
-    r = reset.to(tracks["track_ids"].device)
-    return {"track_ids": torch.where(r[:, None], 0, tracks["track_ids"]),
-            "missed": torch.where(r[:, None], 0, tracks["missed"]),
-            "next_id": torch.where(r, 1, tracks["next_id"])}
+    r = reset.to(tracks.track_ids.device)
+    return Tracks(torch.where(r[:, None], 0, tracks.track_ids), torch.where(r[:, None], 0, tracks.missed),
+                  torch.where(r, 1, tracks.next_id))
 
 
 def _as_scores(scores: torch.Tensor) -> torch.Tensor:
     return scores.float() if scores.dtype == torch.bool else scores
 
 
-def update_tracks(tracks: dict, scores: torch.Tensor, max_missed: int, new_score: float = 0.0,
-                  record_score: float = 0.0) -> dict:
+def update_tracks(tracks: Tracks, scores: torch.Tensor, max_missed: int, new_score: float = 0.0,
+                  record_score: float = 0.0) -> Tracks:
     """Advance one frame given each slot's detection score.
 
     Args:
@@ -54,7 +68,7 @@ def update_tracks(tracks: dict, scores: torch.Tensor, max_missed: int, new_score
         the new state; ``track_ids`` of live slots are their identities this frame.
     """
     s = _as_scores(scores)
-    ids, missed, next_id = tracks["track_ids"], tracks["missed"], tracks["next_id"]
+    ids, missed, next_id = tracks.track_ids, tracks.missed, tracks.next_id
     active = ids > 0
     new = (s > new_score) & ~active
     order = torch.cumsum(new.long(), dim=1)  # new tracks numbered in slot order
@@ -65,16 +79,16 @@ def update_tracks(tracks: dict, scores: torch.Tensor, max_missed: int, new_score
     ended = (ids > 0) & (missed > max_missed)
     ids = torch.where(ended, 0, ids)
     missed = torch.where(ended, 0, missed)
-    return {"track_ids": ids, "missed": missed, "next_id": next_id}
+    return Tracks(ids, missed, next_id)
 
 
-def output_ids(tracks: dict, scores: torch.Tensor, output_score: float = 0.0) -> torch.Tensor:
+def output_ids(tracks: Tracks, scores: torch.Tensor, output_score: float = 0.0) -> torch.Tensor:
     """(B, S) track ids to write out this frame: live tracks scoring above ``output_score``, else 0."""
-    ids = tracks["track_ids"]
+    ids = tracks.track_ids
     return torch.where(_as_scores(scores) > output_score, ids, torch.zeros_like(ids))
 
 
-def step_tracks(tracks: dict, scores: torch.Tensor, cfg: dict) -> tuple[dict, torch.Tensor]:
+def step_tracks(tracks: Tracks, scores: torch.Tensor, cfg: dict) -> tuple[Tracks, torch.Tensor]:
     """One frame of the tracker with the ``model.tracker`` config: (new state, (B, S) output ids)."""
     new = update_tracks(tracks, scores, int(cfg["max_missed"]), float(cfg.get("new_score", 0.0)),
                         float(cfg.get("record_score", 0.0)))

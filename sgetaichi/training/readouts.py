@@ -53,9 +53,9 @@ def readout_confusions(model, dataset, collate, device, every: int = 1, mask_key
                 gt = labels.to_index(batch["semantics"][0])
                 keep = batch[mask_key][0].bool() if mask_key and mask_key in batch else torch.ones_like(gt, dtype=torch.bool)
                 reads = {"panoptic": labels.to_index(pred["semantics"][0])}
-                if "voxel_sem_logits" in outputs:
-                    reads["voxel_head"] = outputs["voxel_sem_logits"][0].argmax(0)
-                probs, occ = outputs["gauss_class_probs"][0], outputs["gauss_occupancy"][0]
+                if outputs.voxel_sem_logits is not None:
+                    reads["voxel_head"] = outputs.voxel_sem_logits[0].argmax(0)
+                probs, occ = outputs.gauss_class_probs[0], outputs.gauss_occupancy[0]
                 reads["gaussians"] = torch.cat([probs, (1 - occ)[None]], 0).argmax(0)
                 for name, r in reads.items():
                     out[name] = out.get(name, 0) + _confusion(gt[keep], r[keep], c)
@@ -65,9 +65,9 @@ def readout_confusions(model, dataset, collate, device, every: int = 1, mask_key
                                         model.grid, labels.num_nonfree, model.stride)[0]
                 ok = t >= 0
                 if model.image_sem_head is not None:
-                    lg = model.image_sem_head(outputs["image_feats"].flatten(0, 1))  # the frame's own features
+                    lg = model.image_sem_head(outputs.image_feats.flatten(0, 1))  # the frame's own features
                     out["image"] = out.get("image", 0) + _confusion(t[ok], lg.argmax(1)[ok], c - 1)
-                out["depth"] = out.get("depth", 0) + _depth_by_class(outputs["depth_logits"][0], batch["lidar_depth"],
+                out["depth"] = out.get("depth", 0) + _depth_by_class(outputs.depth_logits[0], batch["lidar_depth"],
                                                                      t, model.lifting.cfg, model.stride, c - 1)
     finally:
         model.train(was_training)

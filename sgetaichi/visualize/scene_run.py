@@ -125,10 +125,10 @@ def scene_indices(dataset, scene: str | None) -> tuple[str, list[int]]:
     raise LookupError(f"scene {scene!r} is not in the split; it has {names[:12]}{' ...' if len(names) > 12 else ''}")
 
 
-def _gaussians(model, outputs: dict, state) -> FrameGaussians:
+def _gaussians(model, outputs, state) -> FrameGaussians:
     """Sample 0's fine Gaussians: the streaming state's slots, or this frame's fine queries."""
     kf = int(model.cfg["encoder"]["fine"]["num_queries"])   # the fine Gaussians are listed last
-    g = outputs["gaussians"]
+    g = outputs.gaussians
     enc = getattr(state, "encoder", None)
     slots = getattr(enc, "slots", None)
     logits = g.class_logits[0, -kf:]
@@ -139,7 +139,7 @@ def _gaussians(model, outputs: dict, state) -> FrameGaussians:
         st = slots[0]
         return FrameGaussians(**common, feats=enc.feats[0].float().cpu().numpy(),
                               rho=st.rho.float().cpu().numpy(), slot_id=st.slot_id.cpu().numpy())
-    return FrameGaussians(**common, feats=outputs["query_feats"][0, -kf:].float().cpu().numpy())
+    return FrameGaussians(**common, feats=outputs.query_feats[0, -kf:].float().cpu().numpy())
 
 
 @torch.no_grad()
@@ -170,7 +170,7 @@ def run_scene(model, dataset, indices, collate, device, last: int | None = None,
             pred_semantics=pred["semantics"][0].cpu().numpy().astype(np.int16),
             pred_instances=pred["instances"][0].cpu().numpy().astype(np.int32),
             gaussians=_gaussians(model, outputs, state),
-            occupancy=outputs["gauss_occupancy"][0].float().cpu().numpy().astype(np.float16))
+            occupancy=outputs.gauss_occupancy[0].float().cpu().numpy().astype(np.float16))
         if keep_images:
             rec.images = (item["images"].permute(0, 2, 3, 1).numpy() * 255).round().astype(np.uint8)
             rec.intrinsics = item["intrinsics"].numpy().astype(np.float64)

@@ -7,6 +7,7 @@ import torch
 import engine
 from sgetaichi.models import build_model
 from sgetaichi.models.criterion import assigned_slots, decoder_losses
+from sgetaichi.models.outputs import DecoderOutput
 from sgetaichi.models.labels import LabelSpace
 from sgetaichi.models.losses import class_loss, mask_bce, sigmoid_focal_loss
 from sgetaichi.models.matching import box_costs, box_targets, build_segments, class_costs
@@ -96,13 +97,13 @@ def test_decoder_reference_points_follow_the_boxes():
     for h in hooks:
         h.remove()
     learned = torch.sigmoid(dec.ref_logits)
-    assert torch.allclose(d["reference"][0, 0], ref_in[0, 0])  # the tracked slot starts at its reference
-    assert torch.allclose(d["reference"][0, 1:], learned[1:])  # the others at the learned points
-    assert torch.allclose(seen[0], d["reference"])
+    assert torch.allclose(d.reference[0, 0], ref_in[0, 0])  # the tracked slot starts at its reference
+    assert torch.allclose(d.reference[0, 1:], learned[1:])  # the others at the learned points
+    assert torch.allclose(seen[0], d.reference)
     # layer 2 looks around layer 1's predicted centres (instance queries), semantic ones stay
-    assert torch.allclose(seen[1][0, :qi], normalise_points(d["boxes"][0][0, :, :3], m.grid), atol=1e-5)
+    assert torch.allclose(seen[1][0, :qi], normalise_points(d.boxes[0][0, :, :3], m.grid), atol=1e-5)
     assert torch.allclose(seen[1][0, qi:], learned[qi:])
-    assert len(d["boxes"]) == len(dec.layers) and d["boxes"][-1].shape == (1, qi, 10)
+    assert len(d.boxes) == len(dec.layers) and d.boxes[-1].shape == (1, qi, 10)
 
 
 def test_model_carries_boxes_into_the_next_frames_reference():
@@ -117,9 +118,9 @@ def test_model_carries_boxes_into_the_next_frames_reference():
         b1 = make_batch(1, frame=1)
         b1["ego_motion"][0, 0, 3] = -2.0  # the ego drove 2 m forward
         out1, _ = m(b1, st)
-    want = m.decoder.tracked_reference(out0["boxes"][-1], b1["ego_motion"])
-    assert torch.allclose(out1["reference"][0, 2], want[0, 2])
-    assert torch.allclose(out1["reference"][0, 3], torch.sigmoid(m.decoder.ref_logits[3]))
+    want = m.decoder.tracked_reference(out0.decoder.boxes[-1], b1["ego_motion"])
+    assert torch.allclose(out1.decoder.reference[0, 2], want[0, 2])
+    assert torch.allclose(out1.decoder.reference[0, 3], torch.sigmoid(m.decoder.ref_logits[3]))
 
 
 def test_box_head_is_a_config_switch_and_trains():
@@ -198,7 +199,7 @@ def _criterion_case():
     emb0 = torch.stack([good, -good, road])[None]  # layer 0: query 0 fits the car
     emb1 = torch.stack([-good, good, road])[None]  # layer 1: query 1 does
     cls = torch.zeros(1, 3, c)
-    outputs = {"class_logits": [cls, cls.clone()], "mask_embed": [emb0, emb1], "mask_feats": feats}
+    outputs = DecoderOutput([cls, cls.clone()], [emb0, emb1], feats)
     return outputs, [segs], pts, seg_pts
 
 

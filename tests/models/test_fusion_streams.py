@@ -41,7 +41,7 @@ def capture(model, batch, module, replace=None):
     finally:
         for h in hooks:
             h.remove()
-    seen["sem"] = outputs["voxel_sem_logits"]
+    seen["sem"] = outputs.voxel_sem_logits
     seen["outputs"] = outputs
     return seen
 
@@ -115,8 +115,8 @@ def test_fine_only_splat_does_not_depend_on_the_coarse_queries(enc_type):
         same = torch.equal(base["embed"], moved["embed"]) and torch.equal(base["occ"], moved["occ"])
         assert same == (streams == ("fine",)), streams
         kf, kc = 64, 8    # tiny_cfg
-        assert base["outputs"]["gaussians"].means.shape[1] == (kf if streams == ("fine",) else kc + kf)
-        assert base["outputs"]["query_feats"].shape[1] == base["outputs"]["gaussians"].means.shape[1]
+        assert base["outputs"].gaussians.means.shape[1] == (kf if streams == ("fine",) else kc + kf)
+        assert base["outputs"].query_feats.shape[1] == base["outputs"].gaussians.means.shape[1]
         assert (model.encoder.coarse_head is None) == (streams == ("fine",))
 
 

@@ -25,7 +25,7 @@ def gaussians(model, frames=1):
     with torch.no_grad():
         for i in range(frames):
             out, state = model(make_batch(frame=i), state)
-    g = out["gaussians"]
+    g = out.gaussians
     return torch.cat([getattr(g, f).flatten() for f in
                       ("means", "scales", "rotations", "opacities", "class_logits", "embeddings")])
 
@@ -121,7 +121,7 @@ def test_a_strided_level_serves_the_per_frame_encoder_only():
     with torch.no_grad():
         out, _ = model(make_batch())
     assert got["source"] is got["levels"][1] and tuple(got["source"].shape[-3:]) == (8, 8, 2)
-    assert bool(torch.isfinite(out["gaussians"].means).all())
+    assert bool(torch.isfinite(out.gaussians.means).all())
     with pytest.raises(ValueError, match=r"model.encoder.fine.source_level = 1 is a pyramid level at stride 2"):
         build("streaming", source_level=1)
 

@@ -114,7 +114,7 @@ def test_the_model_losses_count_the_configured_region():
 
         def gauss(valid):
             return lc["gaussian_semantic_weight"] * gaussian_semantic_loss(
-                out["gauss_class_probs"], out["gauss_occupancy"], sem, valid, lc["free_weight"], cw)
+                out.gauss_class_probs, out.gauss_occupancy, sem, valid, lc["free_weight"], cw)
 
         got = {}
         for region in ("camera", "observed", "all"):

@@ -1,4 +1,5 @@
 """The whole model end to end at a tiny size: forward, losses, predict, state, and a short overfit."""
+import dataclasses
 import os
 import subprocess
 import sys
@@ -7,6 +8,7 @@ import pytest
 import torch
 
 from sgetaichi.models import CPU_TINY, DEFAULTS, build_model, merge
+from sgetaichi.models.outputs import DecoderOutput
 
 from synthetic import TABLE, make_batch, tiny_cfg
 
@@ -55,6 +57,13 @@ def _outputs_and_grads(m, batch):
     return out, {k: float(v) for k, v in losses.items()}, grads
 
 
+def _float_tensors(out) -> dict:
+    """Every floating-point tensor field of a ModelOutputs (the decoder's as ``decoder.<name>``)."""
+    fields = {f.name: getattr(out, f.name) for f in dataclasses.fields(out)}
+    fields.update({f"decoder.{f.name}": getattr(out.decoder, f.name) for f in dataclasses.fields(out.decoder)})
+    return {k: v for k, v in fields.items() if isinstance(v, torch.Tensor) and v.is_floating_point()}
+
+
 def test_taichi_and_torch_splat_backends_give_the_same_model_outputs_losses_and_gradients(model):
     """The model with the Taichi splat (the default) and with its torch reference: the same weights and
     batch give the same volumes, logits, losses and parameter gradients (float32 sums in another order)."""
@@ -65,13 +74,12 @@ def test_taichi_and_torch_splat_backends_give_the_same_model_outputs_losses_and_
         m.load_state_dict(model.state_dict())
         runs[backend] = _outputs_and_grads(m, batch)
     (out_t, loss_t, grad_t), (out_r, loss_r, grad_r) = runs["taichi"], runs["torch"]
-    assert out_t["gauss_occupancy"].shape == (1, 16, 16, 4)
-    compared = 0
-    for k, v in out_t.items():
-        if isinstance(v, torch.Tensor) and v.is_floating_point():
-            torch.testing.assert_close(v, out_r[k], rtol=1e-3, atol=1e-4, msg=lambda m, k=k: f"output {k}: {m}")
-            compared += 1
-    assert compared >= 3 and "gauss_occupancy" in out_t
+    assert out_t.gauss_occupancy.shape == (1, 16, 16, 4)
+    tensors_t, tensors_r = _float_tensors(out_t), _float_tensors(out_r)
+    assert tensors_t.keys() == tensors_r.keys()
+    for k, v in tensors_t.items():
+        torch.testing.assert_close(v, tensors_r[k], rtol=1e-3, atol=1e-4, msg=lambda m, k=k: f"output {k}: {m}")
+    assert len(tensors_t) >= 3 and {"gauss_occupancy", "decoder.mask_feats"} <= tensors_t.keys()
     assert loss_t.keys() == loss_r.keys()
     for k in loss_t:
         assert loss_t[k] == pytest.approx(loss_r[k], rel=1e-3, abs=1e-5), k
@@ -105,8 +113,8 @@ def test_eval_predictions_keep_track_ids_over_a_scene(model):
         _, state = model.predict(out, state)
         out, state = model(make_batch(1, frame=1), state)
         pred, state = model.predict(out, state)
-    assert state.tracks["track_ids"].shape == (1, 6)
-    assert pred["instances"].max() <= state.tracks["next_id"].max()
+    assert state.tracks.track_ids.shape == (1, 6)
+    assert pred["instances"].max() <= state.tracks.next_id.max()
     model.train()
 
 
@@ -170,14 +178,18 @@ def test_predict_keeps_the_track_id_of_a_perfectly_detected_object(model):
     logits[0, 2, -1], logits[0, 2, car] = -10.0, 10.0
     embed = torch.zeros(1, q, d)
     embed[0, 2, 0] = 10.0
+    model.eval()
+    with torch.no_grad():
+        real, _ = model(make_batch(1))   # the other fields of the outputs; predict reads the decoder's
+    model.train()
     state = model.init_state(1, "cpu")
     ids = []
     for frame in range(4):
         feats.zero_()
         feats[0, 0] = -10.0
         feats[0, 0, 3 + frame:6 + frame, 7:9, 1:3] = 1.0  # the car moves along x
-        outputs = {"class_logits": [logits], "mask_embed": [embed], "mask_feats": feats,
-                   "query_out": torch.zeros(1, model.num_instance, model.cfg["decoder"]["dim"])}
+        decoder = DecoderOutput([logits], [embed], feats, torch.zeros(1, model.num_instance, model.cfg["decoder"]["dim"]))
+        outputs = dataclasses.replace(real, decoder=decoder)
         pred, state = model.predict(outputs, state)
         car_vox = pred["instances"][0, 3 + frame:6 + frame, 7:9, 1:3]
         assert bool((pred["instances"][0] > 0).sum() == car_vox.numel())
@@ -238,7 +250,7 @@ def test_losses_repeat_after_reloading_the_weights():
     out_b, st_b = b(batch)
     la, _ = a.losses(out_a, batch, st_a)
     lb, _ = b.losses(out_b, batch, st_b)
-    assert torch.equal(out_a["gaussians"].means, out_b["gaussians"].means)
+    assert torch.equal(out_a.gaussians.means, out_b.gaussians.means)
     assert all(torch.allclose(la[k], lb[k]) for k in la)
 
 
@@ -250,7 +262,7 @@ def test_voxel_semantic_loss_is_a_config_switch(model):
     m = build_model(tiny_cfg(loss={"voxel_semantic_weight": 2.0}), TABLE)
     batch = make_batch(1)
     out, state = m(batch)
-    assert out["voxel_sem_logits"].shape == (1, m.labels.num_nonfree + 1, 16, 16, 4)
+    assert out.voxel_sem_logits.shape == (1, m.labels.num_nonfree + 1, 16, 16, 4)
     losses, _ = m.losses(out, batch, state)
     assert bool(torch.isfinite(losses["loss_voxel_sem"])) and float(losses["loss_voxel_sem"]) > 0
     losses["loss"].backward()
@@ -277,7 +289,7 @@ def test_image_semantic_loss_and_thing_weight_are_config_switches(model):
     batch = make_batch(1)
     m = build_model(tiny_cfg(loss={"image_semantic_weight": 1.0}), TABLE).train()
     out, state = m(batch)
-    assert out["image_sem_logits"].shape[:3] == (1, 2, m.labels.num_nonfree)
+    assert out.image_sem_logits.shape[:3] == (1, 2, m.labels.num_nonfree)
     losses, _ = m.losses(out, batch, state)
     assert bool(torch.isfinite(losses["loss_image_sem"])) and float(losses["loss_image_sem"]) > 0
     losses["loss"].backward()
@@ -316,7 +328,7 @@ def test_depth_thing_weight_weights_the_object_cells_of_the_depth_loss():
                             batch["cam_to_ego"], b.grid, b.labels.num_nonfree, b.stride)
     on_thing = (t >= 0) & b.labels.index_is_thing[t.clamp_min(0)]
     assert int(on_thing.sum()) > 0   # the synthetic car is seen, so the weight has cells to act on
-    want = depth_loss(out_b["depth_logits"], batch["lidar_depth"], b.cfg["lifting"], b.stride,
+    want = depth_loss(out_b.depth_logits, batch["lidar_depth"], b.cfg["lifting"], b.stride,
                       torch.where(on_thing, 5.0, 1.0))
     assert torch.allclose(lb["loss_depth"], want) and not torch.allclose(la["loss_depth"], lb["loss_depth"])
     for k in la:
@@ -353,9 +365,9 @@ def test_oracle_depth_lifts_from_the_batch_lidar_depth():
         out_b, st_b = b(batch)
         moved = dict(batch, lidar_depth=batch["lidar_depth"] * 0.5)
         out_m, _ = b(moved)
-    assert torch.allclose(out_a["depth_logits"], out_b["depth_logits"])   # the same head, only the lifting differs
-    assert not torch.allclose(out_a["mask_feats"], out_b["mask_feats"])
-    assert not torch.allclose(out_b["mask_feats"], out_m["mask_feats"])  # the LiDAR depth is what it lifts with
+    assert torch.allclose(out_a.depth_logits, out_b.depth_logits)   # the same head, only the lifting differs
+    assert not torch.allclose(out_a.decoder.mask_feats, out_b.decoder.mask_feats)
+    assert not torch.allclose(out_b.decoder.mask_feats, out_m.decoder.mask_feats)  # the LiDAR depth is what it lifts with
     lb, _ = b.losses(out_b, batch, st_b)
     assert torch.isfinite(lb["loss_depth"]) and float(lb["loss_depth"]) > 0
     with pytest.raises(KeyError, match="oracle_depth"):
@@ -371,9 +383,9 @@ def test_panoptic_semantics_from_the_voxel_head():
     with torch.no_grad():
         out, state = m(batch)
         pred, _ = m.predict(out, state)
-    want = m.labels.to_class(out["voxel_sem_logits"].argmax(1))
+    want = m.labels.to_class(out.voxel_sem_logits.argmax(1))
     assert torch.equal(pred["semantics"], want)
-    thing = m.labels.index_is_thing[out["voxel_sem_logits"].argmax(1)]
+    thing = m.labels.index_is_thing[out.voxel_sem_logits.argmax(1)]
     assert bool((pred["instances"][~thing] == 0).all())   # ids only on the voxels the head calls things
     with pytest.raises(ValueError, match="voxel_semantic_weight"):
         build_model(tiny_cfg(panoptic={"semantics": "voxel_head"}), TABLE)

@@ -19,11 +19,11 @@ def test_ids_kept_for_a_perfectly_detected_object():
     ids = []
     for _ in range(5):
         tr = update_tracks(tr, det, max_missed=2)
-        ids.append(int(tr["track_ids"][0, 1]))
+        ids.append(int(tr.track_ids[0, 1]))
     assert ids == [1, 1, 1, 1, 1]
     # a second object appearing later gets a new id, the first keeps its own
     tr = update_tracks(tr, torch.tensor([[True, True, False, False]]), 2)
-    assert tr["track_ids"][0].tolist() == [2, 1, 0, 0]
+    assert tr.track_ids[0].tolist() == [2, 1, 0, 0]
 
 
 def test_track_ends_after_max_missed_frames():
@@ -31,17 +31,17 @@ def test_track_ends_after_max_missed_frames():
     none = torch.tensor([[False, False]])
     for _ in range(2):  # missed twice: still alive
         tr = update_tracks(tr, none, 2)
-        assert int(tr["track_ids"][0, 0]) == 1
+        assert int(tr.track_ids[0, 0]) == 1
     tr = update_tracks(tr, none, 2)  # third miss: ended
-    assert int(tr["track_ids"][0, 0]) == 0
+    assert int(tr.track_ids[0, 0]) == 0
     tr = update_tracks(tr, torch.tensor([[True, False]]), 2)
-    assert int(tr["track_ids"][0, 0]) == 2  # a re-detection is a new track
+    assert int(tr.track_ids[0, 0]) == 2  # a re-detection is a new track
 
 
 def test_reset_starts_ids_again_per_sequence():
     tr = update_tracks(init_tracks(2, 2), torch.ones(2, 2, dtype=torch.bool), 1)
     tr = reset_tracks(tr, torch.tensor([True, False]))
-    assert tr["track_ids"].tolist() == [[0, 0], [1, 2]] and tr["next_id"].tolist() == [1, 3]
+    assert tr.track_ids.tolist() == [[0, 0], [1, 2]] and tr.next_id.tolist() == [1, 3]
     slot = torch.tensor([[[-1, 0], [1, 1]]])
     assert slots_to_instances(slot, torch.tensor([[7, 9]])).tolist() == [[[0, 7], [9, 9]]]
 
@@ -222,23 +222,23 @@ def test_tracker_life_cycle_with_the_lags_thresholds():
     def step(s0, s1=0.0):
         nonlocal tr
         tr, shown = step_tracks(tr, torch.tensor([[s0, s1]]), LAGS_TRACKER)
-        return int(tr["track_ids"][0, 0]), int(shown[0, 0])
+        return int(tr.track_ids[0, 0]), int(shown[0, 0])
 
     assert step(0.39) == (0, 0)     # below the new-track score: no track
     assert step(0.41) == (1, 1)     # born
     assert step(0.30) == (1, 1)     # kept and written out (> 0.2) but not seen (< 0.4): miss 1
-    assert int(tr["missed"][0, 0]) == 1
-    assert step(0.45) == (1, 1) and int(tr["missed"][0, 0]) == 0  # seen again: misses reset
+    assert int(tr.missed[0, 0]) == 1
+    assert step(0.45) == (1, 1) and int(tr.missed[0, 0]) == 0  # seen again: misses reset
     for k in range(1, 8):           # 7 frames unseen and below the output score: alive, silent
         assert step(0.1 if k % 2 else 0.0) == (1, 0), k
-        assert int(tr["missed"][0, 0]) == k
+        assert int(tr.missed[0, 0]) == k
     assert step(0.15) == (0, 0)     # the 8th unseen frame ends it
     assert step(0.19) == (0, 0)     # a free slot below 0.4 does not start one
     assert step(0.9, 0.9) == (2, 2)  # a new object in the same slot: id 2, never 1 again
-    assert int(tr["track_ids"][0, 1]) == 3 and int(tr["next_id"][0]) == 4
+    assert int(tr.track_ids[0, 1]) == 3 and int(tr.next_id[0]) == 4
     # thresholds are strict: exactly 0.4 starts nothing
     fresh = update_tracks(init_tracks(1, 1), torch.tensor([[0.4]]), 7, 0.4, 0.4)
-    assert int(fresh["track_ids"][0, 0]) == 0
+    assert int(fresh.track_ids[0, 0]) == 0
 
 
 def test_ids_are_never_reused_within_a_scene():
@@ -248,7 +248,7 @@ def test_ids_are_never_reused_within_a_scene():
     for t in range(60):
         tr, _ = step_tracks(tr, torch.rand(2, 6, generator=g) * 0.6, LAGS_TRACKER)
         for b in range(2):
-            live = tr["track_ids"][b]
+            live = tr.track_ids[b]
             ids = live[live > 0].tolist()
             assert len(ids) == len(set(ids))  # one slot per id
             born = set(ids) - seen[b]
@@ -256,7 +256,7 @@ def test_ids_are_never_reused_within_a_scene():
             seen[b] |= set(ids)
     assert min(len(s) for s in seen) > 6  # tracks did end and new ones start
     tr = reset_tracks(tr, torch.tensor([True, False]))
-    assert int(tr["next_id"][0]) == 1 and int(tr["next_id"][1]) > 6  # a new scene starts again at 1
+    assert int(tr.next_id[0]) == 1 and int(tr.next_id[1]) > 6  # a new scene starts again at 1
 
 
 def test_output_ids_with_zero_thresholds_is_the_detected_or_not_cycle():
@@ -265,7 +265,7 @@ def test_output_ids_with_zero_thresholds_is_the_detected_or_not_cycle():
     assert output_ids(tr, det).tolist() == [[1, 0, 2]]
     tr2, shown = step_tracks(init_tracks(1, 3), torch.where(det, 0.31, 0.0),
                              {"max_missed": 3, "new_score": 0.0, "record_score": 0.0, "output_score": 0.0})
-    assert torch.equal(tr2["track_ids"], tr["track_ids"]) and shown.tolist() == [[1, 0, 2]]
+    assert torch.equal(tr2.track_ids, tr.track_ids) and shown.tolist() == [[1, 0, 2]]
 
 
 def _one_hot_volume(n):
