@@ -37,7 +37,7 @@ from sgetaichi import provenance  # noqa: E402
 from sgetaichi.classes import OCC3D_NUSCENES  # noqa: E402
 from sgetaichi.models import CPU_TINY, build_model, merge, DEFAULTS  # noqa: E402
 from sgetaichi.models.encoders import FrameInputs  # noqa: E402
-from sgetaichi.models.occupancy_model import frame_cameras  # noqa: E402
+from sgetaichi.models.frame_batch import frame_cameras  # noqa: E402
 from sgetaichi.models.splat_fusion import splat_gaussians  # noqa: E402
 from sgetaichi.data.synthetic import get_preset  # noqa: E402
 

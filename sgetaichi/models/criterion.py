@@ -1,147 +1,138 @@
-"""The mask decoder's training criterion: matching queries to segments and the set losses.
+"""The training criterion of one frame: the matching, every loss, and which queries carry over.
 
-Kept apart from the model (DETR / detectron2 habit) so the model's forward stays a
-pipeline. Per decoder layer: Hungarian matching (of that layer, or the last layer's
-assignment for every layer), then the class, mask (BCE + Dice) and, with the box
-head, box L1 losses over the matched queries. Instance and semantic queries may
-weigh their terms differently (LaGS: instance masks BCE 100 with positives x8 +
-Dice 5; semantic BCE 5 + Dice 5).
+:class:`Criterion` is what ``model.losses(outputs, batch, state)`` hands a frame to, kept
+apart from the model as DETR / Mask2Former keep theirs, so that the forward stays a
+pipeline. For B samples it computes
+
+- the voxels the losses count (``model.loss.region``, :mod:`.loss_region`);
+- the decoder's set losses: points sampled per sample, segments from the labels,
+  Hungarian matching, class / mask / Dice (/ box) losses (:mod:`.set_losses`);
+- the dense losses: the splatted Gaussians' semantics, the optional per-voxel and 2D
+  class heads, the lifting's depth;
+- the encoder's own losses (SGE: depth splatting, FoV, consistency, accuracy);
+
+and returns the state with this frame's matching: each matched thing keeps its slot,
+and :meth:`ModelState.carry_over` (the one carry rule, fed by the tracks at inference)
+decides from it which slots carry their query into the next frame.
 """
 from __future__ import annotations
 
 import torch
 
-from .losses import box_l1_loss, class_loss, dice_loss, mask_bce
-from .mask_decoder import mask_logits
-from .matching import box_costs, match_queries
-from .outputs import DecoderOutput
+from .image_semantics import image_semantic_loss, pixel_class_targets, thing_cell_weight
+from .lifting import depth_loss
+from .loss_region import loss_region
+from .losses import gaussian_semantic_loss, voxel_semantic_loss
+from .matching import batch_box_targets, build_segments, sample_points
+from .model_state import ModelState
+from .outputs import ModelOutputs
+from .set_losses import assigned_slots, decoder_losses
+
+#: the encoder's own losses; each weighted by ``model.loss.<name>_weight``
+ENCODER_LOSSES = ("depth_splat", "fov", "consistency", "accuracy")
 
 
-def stream_weights(lc: dict) -> dict:
-    """{"instance": (class, mask, dice), "semantic": (class, mask, dice)} loss weights from ``model.loss``;
-    a semantic weight left None takes the instance one."""
-    inst = (float(lc["class_weight"]), float(lc["mask_weight"]), float(lc["dice_weight"]))
-    sem_cfg = lc.get("semantic") or {}
-    sem = tuple(inst[k] if sem_cfg.get(name) is None else float(sem_cfg[name])
-                for k, name in enumerate(("class_weight", "mask_weight", "dice_weight")))
-    return {"instance": inst, "semantic": sem}
+class Criterion:
+    """The losses of one frame (see the module docstring); a plain object, so it adds no state-dict keys.
 
-
-def _assign(class_logits, point_logits, seg_pts, segments, slot_gt, num_instance, mc, boxes, box_t, box_w):
-    """Per sample (S_b,) query indices for one layer's predictions."""
-    out = []
-    for i in range(class_logits.shape[0]):
-        extra = None
-        if boxes is not None and mc.get("box", 0.0) > 0 and len(segments[i].labels):
-            q = class_logits.shape[1]
-            extra = torch.zeros(q, len(segments[i].labels), device=boxes.device)
-            with torch.no_grad():
-                extra[:num_instance] = mc["box"] * box_costs(boxes[i], box_t[i], box_w[i])
-        out.append(match_queries(class_logits[i], point_logits[i], seg_pts[i], segments[i], num_instance,
-                                 slot_gt[i], mc, extra))
-    return out
-
-
-def decoder_losses(outputs: DecoderOutput, segments: list, pts: torch.Tensor, seg_pts: list, slot_gt: torch.Tensor,
-                   num_instance: int, lc: dict, box_t: list | None = None, box_w: list | None = None):
-    """Weighted decoder losses summed over layers, and the last layer's assignment.
-
-    Args:
-        outputs: the decoder's :class:`DecoderOutput`: ``class_logits`` / ``mask_embed`` lists
-            per layer of (B, Q, C+1) / (B, Q, D), ``mask_feats`` (B, D, X, Y, Z) and, with the
-            box head, ``boxes``: list per layer of (B, Q_i, 10).
-        segments: list per sample of :class:`Segments`; pts: (B, P) sampled flat voxels;
-        seg_pts: list per sample of (S_b, P) targets at the points; slot_gt: (B, Q_i) GT
-        instance id each slot tracked last frame (-1 none).
-        lc: the ``model.loss`` section (weights, ``class_loss``, ``mask_pos_weight``,
-            ``decoder_thing_weight``, ``box_weight``, ``semantic``, ``matcher`` with ``per_layer``).
-        box_t / box_w: lists per sample of (S_b, 10) box targets and their weights
-            (:func:`matching.box_targets`), needed when ``boxes`` is in ``outputs``.
-    Returns:
-        ({"loss_cls", "loss_mask", "loss_dice"[, "loss_box"]} weighted scalars,
-         list per sample of (S_b,) int64 query index per segment, from the last layer).
+    ``cfg`` is the model's config, read at every call (the same dict as ``model.cfg``);
+    ``labels`` the :class:`~.labels.LabelSpace`, ``grid`` the voxel grid, ``stride`` the
+    neck's (the depth loss's cells).
     """
-    cls_l, emb_l, feats, boxes_l = outputs.class_logits, outputs.mask_embed, outputs.mask_feats, outputs.boxes
-    if boxes_l is not None and box_t is None:
-        raise ValueError("decoder_losses: the decoder predicts boxes but no box targets were given")
-    mc = lc["matcher"]
-    layers, b, q_total = len(cls_l), cls_l[-1].shape[0], cls_l[-1].shape[1]
-    n_cls = cls_l[-1].shape[-1] - 1
-    dev = cls_l[-1].device
-    w = stream_weights(lc)
-    (ci, mi, di), (cs, ms, ds) = w["instance"], w["semantic"]
-    stream_cls_w = torch.cat([torch.full((num_instance,), ci), torch.full((q_total - num_instance,), cs)]).to(dev)
-    pos_w = float(lc.get("mask_pos_weight", 1.0))
-    thing_w = float(lc.get("decoder_thing_weight", 1.0))
-    point_logits = [mask_logits(emb_l[li], feats, pts) for li in range(layers)]
-    last = _assign(cls_l[-1], point_logits[-1], seg_pts, segments, slot_gt, num_instance, mc,
-                   None if boxes_l is None else boxes_l[-1], box_t, box_w)
-    total = {"loss_cls": 0.0, "loss_mask": 0.0, "loss_dice": 0.0}
-    if boxes_l is not None:
-        total["loss_box"] = 0.0
-    for li in range(layers):
-        assign = last if li == layers - 1 or not mc.get("per_layer", False) else _assign(
-            cls_l[li], point_logits[li], seg_pts, segments, slot_gt, num_instance, mc,
-            None if boxes_l is None else boxes_l[li], box_t, box_w)
-        pl = point_logits[li]
-        target_cls = torch.full((b, q_total), n_cls, dtype=torch.long, device=dev)
-        mask_i = mask_s = dice_i = dice_s = pl.sum() * 0.0
-        box = None if boxes_l is None else boxes_l[li].sum() * 0.0  # keeps the box head in the graph
-        n_masks, n_boxes = 0, 0
-        query_w = None if thing_w == 1.0 else torch.ones(b, q_total, device=dev)
-        for i in range(b):
-            ok = torch.nonzero(assign[i] >= 0).squeeze(1).to(dev)
-            q_idx = assign[i].to(dev)[ok]
-            n_masks += len(q_idx)
-            if not len(q_idx):
-                continue
-            target_cls[i, q_idx] = segments[i].labels[ok]
-            t = seg_pts[i][ok]
-            inst = q_idx < num_instance
-            lg = pl[i, q_idx]
-            row_w = None
-            if query_w is not None:  # matched thing segments count thing_w times in every set loss
-                row_w = torch.where(segments[i].is_thing[ok].to(dev), thing_w, 1.0)
-                query_w[i, q_idx] = row_w
-            def sub(m):  # the row weights of the queries selected by m (None: unweighted)
-                return None if row_w is None else row_w[m]
-            if bool(inst.any()):
-                mask_i = mask_i + mask_bce(lg[inst], t[inst], pos_w, sub(inst))
-                dice_i = dice_i + dice_loss(lg[inst], t[inst], sub(inst))
-            if bool((~inst).any()):
-                mask_s = mask_s + mask_bce(lg[~inst], t[~inst], 1.0, sub(~inst))
-                dice_s = dice_s + dice_loss(lg[~inst], t[~inst], sub(~inst))
-            if box is not None:
-                thing = inst & segments[i].is_thing[ok]
-                if bool(thing.any()):
-                    box = box + box_l1_loss(boxes_l[li][i, q_idx[thing]], box_t[i][ok[thing]], box_w[i][ok[thing]])
-                    n_boxes += int(thing.sum())
-        num_masks = max(1.0, float(n_masks))
-        if query_w is None and cs == ci:
-            total["loss_cls"] = total["loss_cls"] + ci * class_loss(cls_l[li], target_cls, num_masks, lc)
-        else:
-            qw = stream_cls_w if query_w is None else stream_cls_w * query_w
-            total["loss_cls"] = total["loss_cls"] + class_loss(cls_l[li], target_cls, num_masks, lc, qw)
-        total["loss_mask"] = total["loss_mask"] + (mi * mask_i + ms * mask_s) / num_masks
-        total["loss_dice"] = total["loss_dice"] + (di * dice_i + ds * dice_s) / num_masks
-        if box is not None:
-            total["loss_box"] = total["loss_box"] + float(lc.get("box_weight", 0.0)) * box / max(1.0, float(n_boxes))
-    return total, last
+
+    def __init__(self, cfg: dict, labels, grid, stride: int):
+        self.cfg, self.labels, self.grid, self.stride = cfg, labels, grid, stride
+        self.num_instance = int(cfg["decoder"]["instance_queries"])
+
+    def __call__(self, outputs: ModelOutputs, batch: dict, state: ModelState, generator: torch.Generator,
+                 encoder) -> tuple[dict, ModelState]:
+        """({name: weighted scalar}, "loss" their sum; the state with this frame's matching).
+
+        ``generator``: the CPU generator of this call's point sampling; ``encoder``: the
+        model's Gaussian encoder (its ``losses`` reads ``outputs.encoder_aux``).
+        """
+        valid = self.region(batch)
+        out, slot_gt, centres = self.set_losses(outputs, batch, state, valid, generator)
+        sem_index = self.labels.to_index(batch["semantics"])
+        out.update(self.dense_losses(outputs, batch, sem_index, valid))
+        out.update(self.encoder_losses(outputs, batch, sem_index, valid, encoder))
+        out["loss"] = sum(out.values())
+        return out, state.carry_over(outputs.decoder.query_out, slot_gt=slot_gt, gt_centres=centres)
+
+    def region(self, batch: dict):
+        """(B, X, Y, Z) bool: the voxels this frame's losses count (``model.loss.region``), or None: all.
+
+        "observed" reads ``batch["clip_history"]``, the clip so far.
+        """
+        lc = self.cfg["loss"]
+        return loss_region(lc["region"], batch, lc["use_camera_mask"], self.grid.origin, self.grid.voxel_size)
+
+    def set_losses(self, outputs: ModelOutputs, batch: dict, state: ModelState, valid, generator):
+        """The decoder's weighted set losses and the matching: (losses, slot_gt (B, Q_i), gt_centres).
+
+        ``slot_gt``: the ground-truth instance id each instance slot was matched to (-1 none);
+        ``gt_centres``: (B, Q_i, 3) the matched objects' centres with the box head, else None.
+        """
+        lc = self.cfg["loss"]
+        sem, inst = batch["semantics"], batch["instances"]
+        pts, seg_pts, segments = [], [], []
+        for i in range(sem.shape[0]):
+            v = None if valid is None else valid[i]
+            segs = build_segments(sem[i], inst[i], self.labels, v)
+            p = sample_points(sem[i], self.labels, v, lc["num_points"], generator, lc["occupied_point_fraction"],
+                              segs, lc["balanced_point_fraction"]).to(sem.device)
+            pts.append(p)
+            seg_pts.append(segs.masks[:, p])
+            segments.append(segs)
+        box_t = box_w = None
+        if outputs.decoder.boxes is not None:  # box head: targets from the instance voxels (velocity: carried slots)
+            box_t, box_w = batch_box_targets(segments, inst, self.grid, state.slot_gt, state.gt_centres,
+                                             batch.get("ego_motion"))
+        out, assign = decoder_losses(outputs.decoder, segments, torch.stack(pts), seg_pts, state.slot_gt,
+                                     self.num_instance, lc, box_t, box_w)
+        slot_gt, centres = assigned_slots(assign, segments, state.slot_gt,
+                                          None if box_t is None else [t[:, :3] for t in box_t])
+        return out, slot_gt, centres
+
+    def dense_losses(self, outputs: ModelOutputs, batch: dict, sem_index, valid) -> dict:
+        """The weighted per-voxel and per-pixel losses: Gaussian semantics, the optional heads, depth.
+
+        ``sem_index``: (B, X, Y, Z) model class indices; ``valid``: :meth:`region`.
+        """
+        lc, out = self.cfg["loss"], {}
+        cw = None
+        if lc["thing_weight"] != 1.0:  # thing voxels weighted up in the dense losses
+            cw = torch.where(self.labels.index_is_thing, float(lc["thing_weight"]), 1.0)
+        out["loss_gauss_sem"] = lc["gaussian_semantic_weight"] * gaussian_semantic_loss(
+            outputs.gauss_class_probs, outputs.gauss_occupancy, sem_index, valid, lc["free_weight"], cw)
+        if outputs.voxel_sem_logits is not None:
+            out["loss_voxel_sem"] = lc["voxel_semantic_weight"] * voxel_semantic_loss(
+                outputs.voxel_sem_logits, sem_index, valid, lc["free_weight"], cw)
+        targets = None
+        if outputs.image_sem_logits is not None or lc["depth_thing_weight"] != 1.0:
+            if "lidar_depth" not in batch:
+                raise KeyError("model.loss.image_semantic_weight > 0 and depth_thing_weight != 1 need "
+                               "batch['lidar_depth'] (LiDAR returns looked up in the voxel labels)")
+            targets = pixel_class_targets(batch["lidar_depth"], sem_index, batch["intrinsics"], batch["cam_to_ego"],
+                                          self.grid, self.labels.num_nonfree, self.stride)
+        if outputs.image_sem_logits is not None:
+            out["loss_image_sem"] = lc["image_semantic_weight"] * image_semantic_loss(
+                outputs.image_sem_logits, targets, cw)
+        if "lidar_depth" in batch and lc["depth_weight"] > 0:
+            cell_w = None
+            if lc["depth_thing_weight"] != 1.0:  # cells whose return lies on an object weighted up
+                cell_w = thing_cell_weight(targets, self.labels.index_is_thing, lc["depth_thing_weight"])
+            out["loss_depth"] = lc["depth_weight"] * depth_loss(outputs.depth_logits, batch["lidar_depth"],
+                                                                self.cfg["lifting"], self.stride, cell_w)
+        return out
+
+    def encoder_losses(self, outputs: ModelOutputs, batch: dict, sem_index, valid, encoder) -> dict:
+        """The encoder's own losses (SGE: depth splatting, FoV, consistency, accuracy), weighted."""
+        lc = self.cfg["loss"]
+        weights = {name: float(lc[f"{name}_weight"]) for name in ENCODER_LOSSES}
+        targets = {"sem_index": sem_index, "valid": valid, "free_index": self.labels.num_nonfree}
+        raw = encoder.losses(outputs.encoder_aux, batch, weights, targets)
+        return {f"loss_{k}": weights[k] * v for k, v in raw.items()}
 
 
-def assigned_slots(assign: list, segments: list, slot_gt: torch.Tensor, values: list | None = None):
-    """(B, Q_i) GT instance id per slot after this frame's assignment (-1 none) and, given
-    ``values`` (list per sample of (S_b, k) per-segment values), (B, Q_i, k) those values per slot."""
-    new_gt = torch.full_like(slot_gt, -1)
-    per_slot = None
-    if values is not None:
-        k = values[0].shape[-1] if len(values) else 0
-        per_slot = torch.zeros(*slot_gt.shape, k, device=slot_gt.device)
-    for i, (a, segs) in enumerate(zip(assign, segments)):
-        ok = torch.nonzero(a >= 0).squeeze(1).to(slot_gt.device)
-        q_idx = a.to(slot_gt.device)[ok]
-        thing = segs.is_thing[ok] & (q_idx < slot_gt.shape[1])
-        new_gt[i, q_idx[thing]] = segs.instance_ids[ok][thing]
-        if per_slot is not None:
-            per_slot[i, q_idx[thing]] = values[i][ok][thing].to(per_slot.dtype)
-    return new_gt, per_slot
+__all__ = ["Criterion", "ENCODER_LOSSES"]

@@ -95,7 +95,7 @@ DEFAULTS = {
     # zeros keep the plain detected-or-not life cycle (LaGS: 0.4 / 0.4 / 0.2, 7)
     "tracker": {"max_missed": 3, "new_score": 0.0, "record_score": 0.0, "output_score": 0.0},
     "loss": {
-        # decoder set losses (criterion.py); the weights are the instance queries' and, where
+        # decoder set losses (set_losses.py); the weights are the instance queries' and, where
         # semantic.* is null, the semantic queries' too (LaGS: instance class 2 / mask BCE 100
         # with positives x8 / Dice 5, semantic 2 / 5 / 5, box 0.25, class_loss focal)
         "class_weight": 2.0, "mask_weight": 5.0, "dice_weight": 5.0, "no_object_weight": 0.1,

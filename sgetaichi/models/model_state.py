@@ -10,7 +10,16 @@ one protocol:
 - ``reset(mask)``: fresh state for the sequences where ``mask`` (B,) is True (a scene
   starts there), the others untouched.
 
-The state is immutable: methods return a new one.
+The state is immutable: methods return a new one. One frame advances it in three steps,
+each a method here and written nowhere else:
+
+1. :meth:`ModelState.reset` where a scene starts (the model's forward and warm-up);
+2. :meth:`ModelState.after_forward`: the encoder's carried state and the box head's boxes
+   (the forward; the warm-up frames set the encoder's alone);
+3. :meth:`ModelState.carry_over`: which instance slots carry their query into the next
+   frame, the one rule for both paths: a slot carries when it holds an object, in
+   training the ground-truth object it was matched to (the criterion), at inference a
+   live track (the post-processor).
 """
 from __future__ import annotations
 
@@ -75,6 +84,28 @@ class ModelState:
 
     def replace(self, **changes) -> "ModelState":
         return dataclasses.replace(self, **changes)
+
+    def after_forward(self, encoder, boxes: torch.Tensor | None = None) -> "ModelState":
+        """The state after this frame's forward: the encoder's state to carry (None: nothing)
+        and, with the box head, the last layer's boxes (B, Q_i, 10), kept detached (None: unchanged)."""
+        return dataclasses.replace(self, encoder=encoder, boxes=self.boxes if boxes is None else boxes.detach())
+
+    def carry_over(self, queries: torch.Tensor, *, slot_gt: torch.Tensor | None = None, gt_centres=None,
+                   tracks: Tracks | None = None) -> "ModelState":
+        """The state after this frame's instance slots were matched (training) or tracked (inference).
+
+        ``queries``: (B, Q_i, D) this frame's instance-query outputs. Exactly one of ``slot_gt``
+        ((B, Q_i) matched ground-truth id, -1 none; with ``gt_centres`` (B, Q_i, 3) or None: the
+        matched objects' centres, kept from the last frame where None) and ``tracks`` (the
+        tracker's :class:`~.tracker.Tracks`). A slot carries its query into the next frame
+        when it holds an object: ``slot_gt >= 0``, or a track id > 0.
+        """
+        if (slot_gt is None) == (tracks is None):
+            raise ValueError("carry_over takes either slot_gt (training) or tracks (inference)")
+        if slot_gt is not None:
+            return dataclasses.replace(self, queries=queries, slot_gt=slot_gt, carry=slot_gt >= 0,
+                                       gt_centres=self.gt_centres if gt_centres is None else gt_centres)
+        return dataclasses.replace(self, queries=queries, tracks=tracks, carry=tracks.track_ids > 0)
 
     def detach(self) -> "ModelState":
         # the tracks are int64 ids and counts: nothing to detach

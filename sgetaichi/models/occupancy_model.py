@@ -1,14 +1,24 @@
-"""The 4D panoptic occupancy model: images -> lifted volume -> Gaussians -> splat -> mask decoder -> tracks.
+"""The 4D panoptic occupancy model, as the paper draws it.
 
-``outputs, state = model(batch, state)`` runs one frame for B sequences;
-``model.losses(outputs, batch, state)`` computes the training losses (and moves the
-training-time query tracking forward); ``model.predict(outputs, state)`` gives
-per-voxel semantics and track ids; ``model.warmup(batch, state)`` runs only the
-encoder (SGE's warm-up frames; an encoder that carries nothing skips them). The state
-is a :class:`~.model_state.ModelState`. The decoder reads the splatted Gaussians, beside
-this frame's UNet volume unless ``model.fusion.volume`` is false.
-The Gaussian encoder is swappable (``encoders.build_encoder``): ``per_frame``
-(LaGS) or ``streaming`` (SGE).
+``outputs, state = model(batch, state)`` runs one frame for B sequences through the
+pipeline, one line a stage::
+
+    images -> features          backbone + FPN neck              image_features
+           -> lifted 3D volume  LSS depth distribution            lifting
+           -> 3D pyramid        stages + UNet volume              pyramid
+           -> Gaussians         per-frame (LaGS) or SGE           encoder (:mod:`.encoders`)
+           -> voxel features    splat, fused with the volume      splat_gaussians, fusion
+           -> masks, classes    mask decoder, tracked queries     decoder (:mod:`.mask_decoder`)
+
+and returns a :class:`~.outputs.ModelOutputs`. The decoder reads the splatted Gaussians,
+beside this frame's UNet volume unless ``model.fusion.volume`` is false. What is not the
+forward path has its own part: ``model.losses(outputs, batch, state)`` is the
+:class:`~.criterion.Criterion` (matching, every loss, which queries carry over in
+training); ``model.predict(outputs, state)`` the :class:`~.postprocess.PostProcessor`
+(panoptic fusion and tracker); ``model.warmup(batch, state)`` runs the encoder alone
+(SGE's warm-up frames; an encoder that carries nothing skips them). The state is a
+:class:`~.model_state.ModelState`, advanced only by its own methods. The config's
+cross-key rules are checked once, at build (:mod:`.config_rules`).
 """
 from __future__ import annotations
 
@@ -19,55 +29,29 @@ import engine
 from sgetaichi import seeding
 
 from .backbones import build_backbone
-from .encoders import FrameInputs, build_encoder, fine_source_channels
-from .labels import LabelSpace
-from .image_semantics import image_semantic_loss, pixel_class_targets, thing_cell_weight
-from .image_pretrained import freeze_image_part, frozen_image_modules, load_image_part
-from .lifting import Lifting, depth_loss
 from .config_rules import check_model_config
-from .criterion import assigned_slots, decoder_losses
-from .loss_region import loss_region
-from .losses import gaussian_semantic_loss, voxel_semantic_loss
+from .criterion import Criterion
+from .encoders import FrameInputs, build_encoder, fine_source_channels
+from .frame_batch import ImageTokens, check_batch, ego_motion, frame_cameras, image_hw
+from .image_pretrained import freeze_image_part, frozen_image_modules, load_image_part
+from .labels import LabelSpace
+from .lifting import Lifting
 from .mask_decoder import MaskDecoder
-from .matching import batch_box_targets, build_segments, sample_points
 from .model_state import ModelState
 from .neck import FPNNeck
-from .outputs import ModelOutputs
-from .panoptic import panoptic_fusion, voxel_head_fusion
-from .point_transformer import ImageContext
-from .position_encoding import CameraRayEncoder
+from .outputs import DecoderOutput, ModelOutputs
+from .postprocess import PostProcessor
 from .pyramid3d import Pyramid3D
 from .splat_fusion import SplatFusion, splat_gaussians
-from .tracker import slots_to_instances, step_tracks
-
-_BATCH_KEYS = ("images", "intrinsics", "cam_to_ego", "is_first")
-ENCODER_LOSSES = ("depth_splat", "fov", "consistency", "accuracy")  # weights: model.loss.<name>_weight
-
-
-def frame_cameras(intrinsics: torch.Tensor, cam_to_ego: torch.Tensor, image_hw) -> list:
-    """B ``engine.Cameras`` (world = ego) from (B, N, 3, 3) intrinsics and (B, N, 4, 4) cam_to_ego."""
-    h, w = (int(v) for v in image_hw)
-    w2c = torch.linalg.inv(cam_to_ego.double()).to(intrinsics.dtype)
-    return [engine.Cameras(intrinsics[b], w2c[b], width=w, height=h) for b in range(intrinsics.shape[0])]
-
-
-class ImageTokens(nn.Module):
-    """Neck maps -> tokens for one consumer: (B, N, C, h, w) -> ImageContext at ``dim`` channels."""
-
-    def __init__(self, in_ch: int, dim: int):
-        super().__init__()
-        self.proj = nn.Conv2d(in_ch, dim, 1)
-        self.rays = CameraRayEncoder(dim)
-
-    def forward(self, feats, intrinsics, cam_to_ego, image_hw, stride, grid) -> ImageContext:
-        b, n, c, h, w = feats.shape
-        f = self.proj(feats.flatten(0, 1)).reshape(b, n, -1, h, w)
-        tokens = f.permute(0, 1, 3, 4, 2).reshape(b, n * h * w, -1)
-        pos = self.rays(intrinsics.float(), cam_to_ego.float(), h, w, stride, grid)
-        return ImageContext(tokens, pos, f, intrinsics.float(), cam_to_ego.float(), image_hw)
 
 
 class OccupancyModel(nn.Module):
+    """Images of B sequences -> per-voxel classes and track ids, one frame at a time (see the module docstring).
+
+    ``cfg``: the merged model config (:data:`~.defaults.DEFAULTS` keys); ``class_table``: the
+    dataset's class table (:mod:`sgetaichi.classes`).
+    """
+
     def __init__(self, cfg: dict, class_table):
         super().__init__()
         check_model_config(cfg)   # every cross-key rule, once; the parts trust the config
@@ -107,6 +91,9 @@ class OccupancyModel(nn.Module):
         # point-sampling draws repeat from the seed and a call count that is saved with the
         # weights, so a resumed run continues the same sequence
         self.register_buffer("loss_calls", torch.zeros((), dtype=torch.long))
+        # the parts that are not the forward path (plain objects: no state-dict keys of their own)
+        self.criterion = Criterion(cfg, self.labels, self.grid, self.stride)
+        self.postprocess = PostProcessor(cfg, self.labels, self.num_instance)
         if cfg["image_pretrained"]:   # the image part trained on images alone (tools/pretrain_image.py)
             load_image_part(self, cfg["image_pretrained"])
         # BatchNorm layers that train() keeps in eval mode: the backbone's with backbone.frozen_bn,
@@ -127,53 +114,33 @@ class OccupancyModel(nn.Module):
         """The same state with every tensor detached (no gradients across frames)."""
         return state.detach()
 
-    # ---------------------------------------------------------------- forward
-    def _check_batch(self, batch):
-        for k in _BATCH_KEYS:
-            if k not in batch:
-                raise KeyError(f"model batch is missing {k!r}; it has {sorted(batch)}")
-        im = batch["images"]
-        if im.dim() != 5 or im.shape[2] != 3:
-            raise ValueError(f"batch['images'] must be (B, N, 3, H, W), got {tuple(im.shape)}")
-        b, n = im.shape[:2]
-        if tuple(batch["intrinsics"].shape) != (b, n, 3, 3) or tuple(batch["cam_to_ego"].shape) != (b, n, 4, 4):
-            raise ValueError(f"batch intrinsics {tuple(batch['intrinsics'].shape)} / cam_to_ego "
-                             f"{tuple(batch['cam_to_ego'].shape)} do not match images (B={b}, N={n})")
-        if not bool(torch.isfinite(batch["cam_to_ego"]).all()):
-            raise ValueError("batch['cam_to_ego'] contains NaN or infinite values")
-
-    def image_features(self, images):
-        """(B, N, 3, H, W) in [0, 1] -> neck features (B, N, C, H/s, W/s), s = model.neck.stride."""
-        b, n = images.shape[:2]
-        x = (images.flatten(0, 1) - self.pixel_mean) / self.pixel_std
-        f = self.neck(self.backbone(x)[self._first_level:])
-        return f.reshape(b, n, *f.shape[1:])
-
-    def _frame_inputs(self, batch: dict, state: ModelState | None):
-        """Shared start of forward and warmup: (state after scene resets, features, FrameInputs, extras)."""
-        self._check_batch(batch)
-        images = batch["images"]
-        b, dev = images.shape[0], images.device
-        hw = tuple(images.shape[-2:])
+    def start_frame(self, batch: dict, state: ModelState | None) -> ModelState:
+        """The batch checked, and the state this frame starts from: fresh for None, reset where
+        ``batch["is_first"]`` (a scene starts)."""
+        check_batch(batch)
         if state is None:
-            state = self.init_state(b, dev)
+            state = self.init_state(batch["images"].shape[0], batch["images"].device)
         if not isinstance(state, ModelState):
             raise TypeError(f"state must be a ModelState (or None), got {type(state).__name__}")
-        state = state.reset(batch["is_first"])
-        intr, c2e = batch["intrinsics"].float(), batch["cam_to_ego"].float()
-        feats = self.image_features(images)
-        volume, depth_logits = self.lifting(feats, intr, c2e, hw, batch.get("lidar_depth"))
-        levels, full = self.pyramid(volume)
-        enc_img = self.encoder_tokens(feats, intr, c2e, hw, self.stride, self.grid)
-        ego_motion = batch.get("ego_motion")
-        if ego_motion is None:
-            ego_motion = torch.eye(4, dtype=torch.float64).expand(b, 4, 4)
-        ego_motion = ego_motion.to(device=dev, dtype=torch.float64)
-        if not bool(torch.isfinite(ego_motion).all()):
-            raise ValueError("batch['ego_motion'] contains NaN or infinite values")
-        frame = FrameInputs(levels, full, enc_img, batch["is_first"].to(dev), ego_motion,
-                            frame_cameras(batch["intrinsics"], batch["cam_to_ego"], hw), self.grid)
-        return state, feats, frame, depth_logits, full
+        return state.reset(batch["is_first"])
+
+    # ---------------------------------------------------------------- forward
+    def forward(self, batch: dict, state: ModelState | None = None) -> tuple[ModelOutputs, ModelState]:
+        """One frame: (its outputs, the state with this frame's encoder state and boxes)."""
+        state = self.start_frame(batch, state)
+        feats = self.image_features(batch["images"])                          # images -> features
+        volume, depth_logits = self.lift(feats, batch)                        # -> lifted 3D volume
+        levels, full = self.pyramid(volume)                                   # -> 3D pyramid
+        frame = self.frame_inputs(batch, feats, levels, full)
+        enc = self.encoder(frame, state.encoder)                              # -> Gaussians
+        embed, class_probs, occupancy = splat_gaussians(enc.gaussians, self.grid, self.cfg["splat"])   # -> splat
+        vox = self.fusion(full if self.fusion.reads_volume else None, embed, occupancy)
+        dec = self.decode(vox, feats, batch, frame.ego_motion, state, enc.keypoints)   # -> masks, classes
+        voxel_sem, image_sem = self.class_heads(vox, feats)
+        outputs = ModelOutputs(dec, enc.gaussians, enc.query_feats, class_probs, occupancy, enc.aux, depth_logits,
+                               feats, voxel_sem, image_sem)
+        boxes = dec.boxes[-1] if dec.boxes is not None else None
+        return outputs, state.after_forward(self.encoder.observe(enc.state, occupancy), boxes)
 
     @torch.no_grad()
     def warmup(self, batch: dict, state: ModelState | None = None) -> ModelState:
@@ -182,136 +149,78 @@ class OccupancyModel(nn.Module):
         An encoder that carries nothing (the per-frame one) skips it: the state only sees the
         frame's scene start, so a config with warm-up frames runs for both encoders alike.
         """
+        state = self.start_frame(batch, state)
         if not self.encoder.carries_state:
-            self._check_batch(batch)
-            if state is None:
-                state = self.init_state(batch["images"].shape[0], batch["images"].device)
-            return state.reset(batch["is_first"])
-        state, _, frame, _, _ = self._frame_inputs(batch, state)
-        enc = self.encoder(frame, state.encoder)
+            return state
+        feats = self.image_features(batch["images"])
+        volume, _ = self.lift(feats, batch)
+        levels, full = self.pyramid(volume)
+        enc = self.encoder(self.frame_inputs(batch, feats, levels, full), state.encoder)
         enc_state = enc.state
-        if enc_state is not None and self.encoder.needs_occupancy:
+        if enc_state is not None and self.encoder.needs_occupancy:   # density-aware sampling reads the splat
             _, _, occupancy = splat_gaussians(enc.gaussians, self.grid, self.cfg["splat"])
             enc_state = self.encoder.observe(enc_state, occupancy)
-        return state.replace(encoder=enc_state)
+        return state.after_forward(enc_state)
 
-    def forward(self, batch: dict, state: ModelState | None = None):
-        state, feats, frame, depth_logits, full = self._frame_inputs(batch, state)
-        images = batch["images"]
-        b, hw = images.shape[0], tuple(images.shape[-2:])
-        intr, c2e = batch["intrinsics"].float(), batch["cam_to_ego"].float()
-        enc = self.encoder(frame, state.encoder)
-        gaussians = enc.gaussians
-        embed, class_probs, occupancy = splat_gaussians(gaussians, self.grid, self.cfg["splat"])
-        vox = self.fusion(full if self.fusion.reads_volume else None, embed, occupancy)
-        dec_img = self.decoder_tokens(feats, intr, c2e, hw, self.stride, self.grid)
-        init_q = self.decoder.initial_instance_queries(b)
-        inst_q = torch.where(state.carry[..., None], state.queries.to(init_q.dtype), init_q)
-        ref = None  # tracked slots start from their last box, moved (box head only)
+    def image_features(self, images):
+        """(B, N, 3, H, W) in [0, 1] -> neck features (B, N, C, H/s, W/s), s = model.neck.stride."""
+        b, n = images.shape[:2]
+        x = (images.flatten(0, 1) - self.pixel_mean) / self.pixel_std
+        f = self.neck(self.backbone(x)[self._first_level:])
+        return f.reshape(b, n, *f.shape[1:])
+
+    def lift(self, feats, batch: dict):
+        """Neck features -> (volume (B, C, X, Y, Z), depth logits (B, N, bins, h, w))."""
+        return self.lifting(feats, batch["intrinsics"].float(), batch["cam_to_ego"].float(), image_hw(batch),
+                            batch.get("lidar_depth"))
+
+    def image_tokens(self, tokens: ImageTokens, feats, batch: dict):
+        """The neck features as one consumer's tokens (``encoder_tokens`` or ``decoder_tokens``)."""
+        return tokens(feats, batch["intrinsics"].float(), batch["cam_to_ego"].float(), image_hw(batch), self.stride,
+                      self.grid)
+
+    def frame_inputs(self, batch: dict, feats, levels, full) -> FrameInputs:
+        """What the encoder reads of this frame: the pyramid, its image tokens, ego motion and cameras."""
+        dev = batch["images"].device
+        tokens = self.image_tokens(self.encoder_tokens, feats, batch)
+        return FrameInputs(levels, full, tokens, batch["is_first"].to(dev), ego_motion(batch),
+                           frame_cameras(batch["intrinsics"], batch["cam_to_ego"], image_hw(batch)), self.grid)
+
+    def decode(self, vox, feats, batch: dict, motion, state: ModelState, keypoints) -> DecoderOutput:
+        """The mask decoder on the fused volume (B, C, X, Y, Z): the slots that carry start from their
+        last query and, with the box head, look around their last box moved by ``motion`` (B, 4, 4)."""
+        img = self.image_tokens(self.decoder_tokens, feats, batch)
+        init_q = self.decoder.initial_instance_queries(feats.shape[0])
+        queries = torch.where(state.carry[..., None], state.queries.to(init_q.dtype), init_q)
+        ref = None
         if self.decoder.box_head is not None and state.boxes is not None:
-            ref = self.decoder.tracked_reference(state.boxes, frame.ego_motion)
-        dec = self.decoder(vox, dec_img, inst_q, ref, state.carry, enc.keypoints)  # keypoints: the coarse stream
-        voxel_sem = self.voxel_sem_head(vox) if self.voxel_sem_head is not None else None
-        image_sem = None
+            ref = self.decoder.tracked_reference(state.boxes, motion)
+        return self.decoder(vox, img, queries, ref, state.carry, keypoints)   # keypoints: the coarse stream
+
+    def class_heads(self, vox, feats):
+        """The optional class heads: per voxel (B, C + 1, X, Y, Z) and, while it trains, per
+        image cell (B, N, C, h, w); None where off."""
+        voxel = self.voxel_sem_head(vox) if self.voxel_sem_head is not None else None
+        image = None
         if self.image_sem_head is not None and self.training and self.image_sem_head.weight.requires_grad:
-            image_sem = self.image_sem_head(feats.flatten(0, 1)).reshape(b, feats.shape[1], -1, *feats.shape[-2:])
-        outputs = ModelOutputs(dec, gaussians, enc.query_feats, class_probs, occupancy, enc.aux, depth_logits, feats,
-                               voxel_sem, image_sem)
-        enc_state = self.encoder.observe(enc.state, occupancy) if enc.state is not None else None
-        boxes = dec.boxes[-1].detach() if dec.boxes is not None else state.boxes
-        return outputs, state.replace(encoder=enc_state, boxes=boxes)
+            b, n = feats.shape[:2]
+            image = self.image_sem_head(feats.flatten(0, 1)).reshape(b, n, -1, *feats.shape[-2:])
+        return voxel, image
 
-    # ----------------------------------------------------------------- losses
+    # ------------------------------------------------- the parts beside the forward
     def losses(self, outputs: ModelOutputs, batch: dict, state: ModelState):
-        """Weighted losses (dict of scalars, "loss" = total) and the state with this frame's query tracking.
-
-        The dense and decoder losses count the voxels of ``model.loss.region``
-        (:mod:`.loss_region`; "observed" reads ``batch["clip_history"]``, the clip so far).
-        """
-        lc = self.cfg["loss"]
-        sem, inst = batch["semantics"], batch["instances"]
-        b = sem.shape[0]
-        valid = self.loss_region(batch)
-        pts, seg_pts, segments = [], [], []
-        gen = seeding.generator(lc["seed"], self.loss_calls)
+        """Weighted losses ({name: scalar}, "loss" = total) and the state with this frame's matching
+        (:class:`~.criterion.Criterion`)."""
+        # this call's point-sampling draws: the seed and the call count saved with the weights
+        generator = seeding.generator(self.cfg["loss"]["seed"], self.loss_calls)
         self.loss_calls += 1
-        for i in range(b):
-            segs = build_segments(sem[i], inst[i], self.labels, None if valid is None else valid[i])
-            p = sample_points(sem[i], self.labels, None if valid is None else valid[i], lc["num_points"],
-                              gen, lc["occupied_point_fraction"], segs, lc["balanced_point_fraction"]).to(sem.device)
-            pts.append(p)
-            seg_pts.append(segs.masks[:, p])
-            segments.append(segs)
-        pts = torch.stack(pts)
-        box_t = box_w = None
-        if outputs.decoder.boxes is not None:  # box head: targets from the instance voxels (velocity from the carried slots)
-            box_t, box_w = batch_box_targets(segments, inst, self.grid, state.slot_gt, state.gt_centres,
-                                             batch.get("ego_motion"))
-        out, assign = decoder_losses(outputs.decoder, segments, pts, seg_pts, state.slot_gt, self.num_instance, lc,
-                                     box_t, box_w)
-        new_slot_gt, new_centres = assigned_slots(assign, segments, state.slot_gt,
-                                                  None if box_t is None else [t[:, :3] for t in box_t])
-        sem_index = self.labels.to_index(sem)
-        cw = None
-        if lc["thing_weight"] != 1.0:  # thing voxels weighted up in the dense losses
-            cw = torch.where(self.labels.index_is_thing, float(lc["thing_weight"]), 1.0)
-        out["loss_gauss_sem"] = lc["gaussian_semantic_weight"] * gaussian_semantic_loss(
-            outputs.gauss_class_probs, outputs.gauss_occupancy, sem_index, valid, lc["free_weight"], cw)
-        if outputs.voxel_sem_logits is not None:
-            out["loss_voxel_sem"] = lc["voxel_semantic_weight"] * voxel_semantic_loss(
-                outputs.voxel_sem_logits, sem_index, valid, lc["free_weight"], cw)
-        targets = None
-        if outputs.image_sem_logits is not None or lc["depth_thing_weight"] != 1.0:
-            if "lidar_depth" not in batch:
-                raise KeyError("model.loss.image_semantic_weight > 0 and depth_thing_weight != 1 need "
-                               "batch['lidar_depth'] (LiDAR returns looked up in the voxel labels)")
-            targets = pixel_class_targets(batch["lidar_depth"], sem_index, batch["intrinsics"], batch["cam_to_ego"],
-                                          self.grid, self.labels.num_nonfree, self.stride)
-        if outputs.image_sem_logits is not None:
-            out["loss_image_sem"] = lc["image_semantic_weight"] * image_semantic_loss(
-                outputs.image_sem_logits, targets, cw)
-        if "lidar_depth" in batch and lc["depth_weight"] > 0:
-            cell_w = None
-            if lc["depth_thing_weight"] != 1.0:  # cells whose return lies on an object weighted up
-                cell_w = thing_cell_weight(targets, self.labels.index_is_thing, lc["depth_thing_weight"])
-            out["loss_depth"] = lc["depth_weight"] * depth_loss(outputs.depth_logits, batch["lidar_depth"],
-                                                                self.cfg["lifting"], self.stride, cell_w)
-        out.update(self._encoder_losses(outputs, batch, sem_index, valid))
-        out["loss"] = sum(out.values())
-        # training carries the queries matched to objects (inference: those holding a track)
-        return out, state.replace(slot_gt=new_slot_gt, carry=new_slot_gt >= 0, queries=outputs.decoder.query_out,
-                                  gt_centres=new_centres if new_centres is not None else state.gt_centres)
+        return self.criterion(outputs, batch, state, generator, self.encoder)
 
-    def loss_region(self, batch: dict):
-        """(B, X, Y, Z) bool: the voxels this frame's losses count (``model.loss.region``), or None: all."""
-        lc = self.cfg["loss"]
-        return loss_region(lc["region"], batch, lc["use_camera_mask"], self.grid.origin, self.grid.voxel_size)
-
-    def _encoder_losses(self, outputs: ModelOutputs, batch: dict, sem_index, valid) -> dict:
-        """The encoder's own losses (SGE: depth splatting, FoV, consistency, accuracy), weighted."""
-        lc = self.cfg["loss"]
-        weights = {name: float(lc[f"{name}_weight"]) for name in ENCODER_LOSSES}
-        targets = {"sem_index": sem_index, "valid": valid, "free_index": self.labels.num_nonfree}
-        raw = self.encoder.losses(outputs.encoder_aux, batch, weights, targets)
-        return {f"loss_{k}": weights[k] * v for k, v in raw.items()}
-
-    # ---------------------------------------------------------------- predict
     @torch.no_grad()
     def predict(self, outputs: ModelOutputs, state: ModelState):
-        """{"semantics": (B, X, Y, Z) class ids, "instances": (B, X, Y, Z) track ids (0 = stuff/free)}."""
-        pc, dec = self.cfg["panoptic"], outputs.decoder
-        if pc["semantics"] == "voxel_head":
-            sem, slot, detected, scores = voxel_head_fusion(
-                outputs.voxel_sem_logits, dec.class_logits[-1], dec.mask_embed[-1], dec.mask_feats, self.labels,
-                self.num_instance, pc)
-        else:
-            sem, slot, detected, scores = panoptic_fusion(dec.class_logits[-1], dec.mask_embed[-1], dec.mask_feats,
-                                                          self.labels, self.num_instance, pc)
-        tracks, shown = step_tracks(state.tracks, torch.where(detected, scores, 0.0), self.cfg["tracker"])
-        inst = slots_to_instances(slot, shown)
-        # inference carries the queries that hold a track (training: losses() carries the matched ones)
-        new_state = state.replace(tracks=tracks, carry=tracks.track_ids > 0, queries=dec.query_out)
-        return {"semantics": sem, "instances": inst}, new_state
+        """({"semantics": (B, X, Y, Z) class ids, "instances": (B, X, Y, Z) track ids (0 = stuff/free)},
+        the state with this frame's tracks) (:class:`~.postprocess.PostProcessor`)."""
+        return self.postprocess(outputs, state)
 
     # ------------------------------------------------------------- optimiser
     def param_groups(self, lr: float, backbone_lr: float, weight_decay: float) -> list[dict]:

@@ -6,7 +6,7 @@ import torch
 
 import engine
 from sgetaichi.models import build_model
-from sgetaichi.models.criterion import assigned_slots, decoder_losses
+from sgetaichi.models.set_losses import assigned_slots, decoder_losses
 from sgetaichi.models.outputs import DecoderOutput
 from sgetaichi.models.labels import LabelSpace
 from sgetaichi.models.losses import class_loss, mask_bce, sigmoid_focal_loss

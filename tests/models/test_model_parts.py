@@ -1,11 +1,14 @@
-"""The model's named parts on their own: the encoder registry and the seeded draws."""
+"""The model's named parts on their own: the encoder registry, the seeded draws, the config rules,
+the one carry rule of the criterion and the post-processor."""
 import pytest
 import torch
 
 from sgetaichi.models import build_model
 from sgetaichi.models.encoders import ENCODERS, REGISTRY, build_encoder
+from sgetaichi.models.model_state import ModelState
+from sgetaichi.models.tracker import init_tracks
 
-from synthetic import TABLE, tiny_cfg
+from synthetic import TABLE, make_batch, tiny_cfg
 
 
 def test_the_registry_names_its_choices_for_an_unknown_type():
@@ -72,3 +75,57 @@ def test_the_streaming_rules_apply_to_the_streaming_encoder_only():
     check_model_config(_merged())
     check_model_config(_merged(encoder={"streaming": {"num_new": 0, "emc": "film"}}))
     check_model_config(_merged(encoder={"fine": {"source_level": 1}}))   # a strided source serves per_frame
+
+
+def test_the_loss_point_draws_are_the_seed_formula(monkeypatch):
+    """Each losses() call samples its points from seed * 1_000_003 + the call count (sgetaichi.seeding)."""
+    from sgetaichi.models import criterion
+
+    seeds, real = [], criterion.sample_points
+    monkeypatch.setattr(criterion, "sample_points", lambda *a, **k: (seeds.append(a[4].initial_seed()), real(*a, **k))[1])
+    torch.manual_seed(0)
+    model = build_model(tiny_cfg(loss={"seed": 5}), TABLE).train()
+    batch = make_batch(2)
+    for _ in range(2):
+        out, state = model(batch)
+        model.losses(out, batch, state)
+    assert seeds == [5 * 1_000_003 + 0] * 2 + [5 * 1_000_003 + 1] * 2   # one generator per call, both samples
+    assert int(model.loss_calls) == 2
+
+
+def test_carry_over_is_one_rule_a_slot_carries_when_it_holds_an_object():
+    state = ModelState.fresh(1, 3, 4, "cpu")
+    q = torch.randn(1, 3, 4)
+    matched = state.carry_over(q, slot_gt=torch.tensor([[-1, 3, -1]]))
+    assert matched.carry.tolist() == [[False, True, False]] and torch.equal(matched.queries, q)
+    assert matched.gt_centres is None                     # kept from the last frame where none are given
+    tracks = init_tracks(1, 3)
+    tracks = type(tracks)(torch.tensor([[0, 2, 0]]), tracks.missed, tracks.next_id)
+    tracked = state.carry_over(q, tracks=tracks)
+    assert tracked.carry.tolist() == [[False, True, False]] and tracked.tracks is tracks
+    for bad in ({}, {"slot_gt": matched.slot_gt, "tracks": tracks}):
+        with pytest.raises(ValueError, match="either slot_gt .* or tracks"):
+            state.carry_over(q, **bad)
+    boxes = torch.zeros(1, 3, 10, requires_grad=True)
+    after = state.after_forward(None, boxes)
+    assert not after.boxes.requires_grad and after.after_forward(None).boxes is after.boxes   # None: unchanged
+
+
+def test_training_and_inference_both_carry_through_the_one_rule(monkeypatch):
+    """model.losses (the criterion: matched slots) and model.predict (the post-processor: tracked slots)
+    both advance the state through ModelState.carry_over, with this frame's instance queries."""
+    calls, real = [], ModelState.carry_over
+    monkeypatch.setattr(ModelState, "carry_over", lambda self, q, **kw: (calls.append(sorted(kw)), real(self, q, **kw))[1])
+    torch.manual_seed(0)
+    model = build_model(tiny_cfg(), TABLE).train()
+    batch = make_batch(1)
+    out, state = model(batch)
+    _, trained = model.losses(out, batch, state)
+    assert torch.equal(trained.carry, trained.slot_gt >= 0) and int(trained.carry.sum()) == 1   # the car
+    assert trained.queries is out.decoder.query_out
+    model.eval()
+    with torch.no_grad():
+        out, state = model(batch)
+        _, inferred = model.predict(out, state)
+    assert torch.equal(inferred.carry, inferred.tracks.track_ids > 0) and inferred.queries is out.decoder.query_out
+    assert calls == [["gt_centres", "slot_gt"], ["tracks"]]

@@ -261,8 +261,8 @@ def test_the_losses_count_the_region_of_the_clip_so_far(tmp_path, region):
     """Single stage, 2 warm-up frames: the supervised frame 2 counts its band, the three bands, or all."""
     t = real_trainer(tmp_path, "streaming", 2, region)
     got = []
-    real = t.model.loss_region
-    t.model.loss_region = lambda batch: (got.append(real(batch)), got[-1])[1]
+    real = t.model.criterion.region
+    t.model.criterion.region = lambda batch: (got.append(real(batch)), got[-1])[1]
     t.run()
     assert len(got) == 1
     x_seen = None if got[0] is None else torch.nonzero(got[0][0].any(-1).any(-1)).flatten().tolist()
