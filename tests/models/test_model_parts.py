@@ -19,6 +19,14 @@ def test_the_registry_names_its_choices_for_an_unknown_type():
         build_model(tiny_cfg(encoder={"type": "lags"}), TABLE)
 
 
+def test_the_old_module_paths_are_shims_of_the_package():
+    from sgetaichi.models import encoders, gaussian_encoder, streaming_encoder
+
+    assert gaussian_encoder.build_encoder is encoders.build_encoder and gaussian_encoder.FrameInputs is encoders.FrameInputs
+    assert streaming_encoder.StreamState is encoders.StreamState
+    assert streaming_encoder.StreamingGaussianEncoder is encoders.StreamingGaussianEncoder
+
+
 def test_the_encoder_draws_are_the_seed_formula():
     """Training: seed * 1_000_003 + call count (sgetaichi.seeding), the count advancing; evaluation: eval_seed."""
     enc = build_model(tiny_cfg(encoder={"seed": 7, "eval_seed": 99}), TABLE).encoder.train()
