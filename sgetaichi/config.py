@@ -131,6 +131,11 @@ EVAL_DEFAULTS: dict = {
     # sgetaichi/metrics/hidden.py): only meaningful where labels are complete behind occluders,
     # i.e. the synthetic world (docs/data.md); tools/test.py --hidden sets it
     "hidden": False,
+    # load a checkpoint whose weights include modules this config does not build (a test-time
+    # ablation that switches one off, e.g. model.encoder.streaming.emc=geometric on a
+    # feature-aware EMC checkpoint): those weights are ignored and the results list them
+    # ("dropped_weights"); weights the model needs and the checkpoint lacks stay an error
+    "drop_unused_weights": False,
 }
 
 

@@ -109,7 +109,7 @@ def run_evaluation(config, checkpoint, overrides=(), save_preds=None, out=None, 
     from sgetaichi.training.grid_check import check_checkpoint_grid
     from sgetaichi.training.evaluate import build_metrics, evaluate, scene_sequences
     from sgetaichi.training.launch import autocast_context, configure_allocator, set_threads
-    from sgetaichi.training.weights import load_weights
+    from sgetaichi.training.weights import load_weights, unused_weights
 
     components = components or Components.default()
     cfg = config_mod.load_config(config, overrides, components.model_defaults, components.build_dataset)
@@ -123,7 +123,12 @@ def run_evaluation(config, checkpoint, overrides=(), save_preds=None, out=None, 
     from .weights import for_checkpoint  # the checkpoint holds every weight
 
     model = components.build_model(for_checkpoint(cfg["model"]), table).to(ctx.device)
-    which = load_weights(model, ckpt, checkpoint, cfg["eval"]["use_ema"])
+    drop = bool(cfg["eval"]["drop_unused_weights"])
+    dropped = unused_weights(model, ckpt, checkpoint, cfg["eval"]["use_ema"]) if drop else []
+    which = load_weights(model, ckpt, checkpoint, cfg["eval"]["use_ema"], drop_unused=drop)
+    if dropped and ctx.is_main:
+        print(f"eval.drop_unused_weights: ignoring {len(dropped)} checkpoint weights the model does not build "
+              f"({', '.join(sorted({k.rsplit('.', 2)[0] for k in dropped}))[:300]})")
     if save_preds:
         total: dict = {}
         cli.on_failure(_progress_note(Path(save_preds), time.time() - 1.0, total))
@@ -145,6 +150,8 @@ def run_evaluation(config, checkpoint, overrides=(), save_preds=None, out=None, 
 
         results = {**results, "config": str(config), "checkpoint": str(checkpoint), "weights": which,
                    "global_step": step, "provenance": provenance.collect(config, overrides)}
+        if drop:
+            results["dropped_weights"] = dropped
         out.write_text(json.dumps(results, indent=2, default=str))
         print(f"results: {out}")
         if save_preds:

@@ -6,7 +6,7 @@ import copy
 from .checkpoint import CheckpointError
 
 
-def load_weights(model, ckpt: dict, path, use_ema: bool = True) -> str:
+def load_weights(model, ckpt: dict, path, use_ema: bool = True, drop_unused: bool = False) -> str:
     """Load the EMA weights (when asked for and present) or the raw ones into ``model``.
 
     Args:
@@ -15,6 +15,11 @@ def load_weights(model, ckpt: dict, path, use_ema: bool = True) -> str:
             (``model`` state dict, optional ``ema`` with its ``module`` state dict).
         path: the checkpoint's file, named in errors.
         use_ema: prefer the EMA weights.
+        drop_unused: ignore the checkpoint's weights of modules the model does not build
+            (a test-time ablation that switches a module off, e.g.
+            ``model.encoder.streaming.emc=geometric`` on a feature-aware EMC checkpoint;
+            :func:`unused_weights` names them). A weight the model needs and the checkpoint
+            lacks is an error all the same.
 
     Returns:
         "ema" or "model": which weights were loaded.
@@ -22,13 +27,10 @@ def load_weights(model, ckpt: dict, path, use_ema: bool = True) -> str:
     Raises:
         CheckpointError: the checkpoint holds no weights, or they do not fit the model.
     """
-    ema = ckpt.get("ema")
-    if use_ema and ema:
-        which, state = "ema", ema.get("module") if isinstance(ema, dict) else None
-    else:
-        which, state = "model", ckpt.get("model")
-    if not isinstance(state, dict):
-        raise CheckpointError(f"checkpoint {path} holds no {which} weights")
+    which, state = _state(ckpt, path, use_ema)
+    if drop_unused:
+        own = model.state_dict()
+        state = {k: v for k, v in state.items() if k in own}
     try:
         missing, unexpected = model.load_state_dict(state, strict=False)
     except RuntimeError as e:      # a tensor of the wrong shape
@@ -38,6 +40,24 @@ def load_weights(model, ckpt: dict, path, use_ema: bool = True) -> str:
         raise CheckpointError(f"checkpoint {path} does not fit the model of the config: "
                               f"missing {list(missing)[:5]}, unexpected {list(unexpected)[:5]}")
     return which
+
+
+def _state(ckpt: dict, path, use_ema: bool) -> tuple[str, dict]:
+    ema = ckpt.get("ema")
+    if use_ema and ema:
+        which, state = "ema", ema.get("module") if isinstance(ema, dict) else None
+    else:
+        which, state = "model", ckpt.get("model")
+    if not isinstance(state, dict):
+        raise CheckpointError(f"checkpoint {path} holds no {which} weights")
+    return which, state
+
+
+def unused_weights(model, ckpt: dict, path, use_ema: bool = True) -> list[str]:
+    """The checkpoint's weight names (of the weights :func:`load_weights` would take) that
+    ``model`` has no parameter or buffer for, sorted."""
+    own = model.state_dict()
+    return sorted(k for k in _state(ckpt, path, use_ema)[1] if k not in own)
 
 
 def for_checkpoint(model_cfg: dict) -> dict:
