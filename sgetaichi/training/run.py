@@ -128,7 +128,7 @@ def run_evaluation(config, checkpoint, overrides=(), save_preds=None, out=None, 
     which = load_weights(model, ckpt, checkpoint, cfg["eval"]["use_ema"], drop_unused=drop)
     if dropped and ctx.is_main:
         print(f"eval.drop_unused_weights: ignoring {len(dropped)} checkpoint weights the model does not build "
-              f"({', '.join(sorted({k.rsplit('.', 2)[0] for k in dropped}))[:300]})")
+              f"({', '.join(sorted({k.rsplit('.', 1)[0] for k in dropped}))[:300]})")
     if save_preds:
         total: dict = {}
         cli.on_failure(_progress_note(Path(save_preds), time.time() - 1.0, total))
