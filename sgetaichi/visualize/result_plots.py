@@ -45,6 +45,16 @@ def running_mean(x: np.ndarray, window: int) -> np.ndarray:
         return np.where(counts > 0, sums / counts, np.nan)
 
 
+def _save(fig, out) -> str:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return str(out)
+
+
 def learning_curves(runs: dict, out, terms=("loss",), window: int = 20) -> str:
     """One panel per loss term, one line per run ({name: log.csv path}); returns the PNG path."""
     import matplotlib.pyplot as plt
@@ -64,11 +74,7 @@ def learning_curves(runs: dict, out, terms=("loss",), window: int = 20) -> str:
         ax.set_title(f"{term}, running mean of {window} logged values", fontsize=9)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    fig.tight_layout()
-    Path(out).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return str(out)
+    return _save(fig, out)
 
 
 def class_rows(results: dict, key: str = "per_class_IoU") -> dict:
@@ -99,11 +105,7 @@ def class_bars(runs: dict, out, hidden: bool = True) -> str:
         ax.set_title(title, fontsize=10)
         ax.grid(axis="y", alpha=0.3)
         ax.legend(fontsize=8)
-    fig.tight_layout()
-    Path(out).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return str(out)
+    return _save(fig, out)
 
 
 __all__ = ["class_bars", "class_rows", "learning_curves", "read_log", "running_mean"]
