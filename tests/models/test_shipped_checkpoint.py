@@ -37,7 +37,7 @@ PINNED = {"cpu_tiny": {"mIoU": 0.2920458219065292, "IoU": 0.7803797790561523, "S
                            "AQ": 0.007768794791930385, "mIoU_things": 0.035347911524681745}}
 TOLERANCE = 5e-4   # absolute, on the 0-1 scale: 0.05 points of the x100 figures
 SHIPPED = {"cpu_tiny": "cpu_tiny.pth (README model table: mIoU 24.8, things 5.1, IoU 80.4, STQ 2.8, AQ 0.31)",
-           "cpu_tiny_sge": "cpu_tiny_sge.pth (README model table: mIoU 24.0, things 4.3, IoU 79.5, STQ 2.1, AQ 0.18)"}
+           "cpu_tiny_sge": "cpu_tiny_sge.pth (README model table: mIoU 24.0, things 4.2, IoU 79.4, STQ 2.1, AQ 0.18)"}
 
 
 @pytest.fixture(scope="module")
