@@ -5,6 +5,7 @@
     python tools/profile_step.py configs/cpu_tiny_sge.yaml --ti-arch cpu --stage multi train.num_threads=1
     python tools/profile_step.py configs/cpu_tiny.yaml --ti-arch cpu --iters 8 \
         --compare "model.fusion.channels=32"  --compare "train.num_threads=1"
+    python tools/profile_step.py configs/cpu_tiny_sge.yaml --ti-arch cpu --stage eval --cpu-clock
 
 With ``--compare OVERRIDES`` (repeatable; space-separated key=value pairs, added to the
 common overrides) the config is built once more per variant and the variants take turns,
@@ -14,7 +15,10 @@ under the same host load; the table gives medians and ratios to today's path.
 Runs ``--warmup`` untimed then ``--iters`` timed iterations of the trainer's own step
 (forward, losses, backward, optimiser), and prints seconds per iteration split into
 data loading, each sub-module's forward, the losses, the backward pass and the
-optimiser step; ``--top-ops N`` adds the N operators with the most self CPU time from
+optimiser step. ``--stage eval`` times the test-time forward instead: the model and
+its panoptic read-out (``predict``) in eval mode without gradients, over the val scenes
+in order with the state carried, as ``tools/test.py`` runs them (metrics not computed).
+``--top-ops N`` adds the N operators with the most self CPU time from
 a ``torch.profiler`` pass. Nothing is saved but ``--json``. ``tools/bench_model.py``
 times the model on random inputs instead, beside SGE and the paper-scale config.
 The work is done by ``sgetaichi.training.step_profile``.
@@ -33,7 +37,9 @@ def parse_args(argv=None):
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("config", help="YAML config (see configs/)")
     p.add_argument("overrides", nargs="*", help="key=value config overrides, e.g. train.num_threads=1")
-    p.add_argument("--stage", choices=("single", "multi"), default="single", help="which stage's step")
+    p.add_argument("--stage", choices=("single", "multi", "eval"), default="single",
+                   help="which stage's training step, or eval: the test-time forward and read-out over the val "
+                        "scenes, the state carried (default single)")
     p.add_argument("--iters", type=int, default=10, help="timed iterations (default 10)")
     p.add_argument("--warmup", type=int, default=3, help="untimed iterations first (Taichi compiles; default 3)")
     p.add_argument("--top-ops", type=int, default=0, help="also list this many operators by self CPU time")

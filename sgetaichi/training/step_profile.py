@@ -102,9 +102,9 @@ def _table(seconds: dict, iters: int, total: float) -> list[dict]:
     if "forward" in per:
         per["forward/(model's own code)"] = per["forward"] - children
     order = (["data"] + sorted(k for k in per if k.startswith("forward/")) +
-             ["forward", "warm-up frames", "losses", "backward", "optimiser step", "rest of the step"])
+             ["forward", "warm-up frames", "predict", "losses", "backward", "optimiser step", "rest of the step"])
     per["rest of the step"] = per.pop("step") - sum(per.get(k, 0.0) for k in
-                                                    ("forward", "warm-up frames", "losses", "backward",
+                                                    ("forward", "warm-up frames", "predict", "losses", "backward",
                                                      "optimiser step"))
     it = total / iters
     return [{"part": k, "seconds": per[k], "pct": 100.0 * per[k] / it} for k in order if k in per]
@@ -177,6 +177,75 @@ class _StepRunner:
                 "parts": _table(dict(self.clock.seconds), iters, total), "threads": self.threads}
 
 
+class _EvalRunner(_StepRunner):
+    """The evaluation forward of one trainer's model: ``model(batch, state)`` then ``model.predict``,
+    under ``torch.no_grad`` in eval mode, over the val split's frames in scene order with the state
+    carried as :func:`~.evaluate.evaluate` carries it (fresh at each scene's first frame).
+
+    The same interface as :class:`_StepRunner`, so :func:`profile_steps` and :func:`compare_steps`
+    time the test-time forward with ``stage="eval"``; the parts are each sub-module's forward and
+    ``predict`` (the panoptic read-out and the tracker). Metrics are not computed.
+    """
+
+    def __init__(self, trainer, cpu_clock: bool = False):
+        from .eval_data import build_eval_dataset
+
+        self.trainer, self.stage = trainer, "eval"
+        self.dataset = build_eval_dataset(trainer.cfg, trainer.comp)
+        self.clock = PartClock(cuda=trainer.device.type == "cuda", cpu=cpu_clock)
+        self.source = self._frames()
+        self.state = None
+        self.wall, self.cpu = [], []
+
+    def _frames(self):
+        from .evaluate import scene_sequences
+
+        seqs = scene_sequences(self.dataset)
+        while True:
+            for _, indices in seqs:
+                for j, i in enumerate(indices):
+                    yield j == 0, self.dataset[i]
+
+    def prepare(self, steps: int) -> None:
+        pass
+
+    def one(self, where: str, timed: bool) -> None:
+        clock, t = self.clock, self.trainer
+        model = t.model
+        was_training = model.training
+        model.eval()
+        torch.set_num_threads(self.threads)
+        clock.hook_module(model, "forward")
+        for name, child in model.named_children():
+            clock.hook_module(child, f"forward/{name}", within="forward")
+        clock.wrap(model, "predict", "predict")
+        try:
+            clock.on = timed
+            first, item = next(self.source)
+            if first:
+                self.state = None
+            w0, c0 = time.perf_counter(), time.process_time()
+            clock.start("data")
+            batch = to_device(t.comp.collate([item]), t.device)
+            clock.stop("data")
+            clock.start("step")
+            with torch.no_grad():
+                out, self.state = model(batch, self.state)
+                _, self.state = model.predict(out, self.state)
+            clock.stop("step")
+            if timed:
+                self.wall.append(time.perf_counter() - w0)
+                self.cpu.append(time.process_time() - c0)
+        finally:
+            clock.on = False
+            clock.remove()
+            model.train(was_training)
+
+
+def _runner(trainer, stage: str, cpu_clock: bool):
+    return _EvalRunner(trainer, cpu_clock) if stage == "eval" else _StepRunner(trainer, stage, cpu_clock)
+
+
 def _median(xs: list[float]) -> float:
     s = sorted(xs)
     n = len(s)
@@ -190,7 +259,8 @@ def profile_steps(trainer, stage: str = "single", iters: int = 10, warmup: int =
     Args:
         trainer: a :class:`~.trainer.Trainer` (its model, data and step are used; its
             work dir is not written).
-        stage: ``"single"`` or ``"multi"``.
+        stage: ``"single"`` or ``"multi"`` (a training step), or ``"eval"`` (the test-time
+            forward and read-out, :class:`_EvalRunner`).
         iters, warmup: timed and untimed iterations (the first ones compile Taichi kernels).
         top_ops: > 0 adds a ``torch.profiler`` pass of ``op_iters`` more iterations and
             returns that many operators by self CPU time.
@@ -206,7 +276,7 @@ def profile_steps(trainer, stage: str = "single", iters: int = 10, warmup: int =
     """
     if iters < 1 or warmup < 0:
         raise ValueError(f"iters must be >= 1 and warmup >= 0, got {iters} and {warmup}")
-    run = _StepRunner(trainer, stage, cpu_clock)
+    run = _runner(trainer, stage, cpu_clock)
     run.prepare(warmup + iters + op_iters)
     for i in range(warmup):
         run.one(f"profile warm-up {i}", timed=False)
@@ -232,7 +302,7 @@ def compare_steps(trainers: dict, stage: str = "single", iters: int = 10, warmup
         raise ValueError(f"iters must be >= 1 and warmup >= 0, got {iters} and {warmup}")
     if len(trainers) < 2:
         raise ValueError(f"compare_steps needs at least two trainers, got {len(trainers)}")
-    runs = {name: _StepRunner(t, stage, cpu_clock) for name, t in trainers.items()}
+    runs = {name: _runner(t, stage, cpu_clock) for name, t in trainers.items()}
     for r in runs.values():
         r.prepare(warmup + iters)
     for i in range(warmup):

@@ -124,3 +124,30 @@ def test_the_allocator_setting_is_checked_and_applied_once():
     import ctypes.util
     if ctypes.util.find_library("c"):   # glibc hosts (Linux): mallopt accepts all three settings
         assert configure_allocator("keep") is True
+
+
+def test_the_eval_stage_times_the_test_time_forward_with_the_state_carried(tmp_path):
+    """stage "eval": model(batch, state) + predict in eval mode, no gradients, no optimiser step; the
+    state is fresh at each val scene's first frame (2 scenes of 4 frames here) and carried otherwise."""
+    t = trainer(tmp_path)
+    before = {n: p.detach().clone() for n, p in t.model.named_parameters()}
+    seen = []
+    forward = t.model.forward
+
+    def spy(batch, state=None):
+        seen.append((int(batch["frame_index"][0]), state is None, t.model.training, torch.is_grad_enabled()))
+        return forward(batch, state)
+
+    t.model.forward = spy
+    res = profile_steps(t, "eval", iters=5, warmup=1)
+    del t.model.forward
+    assert all(torch.equal(p, before[n]) for n, p in t.model.named_parameters())
+    assert [f for f, *_ in seen] == [0, 1, 2, 3, 0, 1]          # the val scenes in order, then around again
+    assert [fresh for _, fresh, *_ in seen] == [True, False, False, False, True, False]
+    assert not any(training or grad for *_, training, grad in seen)
+    assert t.model.training                                      # the trainer's mode is given back
+    p = parts(res)
+    assert p["predict"] > 0 and p["forward"] > 0 and "backward" not in p and "optimiser step" not in p
+    top = sum(p[k] for k in ("data", "forward", "predict", "rest of the step"))
+    assert top == pytest.approx(res["seconds_per_iteration"], rel=0.05, abs=2e-3)
+    assert res["stage"] == "eval" and res["iterations"] == 5
