@@ -28,14 +28,19 @@ model:
     coarse: {num_queries: 128}
     fine: {num_queries: 1024}
     point_transformer: {layers: 2, dim: 64, heads: 4, window: 256, deform_points: 4, ffn_ratio: 2.0}
+    # the fine stream alone is decoded into Gaussians (the authors' SGE configs); the coarse queries
+    # still run through the point transformer
+    decode_streams: [fine]
   splat: {embed_dim: 32}
   fusion: {channels: 64, mid_channels: 16}
   decoder: {layers: 2, dim: 64, heads: 4, instance_queries: 48, semantic_queries: 16, deform_points: 4,
             ffn_ratio: 2.0}
   # voxel_semantic_weight: dense CE on the fused volume; thing_weight: thing voxels x5 in the dense
   # losses; image_semantic_weight: a 2D class loss on LiDAR-projected voxel labels (each measured on
-  # its own: docs/results_levers.md)
-  loss: {num_points: 4096, voxel_semantic_weight: 5.0, thing_weight: 5.0, image_semantic_weight: 1.0}
+  # its own: docs/results_levers.md); region observed: the dense and decoder losses count the voxels
+  # that some frame of the clip saw, moved by the ego poses (docs/results_state.md, recipe R)
+  loss: {num_points: 4096, voxel_semantic_weight: 5.0, thing_weight: 5.0, image_semantic_weight: 1.0,
+         region: observed}
   # classes and occupancy from that voxel head, ids from the instance queries (a test-time choice,
   # against LaGS' mask fusion: docs/results_levers.md, "Classes from the voxel head"; the paper-scale
   # configs keep "queries")
@@ -47,8 +52,11 @@ train:
   optimizer: {lr: 2.0e-3, backbone_lr: 2.0e-3, weight_decay: 0.01}   # a from-scratch backbone: one rate
   schedule: {warmup_iters: 20, warmup_ratio: 0.01, min_lr_ratio: 0.01}
   ema: {enabled: false}
-  single: {epochs: 1, max_iters: 1100, augment: {flip_prob: 0.5, max_rotation_deg: 5.0}}
-  multi: {epochs: 1, max_iters: 80, clip_len: 2}
+  # warm-up in both stages, as the paper's f1p7: every single-frame sample is 2 warm-up frames
+  # (the encoder only, no gradient) + 1 supervised, so SGE's carried state trains from the first
+  # iteration; the per-frame model carries nothing and skips them (docs/sge.md, "Training: warm-up clips")
+  single: {epochs: 1, max_iters: 1100, warmup_frames: 2, augment: {flip_prob: 0.5, max_rotation_deg: 5.0}}
+  multi: {epochs: 1, max_iters: 80, clip_len: 2, warmup_frames: 2}
   log_interval: 5
   checkpoint_interval: 100
   keep_checkpoints: 2

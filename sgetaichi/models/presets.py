@@ -1,8 +1,9 @@
 """Overrides of ``DEFAULTS`` for named scales (copy into configs/*.yaml as the model section).
 
 CPU_TINY trains on 2 CPU cores: images ~384x168 (features at stride 8), a 100x100x8 grid at 0.8 m,
-64-channel features, 128 coarse + 1024 fine Gaussians, 2 point-transformer
-layers, 2 decoder layers with 48 instance queries.
+64-channel features, 128 coarse + 1024 fine queries (the fine ones decoded into Gaussians),
+2 point-transformer layers, 2 decoder layers with 48 instance queries; the losses over the
+clip's observed voxels.
 """
 from __future__ import annotations
 
@@ -17,12 +18,18 @@ CPU_TINY = {
         "coarse": {"num_queries": 128},
         "fine": {"num_queries": 1024},
         "point_transformer": {"layers": 2, "dim": 64, "heads": 4, "window": 256, "deform_points": 4, "ffn_ratio": 2.0},
+        # the fine stream alone is decoded (the authors' SGE configs): the coarse one, fresh each
+        # frame, would be a second path around SGE's carried state
+        "decode_streams": ["fine"],
     },
     "splat": {"embed_dim": 32},
     "fusion": {"channels": 64, "mid_channels": 16},
     "decoder": {"layers": 2, "dim": 64, "heads": 4, "instance_queries": 48, "semantic_queries": 16,
                 "deform_points": 4, "ffn_ratio": 2.0},
-    "loss": {"num_points": 4096, "voxel_semantic_weight": 5.0, "thing_weight": 5.0, "image_semantic_weight": 1.0},
+    # region "observed": the dense and decoder losses count the voxels some frame of the clip saw
+    # (moved by the ego poses), which rewards what the carried state remembers (docs/results_state.md)
+    "loss": {"num_points": 4096, "voxel_semantic_weight": 5.0, "thing_weight": 5.0, "image_semantic_weight": 1.0,
+             "region": "observed"},
     "panoptic": {"semantics": "voxel_head"},
 }
 

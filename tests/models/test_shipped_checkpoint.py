@@ -3,16 +3,16 @@
 A small slice of the tiny world (one val scene of 3 frames, generated from its seed)
 is scored with ``checkpoints/cpu_tiny.pth`` and ``checkpoints/cpu_tiny_sge.pth``. The
 figures were measured when they were shipped. What they guard: the rows of the README's model
-table (``cpu_tiny.pth``: val mIoU 24.8, things 5.1, STQ 2.8, AQ 0.31; ``cpu_tiny_sge.pth``: 24.0 /
-4.3 / 2.1 / 0.18, from ``checkpoints/<name>.results.json``) are scored by the same code path on
+table (``cpu_tiny.pth``: val mIoU 23.2, things 4.2, STQ 2.4, AQ 0.25; ``cpu_tiny_sge.pth``: 22.9 /
+3.1 / 2.1 / 0.18, from ``checkpoints/<name>.results.json``) are scored by the same code path on
 the full val split, so a change that breaks inference, a checkpoint's layout, the per-frame
 encoder's behaviour or SGE's streaming state step (the slice streams 3 frames with the state
 carried) moves these slice figures and fails here, in seconds instead of the full val run.
 
 The comparison allows ``TOLERANCE`` (0.05 on the x100 scale the docs print): torch on one thread
 and on two must both pass. Sums whose last bits depend on the thread count feed SGE's sampling
-and pruning; they have moved its slice figures in the 4th digit (1e-4) on some hosts, and on the
-host that re-measured these both thread counts gave every figure to all digits. Any real change
+and pruning, and the per-frame model's reductions; they move the slice figures in the 4th digit
+(up to 3.1e-4 when these were re-measured). Any real change
 of the model moves them by far more (a splat in the wrong mode moves the volumes by 0.5).
 """
 from pathlib import Path
@@ -21,23 +21,19 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[2]
 
-# measured when shipped (per-frame: the recipe on the 384x168 tiny world, seed 2; SGE: its
-# 950 + 140-iteration schedule on that world, seed 1), and again when the CPU configs took their
-# classes from the voxel head (model.panoptic.semantics: voxel_head; the weights are unchanged):
+# measured when shipped (both: seed 0 of the CPU recipe that trains SGE's state, docs/results_state.md's
+# recipe R, which configs/cpu_tiny.yaml and cpu_tiny_sge.yaml adopted; classes from the voxel head):
 #   tools/test.py configs/<name>.yaml checkpoints/<name>.pth data.root=SLICE
-# on one and on two torch threads (the same values on both, to every digit, when re-measured).
+# on one torch thread; on two, SGE gave every figure to all digits and the per-frame model moved by
+# at most 3.1e-4 (IoU; mIoU 1.2e-4), inside the tolerance.
 # Each figure guards the README model-table figure of the same name for that checkpoint.
-# SGE re-measured (weights unchanged) when the state's eligibility went back to the paper's OR rule
-# (rho >= tau_rho or alpha >= tau_alpha; docs/engine_state.md): under the AND rule it scored
-# mIoU 0.29982780797054376, IoU 0.8374376039933444, STQ 0.04768476551827291, AQ 0.007583809113383037,
-# mIoU_things 0.03352391401700325 here
-PINNED = {"cpu_tiny": {"mIoU": 0.2920458219065292, "IoU": 0.7803797790561523, "STQ": 0.0550582553235217,
-                       "AQ": 0.010379917300239018, "mIoU_things": 0.03403336264514438},
-          "cpu_tiny_sge": {"mIoU": 0.3006596626098211, "IoU": 0.8418910631655238, "STQ": 0.04832973433639714,
-                           "AQ": 0.007768794791930385, "mIoU_things": 0.035347911524681745}}
+PINNED = {"cpu_tiny": {"mIoU": 0.28127086703765186, "IoU": 0.7670773237179487, "STQ": 0.03318429984244036,
+                       "AQ": 0.003915079324178915, "mIoU_things": 0.03730136688460042},
+          "cpu_tiny_sge": {"mIoU": 0.28791878505960283, "IoU": 0.7322996183206106, "STQ": 0.055085663483519905,
+                           "AQ": 0.010539188406173057, "mIoU_things": 0.027123707832321327}}
 TOLERANCE = 5e-4   # absolute, on the 0-1 scale: 0.05 points of the x100 figures
-SHIPPED = {"cpu_tiny": "cpu_tiny.pth (README model table: mIoU 24.8, things 5.1, IoU 80.4, STQ 2.8, AQ 0.31)",
-           "cpu_tiny_sge": "cpu_tiny_sge.pth (README model table: mIoU 24.0, things 4.2, IoU 79.4, STQ 2.1, AQ 0.18)"}
+SHIPPED = {"cpu_tiny": "cpu_tiny.pth (README model table: mIoU 23.2, things 4.2, IoU 77.4, STQ 2.4, AQ 0.25)",
+           "cpu_tiny_sge": "cpu_tiny_sge.pth (README model table: mIoU 22.9, things 3.1, IoU 75.9, STQ 2.1, AQ 0.18)"}
 
 
 @pytest.fixture(scope="module")
@@ -95,6 +91,6 @@ def test_shipped_results_files_hold_the_model_table_figures():
     table); they were scored with the config's classes (the voxel head) at the shipped step."""
     import json
 
-    for name, step in (("cpu_tiny", 1180), ("cpu_tiny_sge", 1090)):
+    for name, step in (("cpu_tiny", 1180), ("cpu_tiny_sge", 1180)):
         res = json.loads((REPO / "checkpoints" / f"{name}.results.json").read_text())
         assert res["config"] == f"configs/{name}.yaml" and res["global_step"] == step

@@ -80,9 +80,9 @@ import warnings  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 SHIPPED = Path(__file__).resolve().parents[2] / "checkpoints" / "cpu_tiny.pth"
-# content_hash(model state dict) of checkpoints/cpu_tiny.pth as shipped (the recipe on the 384x168 tiny
-# world, seed 2): the file must hold exactly those weights.
-SHIPPED_MODEL_SHA256 = "c1dc48ec67a8cb856a58af003b81b2c82ff9fdc83eebea6dd011074edf5cb939"
+# content_hash(model state dict) of checkpoints/cpu_tiny.pth as shipped (seed 0 of the CPU recipe
+# that trains SGE's state, docs/results_state.md): the file must hold exactly those weights.
+SHIPPED_MODEL_SHA256 = "5af33bd67c9ebf96966983116ad87de4846a9c811845c3fe7dac71983d3c20dc"
 
 
 def flip_tensor_byte(path, tensor: torch.Tensor, at: int) -> None:
