@@ -203,8 +203,8 @@ SGE_TINY = __import__("pathlib").Path(__file__).resolve().parents[2] / "configs"
 
 
 @pytest.mark.parametrize("override, value", [
-    ("model.fusion.volume=false", False), ("model.loss.region=observed", "observed"), ("model.loss.region=all", "all"),
-    ("model.encoder.decode_streams=[fine]", ["fine"]), ("train.single.warmup_frames=7", 7),
+    ("model.fusion.volume=false", False), ("model.loss.region=camera", "camera"), ("model.loss.region=all", "all"),
+    ("model.encoder.decode_streams=[coarse, fine]", ["coarse", "fine"]), ("train.single.warmup_frames=7", 7),
     ("train.multi.warmup_frames=5", 5), ("train.multi.clip_len=3", 3)])
 def test_the_sge_ablation_keys_take_their_values(override, value):
     cfg = load_config(SGE_TINY, [override])
@@ -214,11 +214,21 @@ def test_the_sge_ablation_keys_take_their_values(override, value):
     assert node == value
 
 
-def test_the_sge_ablation_keys_default_to_the_earlier_behaviour():
-    cfg = load_config(SGE_TINY)
-    m = cfg["model"]
-    assert m["fusion"]["volume"] is True and m["loss"]["region"] == "camera"
-    assert m["encoder"]["decode_streams"] == ["coarse", "fine"] and cfg["train"]["single"]["warmup_frames"] == 0
+def test_the_sge_ablation_keys_default_to_the_earlier_behaviour_and_the_cpu_configs_set_recipe_r():
+    from sgetaichi.config import TRAIN_DEFAULTS
+    from sgetaichi.models import DEFAULTS
+
+    assert DEFAULTS["fusion"]["volume"] is True and DEFAULTS["loss"]["region"] == "camera"
+    assert DEFAULTS["encoder"]["decode_streams"] == ["coarse", "fine"]
+    assert TRAIN_DEFAULTS["single"]["warmup_frames"] == 0 and TRAIN_DEFAULTS["multi"]["warmup_frames"] == 0
+    # configs/cpu_tiny*.yaml: recipe R of docs/results_state.md, the same for both encoders
+    for path in (SGE_TINY, SGE_TINY.parent / "cpu_tiny.yaml"):
+        cfg = load_config(path)
+        m, t = cfg["model"], cfg["train"]
+        assert m["fusion"]["volume"] is True and m["loss"]["region"] == "observed", path
+        assert m["encoder"]["decode_streams"] == ["fine"] and t["single"]["warmup_frames"] == 2, path
+        assert (t["single"]["max_iters"], t["multi"]["max_iters"], t["multi"]["clip_len"],
+                t["multi"]["warmup_frames"]) == (1100, 80, 2, 2), path
 
 
 @pytest.mark.parametrize("override, message", [
