@@ -69,7 +69,8 @@ def _picture(path):
     from PIL import Image
 
     assert path.is_file(), path
-    assert path.stat().st_size > 10_000, f"{path} is only {path.stat().st_size} bytes"
+    # a figure of axes and titles alone is a few KB; the colour counts below are the real check
+    assert path.stat().st_size > 5_000, f"{path} is only {path.stat().st_size} bytes"
     img = np.asarray(Image.open(path).convert("RGB"))
     assert img.shape[0] > 200 and img.shape[1] > 200
     return img

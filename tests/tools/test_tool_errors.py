@@ -50,6 +50,7 @@ CASES = {
                                   [str(t / "nope.pth")]),
     "state_stats.py": lambda t: (["configs/cpu_tiny_sge.yaml", t / "nope.pth", "--ti-arch", "cpu"],
                                  [str(t / "nope.pth")]),
+    "compare_seeds.py": lambda t: (["--a", t / "nope.json", "--b", t / "nope.json"], [str(t / "nope.json")]),
     "plot_results.py": lambda t: (["--logs", f"pf={t / 'nope.csv'}", "--curves", t / "c.png"], [str(t / "nope.csv")]),
     "quickstart.py": lambda t: (["--preset", "test", "--data", t, "--out", t / "qs"], [f"{t} exists but holds"]),
 }
