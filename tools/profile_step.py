@@ -46,6 +46,9 @@ def parse_args(argv=None):
     p.add_argument("--op-iters", type=int, default=2, help="iterations of the profiler pass (default 2)")
     p.add_argument("--by-shape", action="store_true", help="split the operator list by input shapes (one row "
                                                           "per layer size)")
+    p.add_argument("--by-kind", action="store_true", help="also sum every operator of the profiler pass by kind "
+                                                         "(3D / 2D convolutions, matrix products, Taichi kernels, passes "
+                                                         "over large tensors, small operators)")
     p.add_argument("--compare", action="append", default=[], metavar="OVERRIDES",
                    help="a variant to time alternately with the config as given: space-separated key=value "
                         "overrides (repeatable)")
@@ -83,7 +86,7 @@ def main(argv=None) -> int:
             trainers[name] = Trainer(cfg, f"{work}/{i}", comp, ctx)
         if len(trainers) == 1:
             res = profile_steps(trainers["as given"], args.stage, args.iters, args.warmup, args.top_ops,
-                                args.op_iters, args.cpu_clock, args.by_shape)
+                                args.op_iters, args.cpu_clock, args.by_shape, args.by_kind)
             text = format_profile(res)
         else:
             res = compare_steps(trainers, args.stage, args.iters, args.warmup, args.cpu_clock)

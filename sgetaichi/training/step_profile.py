@@ -253,7 +253,8 @@ def _median(xs: list[float]) -> float:
 
 
 def profile_steps(trainer, stage: str = "single", iters: int = 10, warmup: int = 3,
-                  top_ops: int = 0, op_iters: int = 2, cpu_clock: bool = False, by_shape: bool = False) -> dict:
+                  top_ops: int = 0, op_iters: int = 2, cpu_clock: bool = False, by_shape: bool = False,
+                  by_kind: bool = False) -> dict:
     """Time ``iters`` training iterations of ``stage`` after ``warmup`` untimed ones.
 
     Args:
@@ -267,6 +268,8 @@ def profile_steps(trainer, stage: str = "single", iters: int = 10, warmup: int =
         cpu_clock: split the parts by process CPU time instead of wall time (steadier on a
             shared host; with one thread the two agree on an idle one).
         by_shape: the operator rows split by input shapes (one row per layer size).
+        by_kind: also every operator of the profiler pass summed by :func:`op_kind`, as
+            ``op_kinds`` (a profiler pass runs when ``top_ops`` or ``by_kind`` asks for one).
 
     Returns:
         {"stage", "iterations", "seconds_per_iteration", "cpu_seconds_per_iteration",
@@ -283,7 +286,8 @@ def profile_steps(trainer, stage: str = "single", iters: int = 10, warmup: int =
     for i in range(iters):
         run.one(f"profile iteration {i}", timed=True)
     res = run.result()
-    res["top_ops"] = _top_ops(run, top_ops, op_iters, by_shape) if top_ops > 0 else []
+    res["top_ops"], res["op_kinds"] = (_top_ops(run, top_ops, op_iters, by_shape, by_kind)
+                                       if top_ops > 0 or by_kind else ([], []))
     return res
 
 
@@ -318,8 +322,62 @@ def compare_steps(trainers: dict, stage: str = "single", iters: int = 10, warmup
     return {"variants": res, "reference": ref, "ratios": ratios}
 
 
-def _top_ops(run: _StepRunner, top_ops: int, op_iters: int, by_shape: bool = False) -> list[dict]:
-    """The ``top_ops`` operators with the most self CPU time over ``op_iters`` more iterations.
+OP_KINDS = ("3D convolutions 3x3x3", "3D convolutions 1x1x1", "2D convolutions", "matrix products and attention",
+            "Taichi kernels", "passes over large tensors", "small operators")
+LARGE = 1_000_000   # elements: a (16, 100, 100, 8) volume is 1.28 M; image features of 6 cameras are below
+
+
+def _numel(shape) -> int:
+    n = 1
+    for d in shape:
+        n *= int(d)
+    return n
+
+
+def op_kind(name: str, shapes) -> str:
+    """Which of :data:`OP_KINDS` one profiled operator is, from its name and input shapes.
+
+    Convolutions (forward or backward) by their weight's rank and kernel, matrix products and
+    attention by name, Taichi kernels by their autograd function's name; any other operator is a
+    pass over a large tensor when one of its inputs holds at least :data:`LARGE` elements (the
+    memory-bound work on the voxel volumes), else a small operator (dispatch-bound).
+    """
+    shapes = [list(x) for x in (shapes or []) if isinstance(x, (list, tuple))]
+    if "conv" in name and "transpose" not in name:
+        weights = [x for x in shapes if len(x) in (4, 5) and x and all(isinstance(d, int) for d in x)]
+        kernels = [x for x in weights if len(x) == 5 and x[2] == x[3] == x[4] and x[2] in (1, 3)]
+        if any(len(x) == 5 for x in weights):
+            # a conv3d call's inputs are (input, weight, ...): the weight is a 5D shape whose
+            # trailing dims are the kernel; the backward lists (grad, input, weight, ...)
+            k = [x for x in kernels if x[2] == 3]
+            return "3D convolutions 3x3x3" if k else "3D convolutions 1x1x1"
+        if weights:
+            return "2D convolutions"
+    if any(t in name for t in ("mm", "linear", "matmul", "scaled_dot_product", "einsum", "baddbmm")):
+        return "matrix products and attention"
+    if not name.startswith("aten::") and ("Function" in name or "taichi" in name.lower()):
+        return "Taichi kernels"
+    if any(_numel(x) >= LARGE for x in shapes):
+        return "passes over large tensors"
+    return "small operators"
+
+
+def _op_kinds(events, op_iters: int) -> list[dict]:
+    """Every profiled operator's self CPU time summed by :func:`op_kind` (per iteration)."""
+    total = sum(e.self_cpu_time_total for e in events) or 1.0
+    acc = {k: [0.0, 0] for k in OP_KINDS}
+    for e in events:
+        kind = op_kind(e.key, getattr(e, "input_shapes", None))
+        acc[kind][0] += e.self_cpu_time_total
+        acc[kind][1] += e.count
+    return [{"kind": k, "self_cpu_s": v[0] / 1e6 / op_iters, "pct": 100.0 * v[0] / total,
+             "calls": v[1] // op_iters, "us_per_call": v[0] / max(v[1], 1)} for k, v in acc.items()]
+
+
+def _top_ops(run: _StepRunner, top_ops: int, op_iters: int, by_shape: bool = False,
+             by_kind: bool = False) -> tuple[list[dict], list[dict]]:
+    """The ``top_ops`` operators with the most self CPU time over ``op_iters`` more iterations,
+    and with ``by_kind`` every operator's time summed by :func:`op_kind` (else an empty list).
 
     Each row gives the profiler's FLOP estimate where it has one (convolutions and matrix
     products), so a row's achieved GFLOP/s says how close the operator runs to the core's
@@ -327,9 +385,13 @@ def _top_ops(run: _StepRunner, top_ops: int, op_iters: int, by_shape: bool = Fal
     """
     from torch.profiler import ProfilerActivity, profile
 
-    with profile(activities=[ProfilerActivity.CPU], record_shapes=by_shape, with_flops=True) as prof:
+    with profile(activities=[ProfilerActivity.CPU], record_shapes=by_shape or by_kind, with_flops=True) as prof:
         for i in range(op_iters):
             run.one(f"profiler iteration {i}", timed=False)
+    kinds = []
+    if by_kind:
+        shaped = [e for e in prof.key_averages(group_by_input_shape=True) if e.self_cpu_time_total > 0]
+        kinds = _op_kinds(shaped, op_iters)
     events = [e for e in prof.key_averages(group_by_input_shape=by_shape) if e.self_cpu_time_total > 0]
     events.sort(key=lambda e: e.self_cpu_time_total, reverse=True)
     all_self = sum(e.self_cpu_time_total for e in events) or 1.0
@@ -342,7 +404,7 @@ def _top_ops(run: _StepRunner, top_ops: int, op_iters: int, by_shape: bool = Fal
         if by_shape:
             row["shapes"] = str(e.input_shapes)
         rows.append(row)
-    return rows
+    return rows, kinds
 
 
 def format_profile(res: dict) -> str:
@@ -361,6 +423,11 @@ def format_profile(res: dict) -> str:
                          f"{r.get('gflop', 0):>8.2f}{rate}")
             if "shapes" in r:
                 lines.append(f"    {r['shapes'][:150]}")
+    if res.get("op_kinds"):
+        lines += ["", f"{'every operator by kind (self CPU, profiler on)':<48}{'s / iter':>10}{'%':>8}{'calls':>8}"
+                      f"{'us / call':>11}"]
+        lines += [f"{r['kind']:<48}{r['self_cpu_s']:>10.4f}{r['pct']:>8.1f}{r['calls']:>8}{r['us_per_call']:>11.1f}"
+                  for r in res["op_kinds"]]
     return "\n".join(lines)
 
 

@@ -151,3 +151,29 @@ def test_the_eval_stage_times_the_test_time_forward_with_the_state_carried(tmp_p
     top = sum(p[k] for k in ("data", "forward", "predict", "rest of the step"))
     assert top == pytest.approx(res["seconds_per_iteration"], rel=0.05, abs=2e-3)
     assert res["stage"] == "eval" and res["iterations"] == 5
+
+
+def test_op_kinds_sort_operators_by_what_they_work_on():
+    from sgetaichi.training.step_profile import op_kind
+
+    vol = [1, 16, 100, 100, 8]
+    assert op_kind("aten::mkldnn_convolution", [vol, [16, 16, 3, 3, 3], [], []]) == "3D convolutions 3x3x3"
+    assert op_kind("aten::convolution_backward", [vol, vol, [16, 16, 3, 3, 3], []]) == "3D convolutions 3x3x3"
+    assert op_kind("aten::slow_conv3d_forward", [vol, [48, 16, 1, 1, 1], []]) == "3D convolutions 1x1x1"
+    assert op_kind("aten::mkldnn_convolution", [[6, 64, 21, 48], [64, 64, 3, 3], []]) == "2D convolutions"
+    assert op_kind("aten::addmm", [[64], [6048, 64], [64, 64]]) == "matrix products and attention"
+    assert op_kind("aten::_scaled_dot_product_flash_attention_for_cpu", [[1, 4, 128, 16]]) == \
+        "matrix products and attention"
+    assert op_kind("_SplatFunction", [[1152, 3]]) == "Taichi kernels"
+    assert op_kind("aten::native_batch_norm", [vol, [16], [16]]) == "passes over large tensors"
+    assert op_kind("aten::add", [[4096, 64], [4096, 64], []]) == "small operators"
+    assert op_kind("aten::cat", [[], []]) == "small operators"       # a tensor list's shapes are not recorded
+
+
+def test_profile_by_kind_covers_every_operator(tmp_path):
+    t = trainer(tmp_path)
+    res = profile_steps(t, "single", iters=1, warmup=1, op_iters=1, by_kind=True)
+    kinds = {r["kind"]: r for r in res["op_kinds"]}
+    assert sum(r["pct"] for r in kinds.values()) == pytest.approx(100.0)
+    assert kinds["small operators"]["calls"] > 0 and res["top_ops"] == []
+    assert "every operator by kind" in format_profile(res)
