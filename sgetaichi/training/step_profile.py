@@ -143,24 +143,42 @@ class _StepRunner:
 
     def one(self, where: str, timed: bool) -> None:
         """One iteration; with ``timed`` its parts and its wall / CPU seconds are recorded."""
-        clock, t = self.clock, self.trainer
+        clock = self.clock
         torch.set_num_threads(self.threads)
-        _install(clock, t)   # after the scheduler, whose own wrapper of the optimiser's step stays inside
+        self._install()
         try:
             clock.on = timed
+            fetched = self._fetch()
             w0, c0 = time.perf_counter(), time.process_time()
             clock.start("data")
-            batch = to_device(next(self.source), t.device)
+            batch = self._batch(fetched)
             clock.stop("data")
             clock.start("step")
-            t._step(batch, self.stage, where)
+            self._run(batch, where)
             clock.stop("step")
             if timed:
                 self.wall.append(time.perf_counter() - w0)
                 self.cpu.append(time.process_time() - c0)
         finally:
             clock.on = False
-            clock.remove()
+            self._uninstall()
+
+    # the pieces :meth:`one` is made of; :class:`_EvalRunner` replaces them
+    def _install(self) -> None:
+        _install(self.clock, self.trainer)   # after the scheduler, whose own wrapper of the optimiser's step stays inside
+
+    def _uninstall(self) -> None:
+        self.clock.remove()
+
+    def _fetch(self):
+        """Untimed work before the iteration's clock starts (nothing for a training step)."""
+        return None
+
+    def _batch(self, fetched):
+        return to_device(next(self.source), self.trainer.device)
+
+    def _run(self, batch, where: str) -> None:
+        self.trainer._step(batch, self.stage, where)
 
     @property
     def threads(self) -> int:
@@ -209,37 +227,33 @@ class _EvalRunner(_StepRunner):
     def prepare(self, steps: int) -> None:
         pass
 
-    def one(self, where: str, timed: bool) -> None:
-        clock, t = self.clock, self.trainer
-        model = t.model
-        was_training = model.training
+    def _install(self) -> None:
+        model = self.trainer.model
+        self._was_training = model.training
         model.eval()
-        torch.set_num_threads(self.threads)
-        clock.hook_module(model, "forward")
+        self.clock.hook_module(model, "forward")
         for name, child in model.named_children():
-            clock.hook_module(child, f"forward/{name}", within="forward")
-        clock.wrap(model, "predict", "predict")
-        try:
-            clock.on = timed
-            first, item = next(self.source)
-            if first:
-                self.state = None
-            w0, c0 = time.perf_counter(), time.process_time()
-            clock.start("data")
-            batch = to_device(t.comp.collate([item]), t.device)
-            clock.stop("data")
-            clock.start("step")
-            with torch.no_grad():
-                out, self.state = model(batch, self.state)
-                _, self.state = model.predict(out, self.state)
-            clock.stop("step")
-            if timed:
-                self.wall.append(time.perf_counter() - w0)
-                self.cpu.append(time.process_time() - c0)
-        finally:
-            clock.on = False
-            clock.remove()
-            model.train(was_training)
+            self.clock.hook_module(child, f"forward/{name}", within="forward")
+        self.clock.wrap(model, "predict", "predict")
+
+    def _uninstall(self) -> None:
+        self.clock.remove()
+        self.trainer.model.train(self._was_training)
+
+    def _fetch(self):
+        first, item = next(self.source)
+        if first:
+            self.state = None
+        return item
+
+    def _batch(self, item):
+        return to_device(self.trainer.comp.collate([item]), self.trainer.device)
+
+    def _run(self, batch, where: str) -> None:
+        model = self.trainer.model
+        with torch.no_grad():
+            out, self.state = model(batch, self.state)
+            _, self.state = model.predict(out, self.state)
 
 
 def _runner(trainer, stage: str, cpu_clock: bool):
