@@ -14,6 +14,7 @@ The timers read ``time.perf_counter``; on CUDA each one first waits for the devi
 from __future__ import annotations
 
 import functools
+import math
 import time
 from collections import defaultdict
 
@@ -341,13 +342,6 @@ OP_KINDS = ("3D convolutions 3x3x3", "3D convolutions 1x1x1", "2D convolutions",
 LARGE = 1_000_000   # elements: a (16, 100, 100, 8) volume is 1.28 M; image features of 6 cameras are below
 
 
-def _numel(shape) -> int:
-    n = 1
-    for d in shape:
-        n *= int(d)
-    return n
-
-
 def op_kind(name: str, shapes) -> str:
     """Which of :data:`OP_KINDS` one profiled operator is, from its name and input shapes.
 
@@ -358,20 +352,18 @@ def op_kind(name: str, shapes) -> str:
     """
     shapes = [list(x) for x in (shapes or []) if isinstance(x, (list, tuple))]
     if "conv" in name and "transpose" not in name:
-        weights = [x for x in shapes if len(x) in (4, 5) and x and all(isinstance(d, int) for d in x)]
-        kernels = [x for x in weights if len(x) == 5 and x[2] == x[3] == x[4] and x[2] in (1, 3)]
-        if any(len(x) == 5 for x in weights):
-            # a conv3d call's inputs are (input, weight, ...): the weight is a 5D shape whose
-            # trailing dims are the kernel; the backward lists (grad, input, weight, ...)
-            k = [x for x in kernels if x[2] == 3]
-            return "3D convolutions 3x3x3" if k else "3D convolutions 1x1x1"
-        if weights:
+        # a conv3d call's inputs are (input, weight, ...), its backward's (grad, input, weight, ...):
+        # a 5D weight's trailing dims are the kernel (the 5D volumes are never a 3x3x3 cube)
+        if any(len(x) == 5 for x in shapes):
+            cube3 = any(x[2:] == [3, 3, 3] for x in shapes if len(x) == 5)
+            return "3D convolutions 3x3x3" if cube3 else "3D convolutions 1x1x1"
+        if any(len(x) == 4 for x in shapes):
             return "2D convolutions"
     if any(t in name for t in ("mm", "linear", "matmul", "scaled_dot_product", "einsum", "baddbmm")):
         return "matrix products and attention"
     if not name.startswith("aten::") and ("Function" in name or "taichi" in name.lower()):
         return "Taichi kernels"
-    if any(_numel(x) >= LARGE for x in shapes):
+    if any(math.prod(x) >= LARGE for x in shapes):
         return "passes over large tensors"
     return "small operators"
 
